@@ -1,0 +1,1 @@
+"""The simulated finger, independent of Gymnasium: model, chambers, cameras, ground truth."""

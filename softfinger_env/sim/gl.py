@@ -1,0 +1,33 @@
+"""Headless OpenGL selection, done before MuJoCo is imported.
+
+With ``MUJOCO_GL`` unset and no display, MuJoCo would try GLFW and fail; we pick
+EGL instead (Mesa's llvmpipe on a machine without a GPU). On llvmpipe, rendering in
+the calling thread (``LP_NUM_THREADS=0``) is as fast as the threaded rasteriser for
+images this small and does not fight other environments for cores; users may set
+either variable themselves to override.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+GL_PACKAGES_HINT = (
+    "No OpenGL context could be created for off-screen rendering. Install an EGL or "
+    "OSMesa implementation, e.g. on Debian/Ubuntu `apt-get install libegl1 libgl1-mesa-dri` "
+    "(EGL, MUJOCO_GL=egl) or `apt-get install libosmesa6` (MUJOCO_GL=osmesa); on a machine "
+    "with a display, MUJOCO_GL=glfw."
+)
+
+
+def configure_headless_gl() -> str:
+    """Choose MUJOCO_GL if the user has not; returns the backend in use."""
+    if "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ:
+        # Too late to choose: MuJoCo read the variable when it was imported.
+        return "default"
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if "MUJOCO_GL" not in os.environ and not has_display and sys.platform.startswith("linux"):
+        os.environ["MUJOCO_GL"] = "egl"
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        os.environ.setdefault("LP_NUM_THREADS", "0")
+    return os.environ.get("MUJOCO_GL", "default")

@@ -1,7 +1,7 @@
 <mujoco model="softfinger">
   <compiler angle="radian" autolimits="true" />
-  <option timestep="0.001" integrator="implicitfast" gravity="0 0 -9.81">
-    <flag contact="disable" />
+  <option timestep="0.001" integrator="Euler" gravity="0 0 -9.81">
+    <flag contact="disable" eulerdamp="disable" />
   </option>
   <statistic extent="0.2" center="0 0 0.2" />
   <visual>

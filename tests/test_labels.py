@@ -1,0 +1,101 @@
+"""perception.labels: dot finding, Eq. 1, chain order and two-view fusion on synthetic images."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.labels import (
+    DotDetector,
+    MarkerExtractionError,
+    OrthographicView,
+    dots_in_view,
+    fuse_orthogonal_views,
+    normalise_to_reference,
+    order_chain,
+)
+
+
+def _image_with_dots(centres, radius=8, size=(240, 320)):
+    img = np.full((*size, 3), 90, np.uint8)
+    for x, y in centres:
+        cv2.circle(img, (int(x), int(y)), radius, (0, 220, 0), thickness=-1)
+    return img
+
+
+def test_dot_centroids_are_found_to_subpixel_accuracy():
+    centres = [(40.0, 30.0), (100.0, 120.0), (250.0, 200.0)]
+    pts, areas = DotDetector().find(_image_with_dots(centres))
+    assert len(pts) == 3 and np.all(areas > 150)
+    found = sorted(map(tuple, pts))
+    for (fx, fy), (cx, cy) in zip(found, sorted(centres)):
+        # cv2.circle centres pixels on integer coordinates; continuous centre is +0.5.
+        assert abs(fx - (cx + 0.5)) < 0.05 and abs(fy - (cy + 0.5)) < 0.05
+
+
+def test_binarisation_uses_channel_relations_not_levels():
+    det = DotDetector()
+    dim = np.zeros((10, 10, 3), np.uint8)
+    dim[..., 1] = 60  # dark but clearly green
+    bright_grey = np.full((10, 10, 3), 250, np.uint8)
+    assert det.binarise(dim).all() and not det.binarise(bright_grey).any()
+
+
+def test_eq1_normalises_to_the_reference_dot():
+    pts = np.array([[10.0, 20.0], [30.0, 60.0]])
+    np.testing.assert_allclose(normalise_to_reference(pts, [10.0, 20.0], [2.0, 4.0]), [[0, 0], [10, 10]])
+    with pytest.raises(ValueError, match="non-zero"):
+        normalise_to_reference(pts, [0, 0], 0.0)
+
+
+def test_chain_order_follows_the_finger_not_the_distance_from_the_base():
+    # A finger curled back: the tip (index 1) is nearer the base than the 70 mm dot.
+    pts = np.array([[0, 0], [40, 35], [15, 35], [45, 20]], dtype=float)
+    assert order_chain(pts, 0).tolist() == [0, 2, 1, 3] or order_chain(pts, 0).tolist() == [0, 2, 3, 1]
+    line = np.array([[0, 0], [0, 40], [0, 70], [0, 100]], dtype=float)[[2, 0, 3, 1]]
+    assert order_chain(line, 1).tolist() == [1, 3, 0, 2]
+
+
+def test_two_views_fuse_into_3d_and_handle_a_hidden_dot():
+    truth = np.array([[0, 0, 0], [10, 0, 38], [30, 0, 62], [55, 0, 76.0]])  # a bend towards +x
+    front = truth[:, [0, 2]]  # sees x, z: the bend in its plane
+    side = np.array([[0, 0], [0, 38], [0, 62], [0, 76.0]])  # sees y, z
+    np.testing.assert_allclose(fuse_orthogonal_views(side, ("y", "z"), front, ("x", "z")), truth)
+    # The side view loses a dot behind another: z comes from the front view.
+    np.testing.assert_allclose(fuse_orthogonal_views(side[:3], ("y", "z"), front, ("x", "z")), truth, atol=1e-9)
+    with pytest.raises(MarkerExtractionError, match="one view must show all"):
+        fuse_orthogonal_views(side[:3], ("y", "z"), front[:3], ("x", "z"))
+
+
+def test_orthographic_view_maps_pixels_to_millimetres():
+    view = OrthographicView(320, 240, 0.5, ("-y", "+z"), (0.0, 50.0))
+    np.testing.assert_allclose(view.to_mm([[160.0, 120.0], [170.0, 100.0]]), [[0.0, 50.0], [-5.0, 40.0]])
+    img = _image_with_dots([(160, 20), (160, 120)])
+    pts = dots_in_view(img, view, (0.0, 0.0))
+    np.testing.assert_allclose(pts, [[-0.25, 0.25], [-0.25, 50.25]], atol=0.02)
+
+
+def test_bad_images_are_rejected_with_their_shape():
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        DotDetector().find(np.zeros((10, 10), np.uint8))
+    with pytest.raises(MarkerExtractionError, match="no marker dot"):
+        dots_in_view(np.zeros((20, 20, 3), np.uint8), OrthographicView(20, 20, 1.0, ("+x", "+z"), (0, 0)), (0, 0))
+
+
+def test_perception_imports_neither_mujoco_nor_gymnasium():
+    root = Path(__file__).resolve().parent.parent / "perception"
+    for path in root.rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for n in names:
+                top = n.split(".")[0]
+                assert top not in ("mujoco", "gymnasium", "softfinger_env", "agents", "stable_baselines3"), (path, n)

@@ -28,6 +28,10 @@ from .sim.frames import DIRECTIONS  # noqa: E402
 
 __version__ = "0.1.0"
 
+from .envs import register_envs  # noqa: E402
+
+register_envs()
+
 __all__ = [
     "CHAMBERS",
     "DIRECTIONS",

@@ -184,6 +184,7 @@ def test_missing_gl_gives_a_message_naming_the_packages(monkeypatch):
         raise OSError("libEGL.so.1: cannot open shared object file")
 
     monkeypatch.setattr(mujoco, "GLContext", broken)
+    monkeypatch.setenv("MUJOCO_GL", "egl")
     s = FingerSim()
     with pytest.raises(RuntimeError, match="apt-get install libegl1"):
         s.render_embedded()
@@ -194,3 +195,10 @@ def test_headless_default_selects_egl_without_a_display():
     code = "import softfinger_env, os; print(os.environ['MUJOCO_GL'])"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "egl"
+
+
+def test_rendering_works_when_mujoco_was_imported_before_softfinger_env():
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
+    code = "import mujoco, softfinger_env; s = softfinger_env.FingerSim(); print(s.render_embedded_cnn().mean() > 10)"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().endswith("True")

@@ -42,7 +42,7 @@ class GroundTruth:
     tip_rotation: np.ndarray  # (3, 3): columns are the tip frame's axes in the base frame
     bend_angle_rad: float  # angle between the tip tangent and the base axis
     bend_direction_rad: float  # azimuth of the tip tangent, from +x (right) towards +y (down)
-    direction: str  # nearest of up/down/left/right to the tip's displacement from rest
+    direction: str  # nearest of up/down/left/right to the tip's displacement from rest, or "none"
     pressure_kpa: np.ndarray = field(repr=False)  # (4,) measured chamber pressures
     pressure_command_kpa: np.ndarray = field(repr=False)  # (4,)
 
@@ -285,9 +285,13 @@ class FingerSim:
             return 0.0
         return float(math.atan2(t[1], t[0]))
 
-    def direction(self) -> str:
-        """Nearest of up/down/left/right to the tip's displacement from its rest position."""
-        return CHAMBERS[nearest_direction(self.tip_position_mm() - self._tip_rest_mm)]
+    def direction(self, min_displacement_mm: float = 0.5) -> str:
+        """Nearest of up/down/left/right to the tip's sideways displacement from its rest
+        position; "none" while that displacement is below `min_displacement_mm`."""
+        d = self.tip_position_mm() - self._tip_rest_mm
+        if math.hypot(d[0], d[1]) < min_displacement_mm:
+            return "none"
+        return CHAMBERS[nearest_direction(d)]
 
     def ground_truth(self, n_backbone: int = 20) -> GroundTruth:
         return GroundTruth(

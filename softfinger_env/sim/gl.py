@@ -31,3 +31,20 @@ def configure_headless_gl() -> str:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         os.environ.setdefault("LP_NUM_THREADS", "0")
     return os.environ.get("MUJOCO_GL", "default")
+
+
+def context_class() -> type:
+    """The GLContext class to render with.
+
+    MuJoCo fixes its backend when imported. If it was imported before softfinger_env
+    with MUJOCO_GL unset on a machine without a display, its default (GLFW) cannot
+    work here, so EGL is used directly instead.
+    """
+    import mujoco
+
+    cls = mujoco.GLContext
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if os.environ.get("MUJOCO_GL") is None and not has_display and "glfw" in getattr(cls, "__module__", ""):
+        os.environ.setdefault("LP_NUM_THREADS", "0")
+        from mujoco.egl import GLContext as cls  # type: ignore[no-redef]
+    return cls

@@ -279,9 +279,14 @@ def _build(cfg: FingerConfig, scene: bool) -> ET.Element:
              castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=(0.35, 0.35, 0.35), specular=(0, 0, 0))
         _sub(base, "light", name="label_light_front", type="directional", pos=(0, d, c), dir=(0, -1, 0),
              castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=(0, 0, 0), specular=(0, 0, 0))
-        bx, by, bz = BASE_WORLD_POS_M
-        _sub(world, "camera", name="overview", pos=(bx + 0.22, by - 0.22, bz + 0.02),
-             xyaxes=(0.7071, 0.7071, 0, -0.18, 0.18, 0.967), fovy=45)
+        # Overview: from the front-right, slightly above, at the middle of the workspace.
+        base_w = np.asarray(BASE_WORLD_POS_M)
+        centre = base_w + quat_to_mat(base_quat(cfg.base_orientation)) @ np.array([0.0, 0.0, 0.05])
+        eye = centre + np.array([0.2, -0.2, 0.08])
+        fwd = (centre - eye) / np.linalg.norm(centre - eye)
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        _sub(world, "camera", name="overview", pos=eye, xyaxes=(*right, *np.cross(right, fwd)), fovy=50)
 
     tendon = _sub(root, "tendon")
     # Sum of hinge angles = total bend in each plane. "x": towards +x (right), a

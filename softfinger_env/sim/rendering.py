@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from .config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
-from .gl import GL_PACKAGES_HINT
+from .gl import GL_PACKAGES_HINT, context_class
 from .mjcf import GROUP_INNER, GROUP_MARKERS, GROUP_OUTER
 
 # Endoscope LED (diffuse) and light reaching the lumen from outside through the
@@ -108,7 +108,7 @@ class OffscreenRenderer:
         self._max_w = int(model.vis.global_.offwidth)
         self._max_h = int(model.vis.global_.offheight)
         try:
-            self._gl = mujoco.GLContext(self._max_w, self._max_h)
+            self._gl = context_class()(self._max_w, self._max_h)
             self._gl.make_current()
         except Exception as exc:  # the GL libraries are missing or unusable
             raise RuntimeError(f"{GL_PACKAGES_HINT} (cause: {exc})") from exc

@@ -1,0 +1,111 @@
+"""Image preprocessing of the paper (§3.1, §3.2, Fig. 2(e)-(i)): methods A and B.
+
+- **Method A**: crop and scale the 640x480 endoscope image to 224x115, divide by 255
+  (3 channels).
+- **Method B**: colour regions by channel relation, 3x3 dilation and erosion twice,
+  OpenCV edge detection, 224x115 boundary image: boundary pixels 1, the rest 0
+  (1 channel).
+
+Method B here crops and scales *first* and finds regions and boundaries at 224x115:
+a one-pixel boundary drawn at 640x480 falls apart into dots when shrunk by 0.35,
+while labelling at the final size keeps every boundary a closed one-pixel curve (as
+the paper's Fig. 4(c) shows them). It also makes method B of a frame rendered
+directly at 224x115 identical to method B of the 640x480 frame, up to resampling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .colour import BLUE, RED, YELLOW, ChannelRelation
+
+CNN_INPUT_SIZE: tuple[int, int] = (224, 115)  # (width, height), paper §3.1 (4)
+FULL_SIZE: tuple[int, int] = (640, 480)
+# Full width and the centred 329 rows: the CNN input's aspect (224/115) at scale 0.35.
+DEFAULT_CROP: tuple[int, int] = (640, 329)
+
+
+@dataclass(frozen=True)
+class CropScale:
+    """The centred crop of a full frame and its scaling to the CNN input size."""
+
+    crop_px: tuple[int, int] = DEFAULT_CROP
+    output_px: tuple[int, int] = CNN_INPUT_SIZE
+
+    def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
+        img = _check_image(image_rgb)
+        ow, oh = self.output_px
+        if img.shape[1] == ow and img.shape[0] == oh:
+            return img  # already the CNN view
+        cw, ch = self.crop_px
+        h, w = img.shape[:2]
+        if cw > w or ch > h:
+            raise ValueError(
+                f"image of {w}x{h} is smaller than the crop {cw}x{ch}; expected a full {FULL_SIZE[0]}x{FULL_SIZE[1]} "
+                f"frame or an already cropped {ow}x{oh} one"
+            )
+        y0, x0 = (h - ch) // 2, (w - cw) // 2
+        return cv2.resize(img[y0 : y0 + ch, x0 : x0 + cw], (ow, oh), interpolation=cv2.INTER_AREA)
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    arr = np.asarray(image)
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {arr.dtype} {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True)
+class MethodA:
+    """Paper method A: the cropped, scaled image divided by 255; (3, 115, 224) float32."""
+
+    crop: CropScale = field(default_factory=CropScale)
+    channels: int = 3
+
+    def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
+        small = self.crop(image_rgb)
+        return np.ascontiguousarray(small.transpose(2, 0, 1), dtype=np.float32) / 255.0
+
+
+@dataclass(frozen=True)
+class MethodB:
+    """Paper method B: the boundary image of the colour regions; (1, 115, 224) float32 in {0, 1}."""
+
+    crop: CropScale = field(default_factory=CropScale)
+    relation: ChannelRelation = field(default_factory=ChannelRelation)
+    morphology_iterations: int = 2  # paper: 3x3 dilation and erosion, twice
+    channels: int = 1
+
+    def regions(self, image_rgb: np.ndarray) -> np.ndarray:
+        """Label map (115, 224) uint8 of the cropped image after denoising each colour region."""
+        labels = self.relation.classify(self.crop(image_rgb))
+        kernel = np.ones((3, 3), np.uint8)
+        clean = np.zeros_like(labels)
+        for region in (RED, BLUE, YELLOW):
+            mask = (labels == region).astype(np.uint8)
+            mask = cv2.dilate(mask, kernel, iterations=self.morphology_iterations)
+            mask = cv2.erode(mask, kernel, iterations=self.morphology_iterations)
+            clean[mask.astype(bool)] = region
+        return clean
+
+    def boundary(self, image_rgb: np.ndarray) -> np.ndarray:
+        """Boundary image (115, 224) uint8: 1 on the edges between regions, 0 elsewhere."""
+        labels = self.regions(image_rgb)
+        # Distinct grey levels per region: any change of region is a strong edge.
+        edges = cv2.Canny(labels * np.uint8(80), 40, 80)
+        return (edges > 0).astype(np.uint8)
+
+    def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
+        return self.boundary(image_rgb)[None].astype(np.float32)
+
+
+def preprocessor(method: str) -> MethodA | MethodB:
+    """The preprocessing of method "A" or "B"."""
+    if method == "A":
+        return MethodA()
+    if method == "B":
+        return MethodB()
+    raise ValueError(f"method must be 'A' or 'B', got {method!r}")

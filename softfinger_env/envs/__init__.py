@@ -1,0 +1,25 @@
+"""Gymnasium environments on the simulated finger, registered on `import softfinger_env`."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from .base import OBS_MODES, Push, SoftFingerEnv
+from .reach import SoftFingerReachEnv, SoftFingerTrackEnv
+
+# Control runs at 0.033 s a step (33 physics steps of 1 ms).
+REACH_STEPS = 91  # 3.0 s
+TRACK_STEPS = 303  # 10.0 s
+
+
+def register_envs() -> None:
+    """Register SoftFingerReach-v0 and SoftFingerTrack-v0 (idempotent)."""
+    for env_id, entry, steps in (
+        ("SoftFingerReach-v0", "softfinger_env.envs.reach:SoftFingerReachEnv", REACH_STEPS),
+        ("SoftFingerTrack-v0", "softfinger_env.envs.reach:SoftFingerTrackEnv", TRACK_STEPS),
+    ):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry, max_episode_steps=steps)
+
+
+__all__ = ["OBS_MODES", "Push", "SoftFingerEnv", "SoftFingerReachEnv", "SoftFingerTrackEnv", "register_envs"]

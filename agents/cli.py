@@ -1,13 +1,22 @@
 """The `softfinger` command line: one entry point for the project's jobs.
 
     softfinger contact-sheet --out out/contact_sheet
-    softfinger bench-sim
+    softfinger collect --out data/default [--n-samples 2200] [--lighting common] [--seed 0]
+    softfinger train-perception --data data/default --method B --out runs/default-B [--labels ground_truth]
+    softfinger eval-perception --weights default-B [--n 600]
+    softfinger export-onnx --weights default-B --out default-B.onnx
+    softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json --out data/real
+    softfinger reproduce-weights            # collect + train both shipped models
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import sys
+from dataclasses import replace
+from pathlib import Path
 from typing import Sequence
 
 
@@ -18,12 +27,125 @@ def _contact_sheet(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from softfinger_env.collect import CollectConfig, collect
+
+    cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
+                        lighting=args.lighting, save_label_images=args.save_label_images)
+    print(f"dataset complete: {collect(args.out, cfg)}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from perception.train import TrainConfig, train
+
+    cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
+                      learning_rate=args.lr, seed=args.seed)
+    print(f"weights: {train(args.data, args.out, cfg)}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import softfinger_env  # noqa: F401
+    from agents.perception_eval import evaluate, latency, simulate_test_frames
+    from perception.inference import BendingPerception
+
+    frames = simulate_test_frames(args.n, args.seed, args.lighting)
+    out = {}
+    for w in args.weights:
+        model = BendingPerception.load(w)
+        out[w] = evaluate(model, frames=frames, seed=args.seed, lighting=args.lighting)
+        out[w]["latency"] = latency(model, frames[0])
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from perception.inference import BendingPerception
+
+    print(f"wrote {BendingPerception.load(args.weights).export_onnx(args.out)}")
+    return 0
+
+
+def _import_recording(args: argparse.Namespace) -> int:
+    from perception.recordings import import_recording, load_calibration
+
+    root = import_recording(args.embedded, args.outer, load_calibration(args.calibration), args.out,
+                            test_fraction=args.test_fraction, seed=args.seed)
+    print(f"dataset complete: {root}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from perception.inference import WEIGHTS_DIR
+    from perception.train import TrainConfig, train
+    from softfinger_env.collect import CollectConfig, collect
+
+    data = collect(Path(args.work) / "data_default", CollectConfig())
+    for method in ("A", "B"):
+        model = train(data, Path(args.work) / f"run_{method}", replace(TrainConfig(), method=method))
+        for suffix in (".pt", ".json"):
+            dst = WEIGHTS_DIR / f"default-{method}{suffix}"
+            tmp = dst.with_name(dst.name + ".tmp")
+            shutil.copyfile(model.with_suffix(suffix), tmp)
+            tmp.replace(dst)
+        print(f"installed {WEIGHTS_DIR / f'default-{method}.pt'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="softfinger", description="The vision-sensed soft finger: simulate, perceive, control.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
     p = sub.add_parser("contact-sheet", help="embedded and label views of characteristic bends, as one PNG")
     p.add_argument("--out", default="out/contact_sheet", help="output folder (default: %(default)s)")
     p.set_defaults(func=_contact_sheet)
+
+    p = sub.add_parser("collect", help="record a perception dataset from the simulated finger (resumes if interrupted)")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--n-samples", type=int, default=2200)
+    p.add_argument("--test-fraction", type=float, default=0.1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
+    p.add_argument("--save-label-images", action="store_true", help="also store the outer label views")
+    p.set_defaults(func=_collect)
+
+    p = sub.add_parser("train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="run folder: log.csv, loss_curves.png, last.pt, model.pt + model.json")
+    p.add_argument("--method", choices=["A", "B"], default="B")
+    p.add_argument("--labels", choices=["label_images", "ground_truth"], default="label_images",
+                   help="train on markers found in the label images (the paper's way) or on the simulator's ground truth")
+    p.add_argument("--epochs", type=int, default=80)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=0.003)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("eval-perception", help="accuracy and latency on freshly simulated frames (JSON)")
+    p.add_argument("--weights", nargs="+", default=["default-A", "default-B"])
+    p.add_argument("--n", type=int, default=600)
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
+    p.set_defaults(func=_eval)
+
+    p = sub.add_parser("export-onnx", help="export a perception CNN to ONNX")
+    p.add_argument("--weights", default="default-B")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("import-recording", help="turn two videos or frame folders (embedded, outer camera) into a dataset")
+    p.add_argument("--embedded", required=True, help="video file or folder of frames from the embedded camera")
+    p.add_argument("--outer", required=True, help="video file or folder of frames from the outer (label) camera")
+    p.add_argument("--calibration", required=True, help="JSON: the outer camera's views (see perception/recordings.py)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--test-fraction", type=float, default=0.1)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_import_recording)
+
+    p = sub.add_parser("reproduce-weights", help="collect the default dataset and train the shipped weights for A and B")
+    p.add_argument("--work", default="runs/reproduce", help="folder for the dataset and the runs (default: %(default)s)")
+    p.set_defaults(func=_reproduce)
     return parser
 
 

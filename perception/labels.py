@@ -182,3 +182,22 @@ def fuse_orthogonal_views(
         out[:, idx[o_axes[0]]] = o_pts[nearest, 0]
         out[:, 2] = p_pts[:, 1]
     return out
+
+
+_DIRECTION_XY = np.array([[0.0, -1.0], [0.0, 1.0], [-1.0, 0.0], [1.0, 0.0]])  # up, down, left, right (base x, y)
+
+
+def direction_class(displacement_mm: np.ndarray, min_displacement_mm: float = 2.0, diagonal_margin_deg: float = 5.0) -> int:
+    """Direction label of a bend for the CNN, from the tip's sideways displacement from
+    rest (base frame x right, y down): the index of the nearest of up/down/left/right,
+    or -1 where none is defined -- the tip within `min_displacement_mm` of rest, or its
+    azimuth within `diagonal_margin_deg` of a diagonal, where two directions are
+    equally right."""
+    d = np.asarray(displacement_mm, dtype=np.float64)[:2]
+    r = float(np.hypot(d[0], d[1]))
+    if r < min_displacement_mm:
+        return -1
+    az = float(np.degrees(np.arctan2(d[1], d[0])) % 90.0)  # 0 on an axis, 45 on a diagonal
+    if abs(az - 45.0) < diagonal_margin_deg:
+        return -1
+    return int(np.argmax(_DIRECTION_XY @ d))

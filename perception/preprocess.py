@@ -94,8 +94,11 @@ class MethodB:
     def boundary(self, image_rgb: np.ndarray) -> np.ndarray:
         """Boundary image (115, 224) uint8: 1 on the edges between regions, 0 elsewhere."""
         labels = self.regions(image_rgb)
-        # Distinct grey levels per region: any change of region is a strong edge.
-        edges = cv2.Canny(labels * np.uint8(80), 40, 80)
+        # Distinct grey levels per region make every change of region a strong edge; a
+        # 3x3 blur gives Canny's non-maximum suppression a single ridge across each
+        # one-pixel step, which keeps the boundaries closed (without it small rings break).
+        levels = cv2.GaussianBlur(labels * np.uint8(80), (3, 3), 0)
+        edges = cv2.Canny(levels, 40, 80, L2gradient=True)
         return (edges > 0).astype(np.uint8)
 
     def __call__(self, image_rgb: np.ndarray) -> np.ndarray:

@@ -64,3 +64,8 @@ def nearest_direction(displacement: np.ndarray) -> int:
     """Index into DIRECTIONS of the direction closest to a base-frame displacement (x, y, ...)."""
     d = np.asarray(displacement, dtype=np.float64)[..., :2]
     return int(np.argmax(DIRECTION_VECTORS[:, :2] @ d))
+
+
+
+# The direction label rule lives with the perception pipeline, which also labels real recordings.
+from perception.labels import direction_class  # noqa: E402,F401

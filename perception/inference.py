@@ -1,0 +1,126 @@
+"""Bending perception from embedded-camera frames: direction, markers and curve.
+
+    from perception.inference import BendingPerception
+    model = BendingPerception.load("default-B")        # or "default-A", or a path to model.pt
+    out = model.predict(frame)                          # one 640x480 RGB uint8 frame, or (N, 480, 640, 3)
+    out.direction, out.probabilities, out.markers_mm, out.curve_mm
+
+Markers are in millimetres in the finger's base frame (x right, y down, z along the
+finger: the embedded camera's optical frame), relative to the fixed reference dot --
+the frame of the environments' `info["markers_true_mm"]`.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_weights
+from .curve import bezier_curve
+from .model import DIRECTIONS, BendingNet
+from .preprocess import CropScale, MethodB
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+SHIPPED = ("default-A", "default-B")
+
+
+@dataclass(frozen=True)
+class PerceptionOutput:
+    """What the CNN sees in a frame (batch-shaped when given a batch)."""
+
+    direction: str | list[str]  # argmax of the probabilities
+    probabilities: np.ndarray  # (N, 4) or (4,), softmax over up/down/left/right (Eq. 2)
+    markers_mm: np.ndarray  # (N, 3, 3) or (3, 3): markers at 40, 70, 100 mm, base frame
+    curve_mm: np.ndarray  # (N, n, 3) or (n, 3): Bezier curve (Eq. 6) from the reference dot to the tip
+
+
+def resolve_weights(name_or_path: str | os.PathLike[str]) -> Path:
+    """The .pt of a shipped name ("default-A", "default-B") or of a path (file or run folder)."""
+    s = str(name_or_path)
+    if s in SHIPPED:
+        return WEIGHTS_DIR / f"{s}.pt"
+    p = Path(s)
+    if p.is_dir():
+        p = p / "model.pt"
+    if not p.exists():
+        raise CheckpointError(f"no weights at {p}: give one of {SHIPPED}, a model.pt, or a training run folder")
+    return p
+
+
+class BendingPerception:
+    """The paper's pipeline: preprocessing (method A or B), the multi-task CNN, the curve."""
+
+    def __init__(self, net: BendingNet, metadata: dict[str, Any]) -> None:
+        self.net = net.eval()
+        self.metadata = metadata
+        self.method: str = metadata["method"]
+        self.marker_scale_mm = float(metadata["marker_scale_mm"])
+        crop = CropScale(crop_px=tuple(metadata.get("crop_px", CropScale().crop_px)),
+                         output_px=(int(metadata["input_hw"][1]), int(metadata["input_hw"][0])))
+        self._crop = crop
+        self._boundary = MethodB(crop=crop)
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike[str] = "default-B") -> BendingPerception:
+        net, meta = load_weights(resolve_weights(name_or_path))
+        return cls(net, meta)
+
+    # ------------------------------------------------------------------ preprocessing
+    def preprocess(self, images: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 frames (640x480, or already the 224x115 view) -> the CNN's input tensor."""
+        if self.method == "A":
+            batch = np.stack([self._crop(im) for im in images])
+            return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+        batch = np.stack([self._boundary.boundary(im) for im in images])
+        return torch.from_numpy(batch).unsqueeze(1).float()
+
+    def preprocess_views(self, views: np.ndarray) -> torch.Tensor:
+        """Same as `preprocess` for frames already cropped and scaled to the CNN view."""
+        return self.preprocess(views)
+
+    # ------------------------------------------------------------------ inference
+    @torch.inference_mode()
+    def forward(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Probabilities (N, 4) and markers (N, 3, 3) in mm from a preprocessed batch."""
+        logits, markers = self.net(x)
+        return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm
+
+    def predict(self, images: np.ndarray, curve_points: int = 50) -> PerceptionOutput:
+        """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3)."""
+        arr = np.asarray(images)
+        single = arr.ndim == 3
+        if single:
+            arr = arr[None]
+        if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+            raise ValueError(
+                f"expected an RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3), got {arr.dtype} {arr.shape}"
+            )
+        probs, markers = self.forward(self.preprocess(arr))
+        points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
+        curve = bezier_curve(points, curve_points)
+        names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]
+        if single:
+            return PerceptionOutput(names[0], probs[0], markers[0], curve[0])
+        return PerceptionOutput(names, probs, markers, curve)
+
+    def export_onnx(self, path: str | os.PathLike[str]) -> Path:
+        """Write the CNN (preprocessed input -> direction logits, markers in units of
+        `marker_scale_mm`) as ONNX with a dynamic batch axis."""
+        path = Path(path)
+        c = int(self.metadata["input_channels"])
+        h, w = (int(v) for v in self.metadata["input_hw"])
+        with warnings.catch_warnings():
+            # The TorchScript exporter needs no extra package; its deprecation notice is not for users.
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                self.net, (torch.zeros(1, c, h, w),), str(path), dynamo=False,
+                input_names=["image"], output_names=["direction_logits", "markers"],
+                dynamic_axes={"image": {0: "batch"}, "direction_logits": {0: "batch"}, "markers": {0: "batch"}},
+            )
+        return path

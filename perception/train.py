@@ -1,0 +1,270 @@
+"""Training of the bending-perception CNN (paper §4.2), with checkpoints that resume.
+
+    from perception.train import TrainConfig, train
+    train("data/default", "runs/default-A", TrainConfig(method="A"))
+
+Outputs in the run folder: `log.csv` (per-epoch losses and validation metrics),
+`loss_curves.png`, `last.pt` (full training state, for resuming), and the final
+weights `model.pt` (a state_dict) with `model.json` (metadata: method, input size,
+normalisation, class names, dataset hash, metrics).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checkpoint import save_weights
+from .dataset import Dataset, atomic_write_bytes, atomic_write_text, load_dataset
+from .model import DIRECTIONS, BendingNet, LossWeights, NetConfig, multitask_loss
+from .preprocess import CropScale, MethodB
+
+MARKER_SCALE_MM = 100.0  # paper Eq. 1 scale coefficient l: the finger's length
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run. Defaults follow the paper where it says something (§4.2)."""
+
+    method: str = "A"  # "A": scaled raw image; "B": boundary image
+    label_source: str = "label_images"  # "label_images" (paper) or "ground_truth"
+    epochs: int = 80
+    batch_size: int = 32
+    learning_rate: float = 0.003  # paper: Adam, 0.003
+    weight_decay: float = 0.01  # paper: regularisation weight 0.01 (decoupled, AdamW)
+    loss: LossWeights = field(default_factory=LossWeights)  # paper scheme B: beta 10, 5, 3 (tip first); lambda 1
+    net: NetConfig = field(default_factory=NetConfig)
+    seed: int = 0
+    num_threads: int = 0  # 0: torch's default
+
+    def __post_init__(self) -> None:
+        if self.method not in ("A", "B"):
+            raise ValueError(f"method must be 'A' or 'B', got {self.method!r}")
+        if self.label_source not in ("label_images", "ground_truth"):
+            raise ValueError(f"label_source must be 'label_images' or 'ground_truth', got {self.label_source!r}")
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v > 0):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not (self.learning_rate > 0 and self.weight_decay >= 0):
+            raise ValueError(f"learning_rate must be > 0 and weight_decay >= 0, got {self.learning_rate!r}, {self.weight_decay!r}")
+        want = 3 if self.method == "A" else 1
+        if self.net.in_channels != want:
+            object.__setattr__(self, "net", NetConfig(**{**asdict(self.net), "in_channels": want}))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def preprocess_all(ds: Dataset, method: str, progress: bool = False) -> np.ndarray:
+    """Every image of `ds` cropped and scaled (A: (N, 115, 224, 3) uint8; B: (N, 115, 224) uint8 in {0, 1})."""
+    crop = CropScale()
+    boundary = MethodB(crop=crop)
+    it = range(len(ds))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="preprocess", unit="img")
+    out = []
+    for i in it:
+        img = ds.load_image(i)
+        out.append(crop(img) if method == "A" else boundary.boundary(img))
+    return np.stack(out)
+
+
+def to_tensor(batch: np.ndarray, method: str) -> torch.Tensor:
+    """Paper §3.2 normalisation: A divides by 255 (3 channels), B is 0/1 (1 channel)."""
+    x = torch.from_numpy(batch)
+    if method == "A":
+        return x.permute(0, 3, 1, 2).float().div_(255.0)
+    return x.unsqueeze(1).float()
+
+
+def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: str, weights: LossWeights) -> dict[str, float]:
+    net.eval()
+    logits_all, markers_all = [], []
+    with torch.inference_mode():
+        for s in range(0, len(x), 128):
+            lg, mk = net(to_tensor(x[s : s + 128], method))
+            logits_all.append(lg)
+            markers_all.append(mk)
+    logits = torch.cat(logits_all)
+    pred = torch.cat(markers_all)
+    target = torch.from_numpy(markers_mm / MARKER_SCALE_MM).float()
+    d = torch.from_numpy(directions)
+    _, terms = multitask_loss(logits, pred, d, target, weights)
+    err = (pred - target).norm(dim=-1).numpy() * MARKER_SCALE_MM
+    has = directions >= 0
+    acc = float((logits.argmax(1).numpy()[has] == directions[has]).mean()) if has.any() else float("nan")
+    out = {f"val_{k}": v for k, v in terms.items()}
+    out.update(
+        val_direction_accuracy=acc,
+        val_marker_error_mm=float(err.mean()),
+        val_marker_error_p95_mm=float(np.percentile(err, 95)),
+        **{f"val_marker{i + 1}_error_mm": float(err[:, i].mean()) for i in range(3)},
+    )
+    return out
+
+
+def _plot(log_rows: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in log_rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].semilogy(ep, [r["loss"] for r in log_rows], label="train total (Eq. 5)")
+    ax[0].semilogy(ep, [r["val_loss"] for r in log_rows], label="validation total")
+    ax[0].semilogy(ep, [r["loss_classification"] for r in log_rows], label="train classification (Eq. 3)")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("loss")
+    ax[0].legend(fontsize=8)
+    for i in range(3):
+        ax[1].semilogy(ep, [r[f"val_marker{i + 1}_error_mm"] for r in log_rows], label=f"marker {(40, 70, 100)[i]} mm")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("validation marker error (mm)")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _save_state(path: Path, state: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str], cfg: TrainConfig | None = None, progress: bool = True) -> Path:
+    """Train on a dataset, resuming from `out_dir/last.pt` when it holds the same run. Returns model.pt's path."""
+    cfg = cfg or TrainConfig()
+    ds = data if isinstance(data, Dataset) else load_dataset(data)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+
+    markers = ds.markers(cfg.label_source)
+    usable = np.all(np.isfinite(markers.reshape(len(ds), -1)), axis=1)
+    train_idx = np.flatnonzero((ds.split == "train") & usable)
+    val_idx = np.flatnonzero(ds.split == "test")
+    if len(train_idx) == 0 or len(val_idx) == 0:
+        raise ValueError(f"{ds.root}: needs both train and test samples, has {len(train_idx)} and {len(val_idx)}")
+    x = preprocess_all(ds, cfg.method, progress=progress)
+    y_dir = ds.direction_index
+    y_mk = markers / MARKER_SCALE_MM
+
+    net = BendingNet(cfg.net)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
+    total = cfg.epochs * steps_per_epoch
+    warmup = min(200, total // 10)
+    # Linear warm-up, then cosine decay to 1 % of the paper's rate: precise regression needs a small final step.
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: (s + 1) / warmup if s < warmup else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup)))
+    )
+    run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256}))
+    log_rows: list[dict[str, float]] = []
+    start_epoch = 0
+    last = out / "last.pt"
+    if last.exists():
+        state = torch.load(last, map_location="cpu", weights_only=True)
+        if state.get("run_key") != json.loads(json.dumps(run_key)):
+            raise ValueError(f"{last} belongs to another run (config or dataset differ); use a new output folder")
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        log_rows = state["log"]
+        start_epoch = state["epoch"]
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs, initial=start_epoch, unit="epoch", desc=f"train {cfg.method}")
+    t0 = time.perf_counter()
+    for epoch in range(start_epoch, cfg.epochs):
+        net.train()
+        order = rng.permutation(train_idx)
+        sums: dict[str, float] = {}
+        for s in range(0, len(order), cfg.batch_size):
+            b = order[s : s + cfg.batch_size]
+            logits, pred = net(to_tensor(x[b], cfg.method))
+            loss, terms = multitask_loss(
+                logits, pred, torch.from_numpy(y_dir[b]), torch.from_numpy(y_mk[b]).float(), cfg.loss
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v * len(b)
+        row: dict[str, float] = {"epoch": epoch + 1, "lr": sched.get_last_lr()[0]}
+        row.update({k: v / len(order) for k, v in sums.items()})
+        row.update(_metrics(net, x[val_idx], y_dir[val_idx], ds.markers_gt_mm[val_idx], cfg.method, cfg.loss))
+        log_rows.append(row)
+        _save_state(
+            last,
+            {
+                "run_key": run_key,
+                "model": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "numpy_rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "log": log_rows,
+                "epoch": epoch + 1,
+            },
+        )
+        _write_log(out / "log.csv", log_rows)
+        if bar is not None:
+            bar.set_postfix(loss=f"{row['loss']:.4f}", err_mm=f"{row['val_marker_error_mm']:.3f}", acc=f"{row['val_direction_accuracy']:.3f}")
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    _plot(log_rows, out / "loss_curves.png")
+    final = log_rows[-1]
+    metadata = {
+        "method": cfg.method,
+        "input_channels": cfg.net.in_channels,
+        "input_hw": list(cfg.net.input_hw),
+        "crop_px": list(CropScale().crop_px),
+        "normalisation": "x / 255, RGB" if cfg.method == "A" else "boundary pixels 1, others 0",
+        "marker_scale_mm": MARKER_SCALE_MM,
+        "marker_arclengths_mm": [40.0, 70.0, 100.0],
+        "class_names": list(DIRECTIONS),
+        "frame": "base frame: x right, y down, z along the finger (embedded camera's optical frame), mm",
+        "net_config": cfg.net.as_dict(),
+        "train_config": cfg.to_dict(),
+        "dataset_sha256": ds.sha256,
+        "dataset_collect_config": ds.info.get("collect_config"),
+        "validation_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
+        "train_seconds_this_session": round(time.perf_counter() - t0, 1),
+        "torch_version": torch.__version__,
+    }
+    return save_weights(net, metadata, out / "model.pt")
+
+
+def _write_log(path: Path, rows: list[dict[str, float]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())

@@ -1,0 +1,223 @@
+"""Collect perception datasets from the simulated finger, the way the paper did (§4.1):
+record bending processes with the embedded and outer cameras and cut them frame by
+frame. The format is perception.dataset's; this is only the simulation side.
+
+Bending processes (sequences), in a fixed rotation so that any prefix of the dataset
+has the same mix:
+
+- "pure": one chamber ramps smoothly from 0 to a peak (70-100 % of P_max) and back,
+  up, down, left and right in turn (the paper's four bending directions);
+- "diagonal": two adjacent chambers ramp together;
+- "mixed": the net bending command walks randomly over the whole workspace.
+
+Every sequence is seeded from (seed, sequence index), so an interrupted collection
+resumes with exactly the frames it would have made.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from perception.dataset import DIRECTION_NAMES, DatasetError, finalize, load_dataset, write_png
+from perception.labels import MarkerExtractionError
+
+from .envs.targets import RandomWalkPath, net_to_chambers
+from .sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
+from .sim.finger import FingerSim
+from .sim.frames import direction_class
+
+KINDS = ("pure", "diagonal", "mixed")
+_ROTATION = ["pure"] * 10 + ["diagonal"] * 3 + ["mixed"] * 7  # 50 / 15 / 35 %
+_DIAGONALS = ((0, 2), (0, 3), (1, 2), (1, 3))  # up-left, up-right, down-left, down-right
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to record. Defaults follow the paper: 2,200 samples, 10 % held out."""
+
+    n_samples: int = 2200
+    test_fraction: float = 0.1
+    seed: int = 0
+    lighting: str = "common"  # a level, or "random": LED, ambient, colour temperature, noise per sequence
+    frame_stride: int = 2  # keep every n-th 30 Hz frame of a bending process
+    ramp_s: float = 1.2  # a pure or diagonal ramp rises for ramp_s, then falls for ramp_s
+    save_label_images: bool = False
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n_samples, int) and self.n_samples > 0):
+            raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
+        if not (0.0 <= self.test_fraction < 1.0):
+            raise ValueError(f"test_fraction must be in [0, 1), got {self.test_fraction!r}")
+        if self.lighting not in (*LIGHTING_LEVELS, "random"):
+            raise ValueError(f"lighting must be one of {LIGHTING_LEVELS} or 'random', got {self.lighting!r}")
+        if not (isinstance(self.frame_stride, int) and self.frame_stride >= 1):
+            raise ValueError(f"frame_stride must be an integer >= 1, got {self.frame_stride!r}")
+        if not (self.ramp_s > 0 and math.isfinite(self.ramp_s)):
+            raise ValueError(f"ramp_s must be > 0, got {self.ramp_s!r}")
+
+    def lighting_config(self) -> LightingConfig:
+        if self.lighting == "random":
+            return LightingConfig(randomization=LightingRandomization())
+        return LightingConfig(level=self.lighting)  # type: ignore[arg-type]
+
+
+class _RampPath:
+    def __init__(self, chambers: tuple[int, ...], peak_kpa: float, ramp_s: float) -> None:
+        self.chambers, self.peak, self.ramp_s = chambers, peak_kpa, ramp_s
+
+    def __call__(self, t: float) -> np.ndarray:
+        u = min(max(t / self.ramp_s, 0.0), 2.0)
+        level = 0.5 - 0.5 * math.cos(math.pi * u)  # 0 -> 1 -> 0, smooth
+        p = np.zeros(4)
+        p[list(self.chambers)] = self.peak * level
+        return p
+
+
+def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str, Any, np.random.Generator]:
+    """Kind, pressure path and RNG of sequence k."""
+    rng = np.random.default_rng([seed, k])
+    kind = _ROTATION[k % len(_ROTATION)]
+    if kind == "pure":
+        n_pure_before = sum(1 for j in range(k) if _ROTATION[j % len(_ROTATION)] == "pure")
+        path: Any = _RampPath((n_pure_before % 4,), rng.uniform(0.7, 1.0) * max_kpa, ramp_s)
+    elif kind == "diagonal":
+        pair = _DIAGONALS[int(rng.integers(4))]
+        path = _RampPath(pair, rng.uniform(0.5, 0.8) * max_kpa, ramp_s)
+    else:
+        path = RandomWalkPath(rng, max_kpa, speed=0.9)
+    return kind, path, rng
+
+
+def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, start_index: int) -> Iterator[Sample]:
+    """Simulate bending process k and yield its frames, cut at the camera rate."""
+    kind, path, rng = sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.ramp_s)
+    sim.reset(seed=int(rng.integers(2**31)))
+    frame_steps = int(round(1.0 / (sim.config.embedded_camera.frame_rate_hz * sim.timestep_s)))
+    rest = sim.tip_position_mm()
+    for f in range(n_frames):
+        for _ in range(cfg.frame_stride):
+            sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))
+            sim.step(frame_steps)
+        i = start_index + f
+        name = f"{i:06d}"
+        image = sim.render_embedded()
+        labels = {view: sim.render_label(view) for view in ("side", "front")} if cfg.save_label_images else None
+        try:
+            found = sim.extract_markers_mm()[1:]
+        except MarkerExtractionError:
+            found = np.full((3, 3), np.nan)
+        gt = sim.markers_mm()
+        gt = gt[1:] - gt[0]
+        d_idx = direction_class(sim.tip_position_mm() - rest)
+        row: dict[str, Any] = {
+            "sample": i,
+            "image": f"images/{name}.png",
+            "split": "test" if rng.random() < cfg.test_fraction else "train",
+            "sequence": k,
+            "frame": f,
+            "direction": DIRECTION_NAMES[d_idx] if d_idx >= 0 else "none",
+            "direction_index": d_idx,
+            "lighting": cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}",
+        }
+        for j, (g, e) in enumerate(zip(gt.reshape(-1), found.reshape(-1))):
+            axis = f"m{j // 3 + 1}{'xyz'[j % 3]}"
+            row[f"gt_{axis}"] = float(g)
+            row[f"label_{axis}"] = float(e)
+        for name_c, p in zip(("up", "down", "left", "right"), sim.pressure_kpa()):
+            row[f"pressure_{name_c}_kpa"] = float(p)
+        yield Sample(image, labels, row, kind)
+
+
+@dataclass
+class Sample:
+    image: np.ndarray  # embedded 640x480 RGB
+    label_images: dict[str, np.ndarray] | None
+    row: dict[str, Any]  # the labels-table row
+    kind: str
+
+
+def simulate(cfg: CollectConfig | None = None, finger: FingerConfig | None = None) -> Iterator[Sample]:
+    """All samples of a dataset, in memory, without writing anything."""
+    cfg = cfg or CollectConfig()
+    finger = (finger or FingerConfig()).replace(lighting=cfg.lighting_config())
+    per_seq = frames_per_sequence(cfg, finger.embedded_camera.frame_rate_hz)
+    with FingerSim(finger) as sim:
+        for k in range(math.ceil(cfg.n_samples / per_seq)):
+            start = k * per_seq
+            yield from iter_sequence(sim, k, cfg, min(per_seq, cfg.n_samples - start), start)
+
+
+def frames_per_sequence(cfg: CollectConfig, frame_rate_hz: float = 30.0) -> int:
+    return max(1, int(round(2 * cfg.ramp_s * frame_rate_hz / cfg.frame_stride)))
+
+
+def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: FingerConfig | None = None, progress: bool = True) -> Path:
+    """Record a dataset into `out_dir`, resuming a partial one made with the same config."""
+    cfg = cfg or CollectConfig()
+    finger = (finger or FingerConfig()).replace(lighting=cfg.lighting_config())
+    root = Path(out_dir)
+    meta = {"collect_config": asdict(cfg), "finger_config": finger.to_dict()}
+    if (root / "dataset.json").exists():
+        existing = load_dataset(root)
+        if existing.info.get("collect_config") != meta["collect_config"] or existing.info.get("finger_config") != meta["finger_config"]:
+            raise DatasetError(f"{root} already holds a complete dataset made with another config; choose another --out")
+        return root
+    partial = root / ".partial"
+    partial.mkdir(parents=True, exist_ok=True)
+    cfg_path = partial / "config.json"
+    if cfg_path.exists():
+        if json.loads(cfg_path.read_text()) != json.loads(json.dumps(meta)):
+            raise DatasetError(
+                f"{root} holds a partial dataset collected with another config; resume with the same options or use a new --out"
+            )
+    else:
+        cfg_path.write_text(json.dumps(meta, indent=2))
+    done_path = partial / "sequences.jsonl"
+    rows: list[dict[str, Any]] = []
+    done: set[int] = set()
+    if done_path.exists():
+        for line in done_path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a line cut by a crash: that sequence is redone
+            done.add(int(rec["sequence"]))
+            rows.extend(rec["rows"])
+    per_seq = frames_per_sequence(cfg, finger.embedded_camera.frame_rate_hz)
+    n_seq = math.ceil(cfg.n_samples / per_seq)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.n_samples, initial=len(rows), unit="frame", desc=f"collect {root.name}")
+    with FingerSim(finger) as sim, open(done_path, "a") as log:
+        for k in range(n_seq):
+            if k in done:
+                continue
+            start = k * per_seq
+            n = min(per_seq, cfg.n_samples - start)
+            seq_rows = []
+            for sample in iter_sequence(sim, k, cfg, n, start):
+                write_png(root / sample.row["image"], sample.image)
+                for view, img in (sample.label_images or {}).items():
+                    write_png(root / "label_images" / f"{sample.row['sample']:06d}_{view}.png", img)
+                seq_rows.append(sample.row)
+            log.write(json.dumps({"sequence": k, "rows": seq_rows}) + "\n")
+            log.flush()
+            rows.extend(seq_rows)
+            if bar is not None:
+                bar.update(n)
+    if bar is not None:
+        bar.close()
+    rows.sort(key=lambda r: r["sample"])
+    n_label_fail = sum(1 for r in rows if not np.isfinite(r["label_m1x"]))
+    finalize(root, rows, {**meta, "notes": {"label_extraction_failures": n_label_fail}})
+    shutil.rmtree(partial)
+    return root

@@ -1,0 +1,154 @@
+"""Datasets: collection, atomic and resumable writes, loading errors, training runs, recordings."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import softfinger_env.collect as collect_mod
+from perception.dataset import DatasetError, load_dataset
+from perception.recordings import import_recording, load_calibration
+from perception.train import TrainConfig, train
+from softfinger_env.collect import CollectConfig, collect, frames_per_sequence
+from softfinger_env.recording import write_recording
+
+SMALL = CollectConfig(n_samples=40, frame_stride=4, test_fraction=0.25, seed=3)
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    return collect(tmp_path_factory.mktemp("ds") / "small", SMALL, progress=False)
+
+
+def test_collected_dataset_has_labels_images_and_config(small_dataset):
+    ds = load_dataset(small_dataset)
+    assert len(ds) == 40 and ds.info["collect_config"]["n_samples"] == 40
+    assert ds.info["finger_config"]["chambers"]["max_pressure_kpa"] == 100.0
+    assert ds.load_image(0).shape == (480, 640, 3)
+    assert set(ds.split) == {"train", "test"}
+    # Markers found in the label images agree with the simulator's.
+    err = np.linalg.norm(ds.markers_label_mm - ds.markers_gt_mm, axis=-1)
+    assert np.nanmax(err) < 0.5
+    assert set(ds.direction_index) <= {-1, 0, 1, 2, 3} and (ds.direction_index >= 0).any()
+
+
+def test_an_interrupted_collection_resumes_to_the_same_dataset(tmp_path, small_dataset, monkeypatch):
+    calls = {"n": 0}
+    real = collect_mod.iter_sequence
+
+    def crashing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("simulated crash in the second sequence")
+        yield from real(*args, **kwargs)
+
+    monkeypatch.setattr(collect_mod, "iter_sequence", crashing)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        collect(out, SMALL, progress=False)
+    with pytest.raises(DatasetError, match="incomplete.*resume"):
+        load_dataset(out)
+    monkeypatch.setattr(collect_mod, "iter_sequence", real)
+    collect(out, SMALL, progress=False)
+    a, b = load_dataset(out), load_dataset(small_dataset)
+    assert a.sha256 == b.sha256
+    assert np.array_equal(a.load_image(len(a) - 1), b.load_image(len(b) - 1))
+    assert frames_per_sequence(SMALL) < len(a)  # the crash really was mid-dataset
+
+
+def test_resuming_with_another_config_is_refused(tmp_path, monkeypatch):
+    def crash(*a, **k):
+        raise KeyboardInterrupt
+        yield  # pragma: no cover
+
+    monkeypatch.setattr(collect_mod, "iter_sequence", crash)
+    with pytest.raises(KeyboardInterrupt):
+        collect(tmp_path / "d", SMALL, progress=False)
+    monkeypatch.undo()
+    with pytest.raises(DatasetError, match="another config"):
+        collect(tmp_path / "d", replace(SMALL, seed=4), progress=False)
+
+
+def test_damaged_datasets_give_errors_naming_the_file(tmp_path, small_dataset):
+    import shutil
+
+    d = tmp_path / "copy"
+    shutil.copytree(small_dataset, d)
+    (d / "images" / "000005.png").unlink()
+    with pytest.raises(DatasetError, match="000005.png"):
+        load_dataset(d)
+    shutil.rmtree(d)
+    shutil.copytree(small_dataset, d)
+    text = (d / "labels.csv").read_text()
+    (d / "labels.csv").write_text(text[: len(text) // 2])
+    with pytest.raises(DatasetError, match="sha256"):
+        load_dataset(d)
+    with pytest.raises(DatasetError, match="no dataset.json"):
+        load_dataset(tmp_path)
+
+
+def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, small_dataset, monkeypatch):
+    import perception.train as train_mod
+
+    cfg = TrainConfig(method="B", epochs=2, batch_size=8, num_threads=1)
+    straight = train(small_dataset, tmp_path / "straight", cfg, progress=False)
+    real_log = train_mod._write_log
+
+    def crash_after_first_epoch(path, rows):
+        real_log(path, rows)
+        raise KeyboardInterrupt("simulated crash after epoch 1")
+
+    monkeypatch.setattr(train_mod, "_write_log", crash_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    monkeypatch.setattr(train_mod, "_write_log", real_log)
+    assert not (tmp_path / "resumed" / "model.pt").exists()
+    resumed = train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    a = torch.load(straight, weights_only=True)
+    b = torch.load(resumed, weights_only=True)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    meta = json.loads(straight.with_suffix(".json").read_text())
+    assert meta["method"] == "B" and meta["input_hw"] == [115, 224] and meta["dataset_sha256"]
+    assert meta["class_names"] == ["up", "down", "left", "right"]
+    assert (tmp_path / "straight" / "loss_curves.png").stat().st_size > 1000
+    rows = (tmp_path / "straight" / "log.csv").read_text().splitlines()
+    assert len(rows) == 3 and "val_marker_error_mm" in rows[0]
+
+
+def test_training_refuses_another_runs_checkpoint(tmp_path, small_dataset):
+    cfg = TrainConfig(method="A", epochs=1, batch_size=8, num_threads=1)
+    train(small_dataset, tmp_path / "run", cfg, progress=False)
+    with pytest.raises(ValueError, match="another run"):
+        train(small_dataset, tmp_path / "run", replace(cfg, learning_rate=0.001), progress=False)
+
+
+def test_simulated_videos_become_a_dataset_with_the_same_labels(tmp_path):
+    paths = write_recording(tmp_path / "rec", n_frames=12, seed=5)
+    root = import_recording(paths["embedded"], paths["outer"], load_calibration(paths["calibration"]), tmp_path / "ds")
+    ds = load_dataset(root)
+    truth = np.array(json.loads(paths["ground_truth"].read_text())["markers_mm"])
+    assert len(ds) == 12
+    assert np.nanmax(np.linalg.norm(ds.markers_label_mm - truth, axis=-1)) < 0.5
+    assert np.all(np.isnan(ds.markers_gt_mm))
+
+
+def test_frame_folders_work_and_mismatched_recordings_are_refused(tmp_path):
+    import cv2
+
+    from perception.recordings import iter_frames
+
+    paths = write_recording(tmp_path / "rec", n_frames=6, seed=6)
+    for key in ("embedded", "outer"):
+        folder = tmp_path / f"{key}_frames"
+        folder.mkdir()
+        for i, f in enumerate(iter_frames(paths[key])):
+            cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    (tmp_path / "embedded_frames" / "0005.png").unlink()
+    with pytest.raises(DatasetError, match="outer recording has more frames"):
+        import_recording(tmp_path / "embedded_frames", tmp_path / "outer_frames",
+                         load_calibration(paths["calibration"]), tmp_path / "ds")

@@ -1,0 +1,161 @@
+"""perception: preprocessing (methods A, B), curves, the CNN and Eq. 5, checkpoints, inference."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from perception.checkpoint import CheckpointError, load_weights, save_weights
+from perception.curve import bezier_curve, interpolating_curve
+from perception.inference import BendingPerception
+from perception.model import BendingNet, LossWeights, NetConfig, multitask_loss
+from perception.preprocess import CropScale, MethodA, MethodB
+
+from .conftest import settle
+
+
+def test_method_a_crops_scales_and_divides_by_255(sim):
+    settle(sim, [0, 0, 0, 0])
+    frame = sim.render_embedded()
+    x = MethodA()(frame)
+    assert x.shape == (3, 115, 224) and x.dtype == np.float32
+    assert 0.0 <= x.min() and x.max() <= 1.0
+    np.testing.assert_allclose(x * 255, CropScale()(frame).transpose(2, 0, 1), atol=1e-3)
+
+
+def test_method_b_gives_closed_one_pixel_boundaries_of_the_colour_regions(sim):
+    settle(sim, [0, 0, 0, 0])
+    b = MethodB().boundary(sim.render_embedded())
+    assert b.shape == (115, 224) and set(np.unique(b)) <= {0, 1}
+    # At rest: two rings (red|blue, blue|yellow) around the centre, nothing else.
+    n, labels = cv2.connectedComponents(b)
+    assert n - 1 == 2, n - 1
+    ys, xs = np.nonzero(b)
+    assert abs(xs.mean() - 112) < 3 and abs(ys.mean() - 57) < 3
+
+
+def test_method_b_is_the_same_from_the_full_frame_and_the_direct_cnn_view(sim):
+    settle(sim, [30, 0, 0, 50])
+    full = MethodB().boundary(sim.render_embedded())
+    direct = MethodB().boundary(sim.render_embedded_cnn())
+    # Equal up to resampling: boundaries within one pixel of each other.
+    dil = cv2.dilate(direct, np.ones((3, 3), np.uint8))
+    assert (full & (1 - dil)).sum() <= 0.05 * full.sum()
+
+
+def test_method_b_ignores_brightness_but_method_a_does_not(sim):
+    from softfinger_env import LightingConfig
+
+    settle(sim, [0, 40, 0, 0])
+    sim.set_lighting(LightingConfig(level="a_bit_dark"))
+    dim = sim.render_embedded()
+    sim.set_lighting(LightingConfig(level="bright"))
+    bright = sim.render_embedded()
+    sim.set_lighting(LightingConfig())
+    b_dim, b_bright = MethodB().boundary(dim), MethodB().boundary(bright)
+    assert (b_dim != b_bright).mean() < 0.003
+    assert np.abs(MethodA()(dim) - MethodA()(bright)).mean() > 0.05
+
+
+def test_bezier_is_eq6_and_the_interpolating_curve_hits_every_marker():
+    p = np.array([[0, 0, 0], [0, 5, 40], [10, 20, 65], [30, 40, 85.0]])
+    b = bezier_curve(p, 5)
+    t = 0.25
+    expected = (1 - t) ** 3 * p[0] + 3 * t * (1 - t) ** 2 * p[1] + 3 * t**2 * (1 - t) * p[2] + t**3 * p[3]
+    np.testing.assert_allclose(b[1], expected)
+    np.testing.assert_allclose(b[[0, -1]], p[[0, 3]])
+    c = interpolating_curve(p, 400)
+    for q in p:
+        assert np.min(np.linalg.norm(c - q, axis=1)) < 0.3
+    assert bezier_curve(np.stack([p, p]), 7).shape == (2, 7, 3)
+    with pytest.raises(ValueError, match="four"):
+        bezier_curve(p[:3])
+
+
+def test_network_outputs_direction_logits_and_3d_markers():
+    for c in (3, 1):
+        net = BendingNet(NetConfig(in_channels=c))
+        logits, markers = net(torch.zeros(2, c, 115, 224))
+        assert logits.shape == (2, 4) and markers.shape == (2, 3, 3)
+
+
+def test_loss_is_eq5_with_beta_and_lambda_and_skips_undefined_directions():
+    torch.manual_seed(0)
+    logits = torch.randn(4, 4)
+    pred, target = torch.randn(4, 3, 3), torch.randn(4, 3, 3)
+    d = torch.tensor([0, 3, -1, 1])
+    w = LossWeights(beta=(3.0, 5.0, 10.0), lam=0.5)
+    total, terms = multitask_loss(logits, pred, d, target, w)
+    per_marker = ((pred - target) ** 2).sum(-1).mean(0)
+    ce = torch.nn.functional.cross_entropy(logits[[0, 1, 3]], d[[0, 1, 3]])
+    assert float(total) == pytest.approx(float((torch.tensor([3.0, 5.0, 10.0]) * per_marker).sum() + 0.5 * ce), rel=1e-6)
+    assert terms["loss_classification"] == pytest.approx(float(ce), rel=1e-6)
+
+
+def _tiny_model(tmp_path, method="A"):
+    net = BendingNet(NetConfig(in_channels=3 if method == "A" else 1))
+    meta = {"method": method, "input_channels": 3 if method == "A" else 1, "input_hw": [115, 224],
+            "marker_scale_mm": 100.0, "class_names": ["up", "down", "left", "right"], "net_config": net.config.as_dict()}
+    return save_weights(net, meta, tmp_path / f"m{method}.pt"), net
+
+
+def test_checkpoints_load_with_weights_only_and_mismatches_are_named(tmp_path):
+    path, net = _tiny_model(tmp_path)
+    loaded, meta = load_weights(path)
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v)
+    meta_path = path.with_suffix(".json")
+    bad = json.loads(meta_path.read_text())
+    bad["net_config"]["hidden"] = 64
+    meta_path.write_text(json.dumps(bad))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_weights(path)
+    bad["net_config"]["hidden"] = 128
+    bad["method"] = "B"
+    meta_path.write_text(json.dumps(bad))
+    with pytest.raises(CheckpointError, match="channels"):
+        load_weights(path)
+    with pytest.raises(CheckpointError, match="missing"):
+        load_weights(tmp_path / "nothing.pt")
+
+
+def test_a_pickled_object_is_refused_as_a_checkpoint(tmp_path):
+    path, _ = _tiny_model(tmp_path)
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("this must not run",))
+
+    torch.save({"x": Evil()}, path)
+    with pytest.raises(CheckpointError, match="weights_only"):
+        load_weights(path)
+
+
+def test_inference_takes_one_frame_or_a_batch_in_either_size(tmp_path, sim):
+    path, _ = _tiny_model(tmp_path, "B")
+    model = BendingPerception.load(path)
+    settle(sim, [0, 0, 40, 0])
+    frame = sim.render_embedded()
+    one = model.predict(frame)
+    assert one.probabilities.shape == (4,) and one.markers_mm.shape == (3, 3) and one.curve_mm.shape == (50, 3)
+    assert one.probabilities.sum() == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(one.curve_mm[0], 0.0)
+    many = model.predict(np.stack([frame, frame]))
+    assert len(many.direction) == 2 and many.markers_mm.shape == (2, 3, 3)
+    small = model.predict(sim.render_embedded_cnn())
+    assert small.markers_mm.shape == (3, 3)
+    with pytest.raises(ValueError, match="RGB uint8"):
+        model.predict(frame.astype(np.float32))
+
+
+def test_onnx_export_is_a_valid_model(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    path, _ = _tiny_model(tmp_path)
+    out = BendingPerception.load(path).export_onnx(tmp_path / "m.onnx")
+    m = onnx.load(str(out))
+    onnx.checker.check_model(m)
+    assert [i.name for i in m.graph.input] == ["image"]

@@ -68,9 +68,17 @@ def evaluate(
     }
 
 
-def simulate_test_frames(n_samples: int, seed: int = EVAL_SEED, lighting: str = "common") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+# Every 6th camera frame: 12 frames a bending process, so even a few hundred frames span
+# the whole rotation of pure, diagonal and mixed processes (20 processes).
+EVAL_FRAME_STRIDE = 6
+
+
+def simulate_test_frames(
+    n_samples: int, seed: int = EVAL_SEED, lighting: str = "common", frame_stride: int = EVAL_FRAME_STRIDE
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(images (N, 480, 640, 3), direction classes (N,), ground-truth markers (N, 3, 3) mm)."""
-    cfg = replace(CollectConfig(), n_samples=n_samples, seed=seed, lighting=lighting, test_fraction=0.0)
+    cfg = replace(CollectConfig(), n_samples=n_samples, seed=seed, lighting=lighting, test_fraction=0.0,
+                  frame_stride=frame_stride)
     images, dirs, markers = [], [], []
     for s in simulate(cfg):
         images.append(s.image)

@@ -22,8 +22,8 @@ class NetConfig:
 
     in_channels: int = 3  # 3 for method A, 1 for method B
     input_hw: tuple[int, int] = (115, 224)  # paper §3.1 (4)
-    channels: tuple[int, ...] = (16, 32, 48, 64, 64)
-    hidden: int = 128
+    channels: tuple[int, ...] = (16, 32, 64, 64, 96)
+    hidden: int = 256
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)

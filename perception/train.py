@@ -38,7 +38,7 @@ class TrainConfig:
 
     method: str = "A"  # "A": scaled raw image; "B": boundary image
     label_source: str = "label_images"  # "label_images" (paper) or "ground_truth"
-    epochs: int = 80
+    epochs: int = 100
     batch_size: int = 32
     learning_rate: float = 0.003  # paper: Adam, 0.003
     weight_decay: float = 0.01  # paper: regularisation weight 0.01 (decoupled, AdamW)

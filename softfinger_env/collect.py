@@ -8,7 +8,9 @@ has the same mix:
 - "pure": one chamber ramps smoothly from 0 to a peak (70-100 % of P_max) and back,
   up, down, left and right in turn (the paper's four bending directions);
 - "diagonal": two adjacent chambers ramp together;
-- "mixed": the net bending command walks randomly over the whole workspace.
+- "mixed": the net bending command (right - left, down - up) follows a slow, smooth
+  Lissajous-like curve over the whole workspace, starting from wherever it begins
+  (the finger settled there first).
 
 Every sequence is seeded from (seed, sequence index), so an interrupted collection
 resumes with exactly the frames it would have made.
@@ -28,13 +30,13 @@ import numpy as np
 from perception.dataset import DIRECTION_NAMES, DatasetError, finalize, load_dataset, write_png
 from perception.labels import MarkerExtractionError
 
-from .envs.targets import RandomWalkPath, net_to_chambers
+from .envs.targets import net_to_chambers
 from .sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from .sim.finger import FingerSim
 from .sim.frames import direction_class
 
 KINDS = ("pure", "diagonal", "mixed")
-_ROTATION = ["pure"] * 10 + ["diagonal"] * 3 + ["mixed"] * 7  # 50 / 15 / 35 %
+_ROTATION = ["pure"] * 8 + ["diagonal"] * 3 + ["mixed"] * 9  # 40 / 15 / 45 %
 _DIAGONALS = ((0, 2), (0, 3), (1, 2), (1, 3))  # up-left, up-right, down-left, down-right
 
 
@@ -46,7 +48,10 @@ class CollectConfig:
     test_fraction: float = 0.1
     seed: int = 0
     lighting: str = "common"  # a level, or "random": LED, ambient, colour temperature, noise per sequence
-    frame_stride: int = 2  # keep every n-th 30 Hz frame of a bending process
+    # Keep every 4th 30 Hz frame of a bending process: 18 frames per process, 122 processes
+    # in 2,200 samples; fewer, nearly identical neighbours and more distinct bends than
+    # keeping every frame, for the same number of samples.
+    frame_stride: int = 4
     ramp_s: float = 1.2  # a pure or diagonal ramp rises for ramp_s, then falls for ramp_s
     save_label_images: bool = False
 
@@ -66,6 +71,20 @@ class CollectConfig:
         if self.lighting == "random":
             return LightingConfig(randomization=LightingRandomization())
         return LightingConfig(level=self.lighting)  # type: ignore[arg-type]
+
+
+class _LissajousPath:
+    """net(t) = (a_x sin(2 pi f_x t + p_x), a_y sin(2 pi f_y t + p_y)), split onto the chambers."""
+
+    def __init__(self, rng: np.random.Generator, max_kpa: float) -> None:
+        self.amp = rng.uniform(0.4, 1.0, 2)
+        self.freq = rng.uniform(0.1, 0.25, 2)
+        self.phase = rng.uniform(0.0, 2 * math.pi, 2)
+        self.max_kpa = max_kpa
+
+    def __call__(self, t: float) -> np.ndarray:
+        net = self.amp * np.sin(2 * math.pi * self.freq * t + self.phase)
+        return net_to_chambers(net, self.max_kpa)
 
 
 class _RampPath:
@@ -91,7 +110,7 @@ def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str
         pair = _DIAGONALS[int(rng.integers(4))]
         path = _RampPath(pair, rng.uniform(0.5, 0.8) * max_kpa, ramp_s)
     else:
-        path = RandomWalkPath(rng, max_kpa, speed=0.9)
+        path = _LissajousPath(rng, max_kpa)
     return kind, path, rng
 
 
@@ -101,6 +120,9 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
     sim.reset(seed=int(rng.integers(2**31)))
     frame_steps = int(round(1.0 / (sim.config.embedded_camera.frame_rate_hz * sim.timestep_s)))
     rest = sim.tip_position_mm()
+    p0 = path(0.0)
+    if np.any(p0 > 0):  # start settled at the path's first command
+        sim.settle_at(p0)
     for f in range(n_frames):
         for _ in range(cfg.frame_stride):
             sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))

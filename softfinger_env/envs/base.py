@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 from gymnasium import spaces
 
@@ -18,7 +17,6 @@ from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import FingerSim
-from ..sim.rendering import LABEL_GROUPS, scene_option
 from .targets import BACKBONE_STATIONS, Target
 
 OBS_MODES: tuple[str, ...] = ("state", "image", "boundary")
@@ -261,34 +259,15 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             return self._render_human()
         return None
 
-    def _world(self, points_mm: np.ndarray) -> np.ndarray:
-        d = self.sim.data
-        b = self.sim._base_id
-        return d.xpos[b] + (np.asarray(points_mm) * 1e-3) @ d.xmat[b].reshape(3, 3).T
-
-    def _draw_curve(self, scene: mujoco.MjvScene, points_mm: np.ndarray, rgba: tuple[float, float, float, float], width_m: float) -> None:
-        pts = self._world(points_mm)
-        for a, b in zip(pts[:-1], pts[1:]):
-            if scene.ngeom >= scene.maxgeom:
-                return
-            g = scene.geoms[scene.ngeom]
-            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), np.asarray(rgba, np.float32))
-            mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width_m, a, b)
-            scene.ngeom += 1
-
     def _composite_frame(self) -> np.ndarray:
         """Outside view with the target (orange) and true (cyan) Bezier curves, embedded view inset."""
         assert self.target is not None
         w, h = self.render_size
-        r = self.sim.renderer
-        self.sim._set_lights(embedded=False)
-        scene = r.update(self.sim.data, self.sim._cam["overview"], scene_option(LABEL_GROUPS))
-        zero = np.zeros((1, 3))
-        target_pts = np.concatenate([zero, self.target.markers_mm])
-        true_pts = self.sim.markers_mm()
-        self._draw_curve(scene, bezier_curve(target_pts, 24), (1.0, 0.55, 0.0, 1.0), 0.0012)
-        self._draw_curve(scene, bezier_curve(true_pts, 24), (0.0, 0.9, 1.0, 1.0), 0.0009)
-        frame = r.draw(w, h)
+        target_pts = np.concatenate([np.zeros((1, 3)), self.target.markers_mm])
+        frame = self.sim.render_overview(w, h, curves=[
+            (bezier_curve(target_pts, 24), (1.0, 0.55, 0.0, 1.0), 0.0012),
+            (bezier_curve(self.sim.markers_mm(), 24), (0.0, 0.9, 1.0, 1.0), 0.0009),
+        ])
         inset = self.sim.render_embedded_cnn()
         scale = max(1, w // (2 * inset.shape[1]))
         inset = np.repeat(np.repeat(inset, scale, axis=0), scale, axis=1) if scale > 1 else inset

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from .base import SoftFingerEnv
-from .targets import TRAJECTORIES, MovingTarget, Target, sample_reachable_pressure, steady_state
+from .targets import SETTLE_S, TRAJECTORIES, MovingTarget, Target, sample_reachable_pressure, steady_state
 
 _SPEC = """
     ## Action space
@@ -118,10 +118,7 @@ class SoftFingerReachEnv(SoftFingerEnv):
         target = steady_state(self.shadow, sample_reachable_pressure(self.np_random, self.max_kpa))
         if initial == "random":
             start = sample_reachable_pressure(self.np_random, self.max_kpa)
-            self.sim.set_pressure_command(start)
-            self.sim.data.act[:] = start
-            self.sim.advance(1.5)
-            self.sim.data.time = 0.0
+            self.sim.settle_at(start, SETTLE_S)
             self._prev_action = start / self.max_kpa * 2 - 1
         return target
 

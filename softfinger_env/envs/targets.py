@@ -51,9 +51,7 @@ def _read_target(shadow: FingerSim) -> Target:
 def steady_state(shadow: FingerSim, pressure_kpa: np.ndarray, settle_s: float = SETTLE_S) -> Target:
     """The finger's rest shape under constant `pressure_kpa` (valves already settled)."""
     shadow.reset(seed=0)
-    shadow.set_pressure_command(pressure_kpa)
-    shadow.data.act[:] = pressure_kpa
-    shadow.advance(settle_s)
+    shadow.settle_at(pressure_kpa, settle_s)
     return _read_target(shadow)
 
 
@@ -137,8 +135,7 @@ class MovingTarget:
         shadow.reset(seed=0)
         p0 = path(0.0)
         if np.any(p0 > 0):
-            steady_state(shadow, p0)
-            shadow.data.time = 0.0
+            shadow.settle_at(p0, SETTLE_S)
         self.current = _read_target(shadow)
 
     def advance(self, n_steps: int) -> Target:

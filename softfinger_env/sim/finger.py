@@ -24,7 +24,7 @@ from perception.labels import OrthographicView, dots_in_view, fuse_orthogonal_vi
 from .config import CHAMBERS, FingerConfig, LightingConfig
 from .derived import DerivedParameters, derive
 from .frames import nearest_direction
-from .mjcf import LABEL_CAMERA_DISTANCE_M, build_scene_xml
+from .mjcf import build_scene_xml
 from .rendering import EMBEDDED_GROUPS, LABEL_GROUPS, LightingState, OffscreenRenderer, scene_option
 
 LabelView = Literal["side", "front"]
@@ -164,13 +164,24 @@ class FingerSim:
         """Advance `n_steps` physics steps of `timestep_s`."""
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
             raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
-        mujoco.mj_step(self.model, self.data, nstep=int(n_steps)) if n_steps else None
+        if n_steps:
+            mujoco.mj_step(self.model, self.data, nstep=int(n_steps))
 
     def advance(self, duration_s: float) -> None:
         """Advance by `duration_s` of simulated time (rounded to whole physics steps)."""
         if not (math.isfinite(duration_s) and duration_s >= 0):
             raise ValueError(f"duration_s must be finite and >= 0, got {duration_s!r}")
         self.step(int(round(duration_s / self.timestep_s)))
+
+    def settle_at(self, pressure_kpa: Sequence[float] | np.ndarray, duration_s: float = 1.5, reset_clock: bool = True) -> None:
+        """Hold `pressure_kpa` with the valves already there (no lag) until the finger is at
+        rest: 1.5 s is > 7 periods of the first bending mode. The clock restarts at 0 unless
+        `reset_clock` is False."""
+        self.set_pressure_command(pressure_kpa)
+        self.data.act[:] = self.data.ctrl
+        self.advance(duration_s)
+        if reset_clock:
+            self.data.time = 0.0
 
     def has_diverged(self) -> bool:
         """True once MuJoCo reported instability or the state holds NaN/inf."""
@@ -355,10 +366,10 @@ class FingerSim:
 
     def label_view(self, view: LabelView) -> OrthographicView:
         """Calibration of a label view: pixel -> base-frame mm (see mjcf.py for the camera poses)."""
-        lab = self.config.label_camera
-        axes = ("-y", "+z") if view == "side" else ("+x", "+z")
         if view not in LABEL_VIEWS:
             raise ValueError(f"label view must be one of {LABEL_VIEWS}, got {view!r}")
+        lab = self.config.label_camera
+        axes = ("-y", "+z") if view == "side" else ("+x", "+z")
         return OrthographicView(lab.width_px, lab.height_px, lab.mm_per_px, axes, (0.0, lab.centre_arclength_mm))
 
     def extract_markers_mm(self) -> np.ndarray:
@@ -374,10 +385,32 @@ class FingerSim:
         # is the base-frame origin.
         return fused - fused[0]
 
-    def render_overview(self, width: int = 480, height: int = 480) -> np.ndarray:
-        """An outside view of the finger (translucent wall, marker dots) for humans."""
+    def base_to_world(self, points_mm: np.ndarray) -> np.ndarray:
+        """World positions (m) of base-frame points given in mm."""
+        d, b = self.data, self._base_id
+        return d.xpos[b] + (np.asarray(points_mm, dtype=np.float64) * 1e-3) @ d.xmat[b].reshape(3, 3).T
+
+    def render_overview(
+        self,
+        width: int = 480,
+        height: int = 480,
+        curves: Sequence[tuple[np.ndarray, tuple[float, float, float, float], float]] = (),
+    ) -> np.ndarray:
+        """An outside view of the finger (translucent wall, marker dots) for humans, with
+        optional polylines drawn in: (points (n, 3) in base-frame mm, rgba, width in m)."""
         self._set_lights(embedded=False)
-        return self.renderer.render(self.data, self._cam["overview"], self._opt_label, width, height)
+        scene = self.renderer.update(self.data, self._cam["overview"], self._opt_label)
+        for points_mm, rgba, width_m in curves:
+            pts = self.base_to_world(points_mm)
+            colour = np.asarray(rgba, np.float32)
+            for a, b in zip(pts[:-1], pts[1:]):
+                if scene.ngeom >= scene.maxgeom:
+                    break
+                g = scene.geoms[scene.ngeom]
+                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), colour)
+                mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width_m, a, b)
+                scene.ngeom += 1
+        return self.renderer.draw(width, height)
 
 
-__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS", "LABEL_CAMERA_DISTANCE_M"]
+__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS"]

@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["A", "B"], default="B")
     p.add_argument("--labels", choices=["label_images", "ground_truth"], default="label_images",
                    help="train on markers found in the label images (the paper's way) or on the simulator's ground truth")
-    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--epochs", type=int, default=None, help="default: 100 for A, 200 for B")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=0.003)
     p.add_argument("--seed", type=int, default=0)

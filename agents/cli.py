@@ -15,7 +15,6 @@ import argparse
 import json
 import shutil
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -83,7 +82,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     data = collect(Path(args.work) / "data_default", CollectConfig())
     for method in ("A", "B"):
-        model = train(data, Path(args.work) / f"run_{method}", replace(TrainConfig(), method=method))
+        # TrainConfig(method=...) picks the method's own defaults (B trains for 200 epochs).
+        model = train(data, Path(args.work) / f"run_{method}", TrainConfig(method=method))
         for suffix in (".pt", ".json"):
             dst = WEIGHTS_DIR / f"default-{method}{suffix}"
             tmp = dst.with_name(dst.name + ".tmp")

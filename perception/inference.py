@@ -80,10 +80,6 @@ class BendingPerception:
         batch = np.stack([self._boundary.boundary(im) for im in images])
         return torch.from_numpy(batch).unsqueeze(1).float()
 
-    def preprocess_views(self, views: np.ndarray) -> torch.Tensor:
-        """Same as `preprocess` for frames already cropped and scaled to the CNN view."""
-        return self.preprocess(views)
-
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
     def forward(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:

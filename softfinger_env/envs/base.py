@@ -16,7 +16,7 @@ from perception.curve import bezier_curve
 from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from ..sim.finger import FingerSim
+from ..sim.finger import FingerSim, GroundTruth
 from .targets import BACKBONE_STATIONS, Target
 
 OBS_MODES: tuple[str, ...] = ("state", "image", "boundary")
@@ -168,7 +168,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._prev_action = -np.ones(4)  # zero pressure
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
-        return self._observation(), self._info(gt, self._errors(gt), {})
+        return self._observation(gt), self._info(gt, self._errors(gt), {})
 
     def step(self, action: np.ndarray):
         if self.target is None:
@@ -192,7 +192,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         terminated = bool(diverged or (self.terminate_on_success and info["is_success"]))
         if self.render_mode == "human":
             self.render()
-        return self._observation(), reward, terminated, False, info
+        return self._observation(gt), reward, terminated, False, info
 
     def _apply_push(self) -> None:
         if self.push is None:
@@ -203,14 +203,14 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.sim.apply_tip_force([fx, fy, 0.0])
 
     # ------------------------------------------------------------------ observation, reward, info
-    def _observation(self) -> dict[str, np.ndarray]:
+    def _observation(self, gt: GroundTruth) -> dict[str, np.ndarray]:
         assert self.target is not None
         obs = {
             "target": (self.target.markers_mm.reshape(-1) / MARKER_SCALE_MM).astype(np.float32),
-            "pressure": np.clip(self.sim.pressure_kpa() / self.max_kpa, 0.0, 1.0).astype(np.float32),
+            "pressure": np.clip(gt.pressure_kpa / self.max_kpa, 0.0, 1.0).astype(np.float32),
         }
         if self.obs_mode == "state":
-            m = self.sim.markers_mm()
+            m = gt.markers_mm
             obs["markers"] = ((m[1:] - m[0]).reshape(-1) / MARKER_SCALE_MM).astype(np.float32)
         elif self.obs_mode == "image":
             obs["image"] = self.sim.render_embedded_cnn()
@@ -218,7 +218,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             obs["boundary"] = (self._boundary.boundary(self.sim.render_embedded_cnn()) * 255)[..., None]
         return obs
 
-    def _errors(self, gt) -> dict[str, float]:
+    def _errors(self, gt: GroundTruth) -> dict[str, float]:
         assert self.target is not None
         markers = gt.markers_mm[1:] - gt.markers_mm[0]
         err = np.linalg.norm(markers - self.target.markers_mm, axis=1)
@@ -234,7 +234,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             "reward_ctrl": -self.ctrl_cost_weight * float(np.sum((action - self._prev_action) ** 2)),
         }
 
-    def _info(self, gt, e: Mapping[str, float], terms: Mapping[str, float]) -> dict[str, Any]:
+    def _info(self, gt: GroundTruth, e: Mapping[str, float], terms: Mapping[str, float]) -> dict[str, Any]:
         assert self.target is not None
         return {
             **e,

@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from perception.inference import BendingPerception
-from perception.model import DIRECTIONS
+from perception.dataset import row_markers
+from perception.directions import DIRECTIONS
 from softfinger_env.collect import CollectConfig, simulate
 
 # Fresh test sets use seeds far from the training dataset's (seed 0).
@@ -28,7 +29,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Direction accuracy and marker errors on `n_samples` new frames (the collection's
     mix of pure, diagonal and mixed bends). Direction accuracy counts the frames whose
-    bend has a defined direction (see softfinger_env.sim.frames.direction_class)."""
+    bend has a defined direction (see perception.directions.direction_class)."""
     images, directions, markers = frames if frames is not None else simulate_test_frames(n_samples, seed, lighting)
     probs, pred = [], []
     for s in range(0, len(images), batch_size):
@@ -83,7 +84,7 @@ def simulate_test_frames(
     for s in simulate(cfg):
         images.append(s.image)
         dirs.append(s.row["direction_index"])
-        markers.append([[s.row[f"gt_m{i}{a}"] for a in "xyz"] for i in (1, 2, 3)])
+        markers.append(row_markers(s.row, "gt"))
     return np.stack(images), np.array(dirs, dtype=np.int64), np.array(markers, dtype=np.float64)
 
 

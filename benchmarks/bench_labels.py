@@ -15,6 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 import softfinger_env  # noqa: F401
+from perception.dataset import row_markers  # noqa: E402
 from softfinger_env.collect import CollectConfig, simulate  # noqa: E402
 
 
@@ -26,8 +27,7 @@ def main() -> None:
     cfg = replace(CollectConfig(), n_samples=args.n, seed=args.seed, frame_stride=3)
     errs, failures = [], 0
     for s in simulate(cfg):
-        gt = np.array([[s.row[f"gt_m{i}{a}"] for a in "xyz"] for i in (1, 2, 3)])
-        found = np.array([[s.row[f"label_m{i}{a}"] for a in "xyz"] for i in (1, 2, 3)])
+        gt, found = row_markers(s.row, "gt"), row_markers(s.row, "label")
         if not np.all(np.isfinite(found)):
             failures += 1
             continue

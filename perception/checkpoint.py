@@ -16,7 +16,8 @@ from typing import Any
 import torch
 
 from .dataset import atomic_write_bytes, atomic_write_text
-from .model import DIRECTIONS, BendingNet, NetConfig
+from .directions import DIRECTIONS
+from .model import BendingNet, NetConfig
 
 REQUIRED_METADATA = ("method", "input_channels", "input_hw", "marker_scale_mm", "class_names", "net_config")
 

@@ -38,6 +38,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from .directions import direction_name
+
 FORMAT = "softfinger-dataset"
 VERSION = 1
 MARKER_AXES = [f"m{i}{a}" for i in (1, 2, 3) for a in "xyz"]
@@ -51,7 +53,6 @@ COLUMNS = (
     + PRESSURE_COLUMNS
     + ["lighting"]
 )
-DIRECTION_NAMES = ("up", "down", "left", "right")
 
 
 class DatasetError(ValueError):
@@ -84,6 +85,44 @@ def read_png(path: Path) -> np.ndarray:
     if img is None:
         raise DatasetError(f"cannot read image {path}: missing or not an image")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def make_row(
+    sample: int,
+    split: str,
+    sequence: int,
+    frame: int,
+    direction_index: int,
+    markers_gt_mm: np.ndarray | None,
+    markers_label_mm: np.ndarray,
+    pressure_kpa: np.ndarray | None,
+    lighting: str,
+) -> dict[str, Any]:
+    """One labels-table row; None (unknown, as for real recordings) is stored as NaN."""
+    nan9, nan4 = np.full(9, np.nan), np.full(4, np.nan)
+    gt = nan9 if markers_gt_mm is None else np.asarray(markers_gt_mm, dtype=np.float64).reshape(9)
+    found = np.asarray(markers_label_mm, dtype=np.float64).reshape(9)
+    pressure = nan4 if pressure_kpa is None else np.asarray(pressure_kpa, dtype=np.float64).reshape(4)
+    row: dict[str, Any] = {
+        "sample": sample,
+        "image": f"images/{sample:06d}.png",
+        "split": split,
+        "sequence": sequence,
+        "frame": frame,
+        "direction": direction_name(direction_index),
+        "direction_index": direction_index,
+        "lighting": lighting,
+    }
+    row.update({c: float(v) for c, v in zip(GT_COLUMNS, gt)})
+    row.update({c: float(v) for c, v in zip(LABEL_COLUMNS, found)})
+    row.update({c: float(v) for c, v in zip(PRESSURE_COLUMNS, pressure)})
+    return row
+
+
+def row_markers(row: Mapping[str, Any], source: str = "gt") -> np.ndarray:
+    """The (3, 3) markers of a row: "gt" (simulator) or "label" (found in the label images)."""
+    cols = {"gt": GT_COLUMNS, "label": LABEL_COLUMNS}[source]
+    return np.array([float(row[c]) for c in cols]).reshape(3, 3)
 
 
 def rows_to_csv(rows: Iterable[Mapping[str, Any]]) -> str:

@@ -23,7 +23,8 @@ import torch
 
 from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
-from .model import DIRECTIONS, BendingNet
+from .directions import DIRECTIONS
+from .model import BendingNet
 from .preprocess import CropScale, MethodB
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"

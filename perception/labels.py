@@ -155,7 +155,7 @@ def fuse_orthogonal_views(
     same to within the overlap).
     """
     views = {"side": (np.asarray(side, float), side_axes), "front": (np.asarray(front, float), front_axes)}
-    for name, (pts, axes) in views.items():
+    for name, (_, axes) in views.items():
         if axes[1] != "z" or axes[0] not in ("x", "y"):
             raise ValueError(f"{name} view must give (x or y, z) coordinates, got axes {axes!r}")
     if {side_axes[0], front_axes[0]} != {"x", "y"}:
@@ -183,21 +183,3 @@ def fuse_orthogonal_views(
         out[:, 2] = p_pts[:, 1]
     return out
 
-
-_DIRECTION_XY = np.array([[0.0, -1.0], [0.0, 1.0], [-1.0, 0.0], [1.0, 0.0]])  # up, down, left, right (base x, y)
-
-
-def direction_class(displacement_mm: np.ndarray, min_displacement_mm: float = 2.0, diagonal_margin_deg: float = 5.0) -> int:
-    """Direction label of a bend for the CNN, from the tip's sideways displacement from
-    rest (base frame x right, y down): the index of the nearest of up/down/left/right,
-    or -1 where none is defined -- the tip within `min_displacement_mm` of rest, or its
-    azimuth within `diagonal_margin_deg` of a diagonal, where two directions are
-    equally right."""
-    d = np.asarray(displacement_mm, dtype=np.float64)[:2]
-    r = float(np.hypot(d[0], d[1]))
-    if r < min_displacement_mm:
-        return -1
-    az = float(np.degrees(np.arctan2(d[1], d[0])) % 90.0)  # 0 on an axis, 45 on a diagonal
-    if abs(az - 45.0) < diagonal_margin_deg:
-        return -1
-    return int(np.argmax(_DIRECTION_XY @ d))

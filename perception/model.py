@@ -12,7 +12,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-DIRECTIONS: tuple[str, ...] = ("up", "down", "left", "right")
+from .directions import DIRECTIONS
+
 N_MARKERS = 3
 
 

@@ -28,8 +28,9 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from .dataset import DIRECTION_NAMES, DatasetError, finalize, write_png
-from .labels import MarkerExtractionError, OrthographicView, direction_class, dots_in_view, fuse_orthogonal_views
+from .dataset import DatasetError, finalize, make_row, write_png
+from .directions import direction_class
+from .labels import MarkerExtractionError, OrthographicView, dots_in_view, fuse_orthogonal_views
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -119,26 +120,15 @@ def import_recording(
     failures = 0
     emb_iter, out_iter = iter_frames(embedded), iter_frames(outer)
     for i, (emb, out) in enumerate(zip(emb_iter, out_iter)):
-        name = f"{i:06d}"
-        write_png(root / "images" / f"{name}.png", emb)
+        write_png(root / "images" / f"{i:06d}.png", emb)
         try:
             markers = extract_markers(out, calibration)
         except MarkerExtractionError:
             markers = np.full((3, 3), np.nan)
             failures += 1
         d_idx = direction_class(markers[2]) if np.all(np.isfinite(markers[2])) else -1
-        row: dict[str, Any] = {
-            "sample": i, "image": f"images/{name}.png", "split": "test" if rng.random() < test_fraction else "train",
-            "sequence": 0, "frame": i, "direction": DIRECTION_NAMES[d_idx] if d_idx >= 0 else "none",
-            "direction_index": d_idx, "lighting": "recorded",
-        }
-        for j, v in enumerate(markers.reshape(-1)):
-            axis = f"m{j // 3 + 1}{'xyz'[j % 3]}"
-            row[f"gt_{axis}"] = float("nan")
-            row[f"label_{axis}"] = float(v)
-        for c in ("up", "down", "left", "right"):
-            row[f"pressure_{c}_kpa"] = float("nan")
-        rows.append(row)
+        split = "test" if rng.random() < test_fraction else "train"
+        rows.append(make_row(i, split, 0, i, d_idx, None, markers, None, "recorded"))
     # Both recordings must end together: a leftover frame means they do not belong together.
     leftover_emb = next(emb_iter, None) is not None
     leftover_out = next(out_iter, None) is not None

@@ -26,7 +26,8 @@ import torch
 
 from .checkpoint import save_weights
 from .dataset import Dataset, atomic_write_bytes, atomic_write_text, load_dataset
-from .model import DIRECTIONS, BendingNet, LossWeights, NetConfig, multitask_loss
+from .directions import DIRECTIONS
+from .model import BendingNet, LossWeights, NetConfig, multitask_loss
 from .preprocess import CropScale, MethodB
 
 MARKER_SCALE_MM = 100.0  # paper Eq. 1 scale coefficient l: the finger's length

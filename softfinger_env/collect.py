@@ -27,13 +27,13 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from perception.dataset import DIRECTION_NAMES, DatasetError, finalize, load_dataset, write_png
+from perception.dataset import DatasetError, finalize, load_dataset, make_row, row_markers, write_png
+from perception.directions import direction_class
 from perception.labels import MarkerExtractionError
 
 from .envs.targets import net_to_chambers
 from .sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from .sim.finger import FingerSim
-from .sim.frames import direction_class
+from .sim.finger import LABEL_VIEWS, FingerSim
 
 KINDS = ("pure", "diagonal", "mixed")
 _ROTATION = ["pure"] * 8 + ["diagonal"] * 3 + ["mixed"] * 9  # 40 / 15 / 45 %
@@ -127,34 +127,25 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
         for _ in range(cfg.frame_stride):
             sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))
             sim.step(frame_steps)
-        i = start_index + f
-        name = f"{i:06d}"
         image = sim.render_embedded()
-        labels = {view: sim.render_label(view) for view in ("side", "front")} if cfg.save_label_images else None
+        labels = {view: sim.render_label(view) for view in LABEL_VIEWS}
         try:
-            found = sim.extract_markers_mm()[1:]
+            found = sim.extract_markers_mm(labels)[1:]
         except MarkerExtractionError:
             found = np.full((3, 3), np.nan)
         gt = sim.markers_mm()
-        gt = gt[1:] - gt[0]
-        d_idx = direction_class(sim.tip_position_mm() - rest)
-        row: dict[str, Any] = {
-            "sample": i,
-            "image": f"images/{name}.png",
-            "split": "test" if rng.random() < cfg.test_fraction else "train",
-            "sequence": k,
-            "frame": f,
-            "direction": DIRECTION_NAMES[d_idx] if d_idx >= 0 else "none",
-            "direction_index": d_idx,
-            "lighting": cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}",
-        }
-        for j, (g, e) in enumerate(zip(gt.reshape(-1), found.reshape(-1))):
-            axis = f"m{j // 3 + 1}{'xyz'[j % 3]}"
-            row[f"gt_{axis}"] = float(g)
-            row[f"label_{axis}"] = float(e)
-        for name_c, p in zip(("up", "down", "left", "right"), sim.pressure_kpa()):
-            row[f"pressure_{name_c}_kpa"] = float(p)
-        yield Sample(image, labels, row, kind)
+        row = make_row(
+            sample=start_index + f,
+            split="test" if rng.random() < cfg.test_fraction else "train",
+            sequence=k,
+            frame=f,
+            direction_index=direction_class(gt[3] - rest),
+            markers_gt_mm=gt[1:] - gt[0],
+            markers_label_mm=found,
+            pressure_kpa=sim.pressure_kpa(),
+            lighting=cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}",
+        )
+        yield Sample(image, labels if cfg.save_label_images else None, row, kind)
 
 
 @dataclass
@@ -239,7 +230,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: Finge
     if bar is not None:
         bar.close()
     rows.sort(key=lambda r: r["sample"])
-    n_label_fail = sum(1 for r in rows if not np.isfinite(r["label_m1x"]))
+    n_label_fail = sum(1 for r in rows if not np.all(np.isfinite(row_markers(r, "label"))))
     finalize(root, rows, {**meta, "notes": {"label_extraction_failures": n_label_fail}})
     shutil.rmtree(partial)
     return root

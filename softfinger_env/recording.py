@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.dataset import atomic_write_text
+from perception.dataset import atomic_write_text, row_markers
 
 from .collect import CollectConfig, simulate
 from .sim.config import FingerConfig
@@ -52,7 +52,7 @@ def write_recording(out_dir: str | Path, n_frames: int = 60, seed: int = 0, four
                 if not writers[key].isOpened():
                     raise RuntimeError(f"OpenCV cannot write {paths[key]} with codec {fourcc!r}")
             writers[key].write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        truth.append([[s.row[f"gt_m{i}{a}"] for a in "xyz"] for i in (1, 2, 3)])
+        truth.append(row_markers(s.row, "gt").tolist())
     for w in writers.values():
         w.release()
     atomic_write_text(paths["calibration"], json.dumps(outer_calibration(), indent=2))

@@ -17,6 +17,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
+from perception.directions import DIRECTIONS
+
 LightingLevel = Literal["dark", "a_bit_dark", "common", "bright"]
 LIGHTING_LEVELS: tuple[str, ...] = ("dark", "a_bit_dark", "common", "bright")
 BaseOrientation = Literal["down", "up", "horizontal"]
@@ -24,7 +26,7 @@ BASE_ORIENTATIONS: tuple[str, ...] = ("down", "up", "horizontal")
 
 # Chamber order used everywhere (actions, pressures, actuators): the direction each
 # chamber bends the tip towards, in the finger's base frame (see frames.py).
-CHAMBERS: tuple[str, ...] = ("up", "down", "left", "right")
+CHAMBERS: tuple[str, ...] = DIRECTIONS
 
 
 def _positive(name: str, value: float) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Literal, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -285,35 +285,48 @@ class FingerSim:
         rb = self.data.xmat[self._base_id].reshape(3, 3)
         return rb.T @ self.data.xmat[self._seg_ids[-1]].reshape(3, 3)
 
-    def bend_angle_rad(self) -> float:
-        t = self.tip_rotation()[:, 2]
-        return float(np.arccos(np.clip(t[2], -1.0, 1.0)))
+    @staticmethod
+    def _bend_angle(tangent: np.ndarray) -> float:
+        return float(np.arccos(np.clip(tangent[2], -1.0, 1.0)))
 
-    def bend_direction_rad(self) -> float:
-        """Azimuth of the tip tangent in the base x-y plane (0 = right, pi/2 = down); 0 when straight."""
-        t = self.tip_rotation()[:, 2]
-        if math.hypot(t[0], t[1]) < 1e-9:
+    @staticmethod
+    def _bend_azimuth(tangent: np.ndarray) -> float:
+        if math.hypot(tangent[0], tangent[1]) < 1e-9:
             return 0.0
-        return float(math.atan2(t[1], t[0]))
+        return float(math.atan2(tangent[1], tangent[0]))
 
-    def direction(self, min_displacement_mm: float = 0.5) -> str:
-        """Nearest of up/down/left/right to the tip's sideways displacement from its rest
-        position; "none" while that displacement is below `min_displacement_mm`."""
-        d = self.tip_position_mm() - self._tip_rest_mm
+    def _direction(self, tip_mm: np.ndarray, min_displacement_mm: float) -> str:
+        d = tip_mm - self._tip_rest_mm
         if math.hypot(d[0], d[1]) < min_displacement_mm:
             return "none"
         return CHAMBERS[nearest_direction(d)]
 
+    def bend_angle_rad(self) -> float:
+        """Angle between the tip tangent and the base axis."""
+        return self._bend_angle(self.tip_rotation()[:, 2])
+
+    def bend_direction_rad(self) -> float:
+        """Azimuth of the tip tangent in the base x-y plane (0 = right, pi/2 = down); 0 when straight."""
+        return self._bend_azimuth(self.tip_rotation()[:, 2])
+
+    def direction(self, min_displacement_mm: float = 0.5) -> str:
+        """Nearest of up/down/left/right to the tip's sideways displacement from its rest
+        position; "none" while that displacement is below `min_displacement_mm`."""
+        return self._direction(self.tip_position_mm(), min_displacement_mm)
+
     def ground_truth(self, n_backbone: int = 20) -> GroundTruth:
+        # Called every env step: each quantity is computed once.
+        tip = self.tip_position_mm()
+        rotation = self.tip_rotation()
         return GroundTruth(
             time_s=self.time_s,
             markers_mm=self.markers_mm(),
             backbone_mm=self.backbone_mm(n_backbone),
-            tip_position_mm=self.tip_position_mm(),
-            tip_rotation=self.tip_rotation(),
-            bend_angle_rad=self.bend_angle_rad(),
-            bend_direction_rad=self.bend_direction_rad(),
-            direction=self.direction(),
+            tip_position_mm=tip,
+            tip_rotation=rotation,
+            bend_angle_rad=self._bend_angle(rotation[:, 2]),
+            bend_direction_rad=self._bend_azimuth(rotation[:, 2]),
+            direction=self._direction(tip, 0.5),
             pressure_kpa=self.pressure_kpa(),
             pressure_command_kpa=self.pressure_command_kpa(),
         )
@@ -372,12 +385,13 @@ class FingerSim:
         axes = ("-y", "+z") if view == "side" else ("+x", "+z")
         return OrthographicView(lab.width_px, lab.height_px, lab.mm_per_px, axes, (0.0, lab.centre_arclength_mm))
 
-    def extract_markers_mm(self) -> np.ndarray:
-        """Marker positions (4, 3) found in the rendered label images the paper's way."""
+    def extract_markers_mm(self, label_images: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """Marker positions (4, 3) found in the label images the paper's way; renders the
+        two views unless `label_images` ({"side": ..., "front": ...}) already holds them."""
         pts = {}
         for view in LABEL_VIEWS:
-            cal = self.label_view(view)
-            pts[view] = dots_in_view(self.render_label(view), cal, (0.0, 0.0))
+            image = label_images[view] if label_images is not None else self.render_label(view)
+            pts[view] = dots_in_view(image, self.label_view(view), (0.0, 0.0))
         side_axes = self.label_view("side").axis_names
         front_axes = self.label_view("front").axis_names
         fused = fuse_orthogonal_views(pts["side"], side_axes, pts["front"], front_axes)

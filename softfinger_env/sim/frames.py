@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-DIRECTIONS: tuple[str, ...] = ("up", "down", "left", "right")
+# The direction names and label rule live with the perception pipeline, which also
+# labels real recordings; the simulation shares them.
+from perception.directions import DIRECTION_XY, DIRECTIONS, direction_class, nearest_direction  # noqa: F401
 
 # Unit vectors (base frame) of the bending directions, in DIRECTIONS order.
-DIRECTION_VECTORS = np.array(
-    [[0.0, -1.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=np.float64
-)
+DIRECTION_VECTORS = np.column_stack([DIRECTION_XY, np.zeros(len(DIRECTIONS))])
 
 # World pose of the base frame for each base_orientation, as a (w, x, y, z) quaternion.
 _BASE_QUATS = {
@@ -58,14 +58,3 @@ def quat_to_mat(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
-
-
-def nearest_direction(displacement: np.ndarray) -> int:
-    """Index into DIRECTIONS of the direction closest to a base-frame displacement (x, y, ...)."""
-    d = np.asarray(displacement, dtype=np.float64)[..., :2]
-    return int(np.argmax(DIRECTION_VECTORS[:, :2] @ d))
-
-
-
-# The direction label rule lives with the perception pipeline, which also labels real recordings.
-from perception.labels import direction_class  # noqa: E402,F401

@@ -53,9 +53,10 @@ def test_eq1_normalises_to_the_reference_dot():
 
 
 def test_chain_order_follows_the_finger_not_the_distance_from_the_base():
-    # A finger curled back: the tip (index 1) is nearer the base than the 70 mm dot.
-    pts = np.array([[0, 0], [40, 35], [15, 35], [45, 20]], dtype=float)
-    assert order_chain(pts, 0).tolist() == [0, 2, 1, 3] or order_chain(pts, 0).tolist() == [0, 2, 3, 1]
+    # A finger curled back: base (0, 0), 40 mm at (15, 35), 70 mm at (40, 35) and the tip
+    # at (45, 20), nearer the base (49 mm) than the 70 mm dot (53 mm); given shuffled.
+    pts = np.array([[0, 0], [45, 20], [15, 35], [40, 35]], dtype=float)
+    assert order_chain(pts, 0).tolist() == [0, 2, 3, 1]
     line = np.array([[0, 0], [0, 40], [0, 70], [0, 100]], dtype=float)[[2, 0, 3, 1]]
     assert order_chain(line, 1).tolist() == [1, 3, 0, 2]
 

@@ -41,8 +41,9 @@ def sample_reachable_pressure(rng: np.random.Generator, max_kpa: float) -> np.nd
 
 
 def _read_target(shadow: FingerSim) -> Target:
+    markers = shadow.markers_mm()
     return Target(
-        markers_mm=shadow.markers_mm()[1:] - shadow.markers_mm()[0],
+        markers_mm=markers[1:] - markers[0],
         backbone_mm=shadow.backbone_mm(BACKBONE_STATIONS),
         pressure_kpa=shadow.pressure_kpa(),
     )

@@ -17,6 +17,13 @@ from ..sim.finger import FingerSim
 
 SETTLE_S = 1.5  # > 40 valve time constants; the first bending mode decays by e^-14
 BACKBONE_STATIONS = 20
+# A tip payload adds a slow, nearly neutral sideways mode (gravity's moment cancels part
+# of the bending stiffness): with 20 g the shape still creeps by millimetres after
+# SETTLE_S. Steady states are therefore settled on until the tip moves less than
+# REST_TOLERANCE_MM in a REST_CHUNK_S window, for at most MAX_SETTLE_S.
+REST_TOLERANCE_MM = 1e-3
+REST_CHUNK_S = 0.25
+MAX_SETTLE_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -50,9 +57,29 @@ def _read_target(shadow: FingerSim) -> Target:
 
 
 def steady_state(shadow: FingerSim, pressure_kpa: np.ndarray, settle_s: float = SETTLE_S) -> Target:
-    """The finger's rest shape under constant `pressure_kpa` (valves already settled)."""
+    """The finger's rest shape under constant `pressure_kpa` (valves already settled):
+    held for `settle_s`, then for as long as the tip still moves (see REST_TOLERANCE_MM)."""
     shadow.reset(seed=0)
-    shadow.settle_at(pressure_kpa, settle_s)
+    shadow.settle_at(pressure_kpa, settle_s, reset_clock=False)
+    tip = shadow.tip_position_mm()
+    while True:
+        if shadow.has_diverged():
+            raise RuntimeError(
+                f"the reference finger diverged while settling at {np.round(pressure_kpa, 2).tolist()} kPa "
+                f"(payload {shadow.tip_payload_g} g, stiffness scale {shadow.stiffness_scale}); no target can be computed"
+            )
+        if shadow.time_s >= MAX_SETTLE_S:
+            raise RuntimeError(
+                f"the reference finger is still moving after {MAX_SETTLE_S} s at {np.round(pressure_kpa, 2).tolist()} kPa "
+                f"(payload {shadow.tip_payload_g} g, stiffness scale {shadow.stiffness_scale}); no steady target exists"
+            )
+        shadow.advance(REST_CHUNK_S)
+        nxt = shadow.tip_position_mm()
+        moved = float(np.linalg.norm(nxt - tip))
+        tip = nxt
+        if moved < REST_TOLERANCE_MM:
+            break
+    shadow.data.time = 0.0
     return _read_target(shadow)
 
 

@@ -268,9 +268,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             (bezier_curve(target_pts, 24), (1.0, 0.55, 0.0, 1.0), 0.0012),
             (bezier_curve(self.sim.markers_mm(), 24), (0.0, 0.9, 1.0, 1.0), 0.0009),
         ])
+        # At native size: the off-screen buffer (640x480) never leaves room to enlarge it.
         inset = self.sim.render_embedded_cnn()
-        scale = max(1, w // (2 * inset.shape[1]))
-        inset = np.repeat(np.repeat(inset, scale, axis=0), scale, axis=1) if scale > 1 else inset
         ih, iw = min(inset.shape[0], h), min(inset.shape[1], w)
         frame[:ih, :iw] = inset[:ih, :iw]
         return frame

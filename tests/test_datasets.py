@@ -32,7 +32,7 @@ def test_collected_dataset_has_labels_images_and_config(small_dataset):
     assert set(ds.split) == {"train", "test"}
     # Markers found in the label images agree with the simulator's.
     err = np.linalg.norm(ds.markers_label_mm - ds.markers_gt_mm, axis=-1)
-    assert np.nanmax(err) < 0.5
+    assert np.isfinite(err).all() and err.max() < 0.1  # as tests/test_cameras.py bounds it
     assert set(ds.direction_index) <= {-1, 0, 1, 2, 3} and (ds.direction_index >= 0).any()
 
 
@@ -133,7 +133,9 @@ def test_simulated_videos_become_a_dataset_with_the_same_labels(tmp_path):
     ds = load_dataset(root)
     truth = np.array(json.loads(paths["ground_truth"].read_text())["markers_mm"])
     assert len(ds) == 12
-    assert np.nanmax(np.linalg.norm(ds.markers_label_mm - truth, axis=-1)) < 0.5
+    err = np.linalg.norm(ds.markers_label_mm - truth, axis=-1)
+    # FFV1 is lossless: the video's labels are as exact as the images' (0.1 mm).
+    assert np.isfinite(err).all() and err.max() < 0.1, err.max()
     assert np.all(np.isnan(ds.markers_gt_mm))
 
 

@@ -48,8 +48,12 @@ def test_binarisation_uses_channel_relations_not_levels():
 def test_eq1_normalises_to_the_reference_dot():
     pts = np.array([[10.0, 20.0], [30.0, 60.0]])
     np.testing.assert_allclose(normalise_to_reference(pts, [10.0, 20.0], [2.0, 4.0]), [[0, 0], [10, 10]])
-    with pytest.raises(ValueError, match="non-zero"):
-        normalise_to_reference(pts, [0, 0], 0.0)
+    # One point, integer input, a scalar scale (the simulator's 1 mm): still Eq. 1.
+    np.testing.assert_allclose(normalise_to_reference(np.array([7, 9]), np.array([1, 2]), 2), [3.0, 3.5])
+    np.testing.assert_allclose(normalise_to_reference([[7, 9, 11]], [1, 2, 3], [2.0, 7.0, 4.0]), [[3.0, 1.0, 2.0]])
+    for bad in (0.0, [1.0, 0.0], np.inf, [np.nan, 1.0]):
+        with pytest.raises(ValueError, match="non-zero"):
+            normalise_to_reference(pts, [0, 0], bad)
 
 
 def test_chain_order_follows_the_finger_not_the_distance_from_the_base():

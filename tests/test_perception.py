@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import cv2
 import numpy as np
@@ -84,16 +85,45 @@ def test_network_outputs_direction_logits_and_3d_markers():
 
 
 def test_loss_is_eq5_with_beta_and_lambda_and_skips_undefined_directions():
-    torch.manual_seed(0)
-    logits = torch.randn(4, 4)
-    pred, target = torch.randn(4, 3, 3), torch.randn(4, 3, 3)
-    d = torch.tensor([0, 3, -1, 1])
-    w = LossWeights(beta=(3.0, 5.0, 10.0), lam=0.5)
-    total, terms = multitask_loss(logits, pred, d, target, w)
-    per_marker = ((pred - target) ** 2).sum(-1).mean(0)
-    ce = torch.nn.functional.cross_entropy(logits[[0, 1, 3]], d[[0, 1, 3]])
-    assert float(total) == pytest.approx(float((torch.tensor([3.0, 5.0, 10.0]) * per_marker).sum() + 0.5 * ce), rel=1e-6)
-    assert terms["loss_classification"] == pytest.approx(float(ce), rel=1e-6)
+    # Worked by hand: uniform logits give a cross-entropy of ln 4 whatever the class;
+    # sample 0 misses marker 1 by (1, 1, 0), marker 2 by (0, 0, 2) and marker 3 by
+    # (0, 3, 0) (units of l), sample 1 is exact, so Eq. 4 per marker (batch mean of the
+    # squared distance) is (1, 2, 4.5) and with beta = (3, 5, 10) the regression is
+    # 3 + 10 + 45 = 58.
+    logits = torch.zeros(2, 4)
+    target = torch.linspace(-0.5, 0.8, 18).reshape(2, 3, 3)
+    pred = target.clone()
+    pred[0] += torch.tensor([[1.0, 1.0, 0.0], [0.0, 0.0, 2.0], [0.0, 3.0, 0.0]])
+    d = torch.tensor([0, -1])  # sample 1 has no direction: no classification loss
+    total, terms = multitask_loss(logits, pred, d, target, LossWeights(beta=(3.0, 5.0, 10.0), lam=0.5))
+    assert terms["loss_regression"] == pytest.approx(58.0, rel=1e-6)
+    assert [terms[f"loss_marker{i}"] for i in (1, 2, 3)] == pytest.approx([1.0, 2.0, 4.5], rel=1e-6)
+    assert terms["loss_classification"] == pytest.approx(math.log(4), rel=1e-6)
+    assert float(total) == pytest.approx(58.0 + 0.5 * math.log(4), rel=1e-6)
+    assert terms["loss"] == pytest.approx(float(total), rel=1e-6)
+    # A confident right answer costs (almost) nothing; the undefined sample's logits never count.
+    logits = torch.tensor([[30.0, 0.0, 0.0, 0.0], [0.0, 0.0, 30.0, 0.0]])
+    _, terms = multitask_loss(logits, target, d, target, LossWeights())
+    assert terms["loss_classification"] < 1e-9 and terms["loss_regression"] == 0.0
+    _, terms = multitask_loss(logits, target, torch.tensor([-1, -1]), target, LossWeights())
+    assert terms["loss_classification"] == 0.0
+
+
+def test_defaults_are_the_papers_and_the_readmes():
+    from pathlib import Path
+
+    from perception.train import TrainConfig
+
+    w = LossWeights()
+    # Markers are ordered base to tip here; the paper's beta = (10, 5, 3) numbers from the tip.
+    assert w.beta == (3.0, 5.0, 10.0) and w.lam == 1.0
+    a, b = TrainConfig(method="A"), TrainConfig(method="B")
+    assert (a.epochs, b.epochs) == (100, 200)
+    assert a.learning_rate == 0.003 and a.weight_decay == 0.01 and a.loss == w
+    assert a.net.in_channels == 3 and b.net.in_channels == 1 and a.net.input_hw == (115, 224)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "beta = 10, 5, 3 (tip first" in readme and "lambda = 1" in readme
+    assert "learning rate 0.003, weight decay 0.01" in readme and "100 epochs for A, 200 for B" in readme
 
 
 def _tiny_model(tmp_path, method="A"):
@@ -152,10 +182,25 @@ def test_inference_takes_one_frame_or_a_batch_in_either_size(tmp_path, sim):
         model.predict(frame.astype(np.float32))
 
 
-def test_onnx_export_is_a_valid_model(tmp_path):
-    onnx = pytest.importorskip("onnx")
-    path, _ = _tiny_model(tmp_path)
-    out = BendingPerception.load(path).export_onnx(tmp_path / "m.onnx")
+def test_onnx_export_gives_torchs_outputs_in_onnx_runtime(tmp_path, sim):
+    import onnx
+    import onnxruntime
+
+    path, _ = _tiny_model(tmp_path, "B")
+    model = BendingPerception.load(path)
+    out = model.export_onnx(tmp_path / "m.onnx")
     m = onnx.load(str(out))
     onnx.checker.check_model(m)
     assert [i.name for i in m.graph.input] == ["image"]
+    frames = []
+    for p in ([0, 0, 0, 0], [60, 0, 0, 0], [0, 0, 30, 70]):
+        settle(sim, p)
+        frames.append(sim.render_embedded())
+    x = model.preprocess(np.stack(frames))
+    with torch.inference_mode():
+        logits, markers = model.net(x)
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    ort_logits, ort_markers = session.run(["direction_logits", "markers"], {"image": x.numpy()})
+    np.testing.assert_allclose(ort_logits, logits.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ort_markers, markers.numpy(), rtol=1e-4, atol=1e-5)
+    assert np.ptp(ort_markers, axis=0).max() > 0  # different frames, different outputs

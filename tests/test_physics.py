@@ -59,12 +59,34 @@ def test_bend_angle_grows_monotonically_with_pressure(sim):
     assert np.all(np.diff(angles) > 0), np.degrees(angles)
 
 
-def test_one_chamber_at_maximum_bends_the_tip_past_90_degrees(sim):
+def test_one_chamber_at_maximum_bends_the_tip_108_degrees(sim):
+    # README and model README: one chamber at P_max bends the tip 108 degrees (measured
+    # 108.13); the four chambers are the same chamber turned by 90 degrees.
+    angles = []
     for k in range(4):
         p = np.zeros(4)
         p[k] = sim.max_pressure_kpa
         settle(sim, p, seconds=2.0)
-        assert math.degrees(sim.bend_angle_rad()) >= 90.0
+        angles.append(math.degrees(sim.bend_angle_rad()))
+    assert angles[0] == pytest.approx(108.0, abs=0.5), angles
+    np.testing.assert_allclose(angles, angles[0], atol=1e-6)
+
+
+def test_markers_and_their_dots_sit_at_the_papers_arc_lengths():
+    # Paper Fig. 2(d): the fixed reference at the base, then 40, 70 and 100 mm; written
+    # here as literals so a drift of the model's sites or of its visible dots is caught.
+    import mujoco
+
+    s = FingerSim()
+    s.reset(seed=0)
+    np.testing.assert_allclose(s.markers_mm(), [[0, 0, 0], [0, 0, 40], [0, 0, 70], [0, 0, 100]], atol=1e-9)
+    s.set_pressure_command([30, 0, 0, 70])
+    s.advance(1.0)
+    for k in range(4):
+        site = s.data.site_xpos[mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_SITE, f"marker{k}")]
+        dot = s.data.geom_xpos[mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_GEOM, f"dot{k}")]
+        np.testing.assert_allclose(dot, site, atol=1e-12)
+    s.close()
 
 
 def test_equal_opposite_pressures_leave_the_finger_straight(sim):

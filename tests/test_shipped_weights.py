@@ -11,12 +11,16 @@ import pytest
 from agents.perception_eval import evaluate, simulate_test_frames
 from perception.inference import BendingPerception
 
-# (direction accuracy >=, mean marker error <=, 95th percentile <=), mm.
-# A meets the targets of the perception issue (99.5 %, 0.3 mm, 1 mm). B meets the
-# accuracy and 95th-percentile targets but not the mean: 0.31 mm on 600 fresh frames
-# (benchmarks/eval_perception.py); its bound here is that measurement with a margin,
-# so that B going stale still fails.
-TARGETS = {"default-A": (0.995, 0.3, 1.0), "default-B": (0.995, 0.36, 1.0)}
+# (direction accuracy >=, mean marker error <=, 95th percentile <=), mm, on the 300
+# frames below. Measured on them: A 100 %, 0.157 / 0.407 mm; B 100 %, 0.328 / 0.991 mm.
+# Bounds are those figures plus about 25 % (a fresh frame set moves the mean by ~10 %:
+# 0.18 / 0.31 mm on benchmarks/eval_perception.py's 600 frames), so a model that goes
+# stale fails while a re-render on another CPU does not.
+TARGETS = {"default-A": (0.995, 0.20, 0.52), "default-B": (0.995, 0.41, 1.25)}
+# Mean marker error bounds (mm) of each method on 80 frames per level, trained in
+# common light. Measured: B 0.356 / 0.218 / 0.222 mm; A 33.5 / 7.9 / 21.5 mm.
+LIGHTING_B_MAX_MM = {"dark": 0.45, "a_bit_dark": 0.28, "bright": 0.28}
+LIGHTING_A_MIN_MM = {"dark": 20.0, "a_bit_dark": 5.0, "bright": 12.0}
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +39,15 @@ def test_shipped_weights_meet_their_accuracy_on_fresh_frames(name, fresh_frames)
     assert result["marker_error_p95_mm"] <= p95_mm, result
 
 
-def test_method_b_holds_when_the_light_changes_and_method_a_does_not():
+@pytest.mark.parametrize("level", sorted(LIGHTING_B_MAX_MM))
+def test_method_b_holds_when_the_light_changes_and_method_a_does_not(level):
     # The paper's finding (§4.3, Fig. 10): B reads channel relations, A raw pixel values.
-    frames = simulate_test_frames(80, seed=21_000, lighting="bright")
-    a = evaluate(BendingPerception.load("default-A"), frames=frames)["marker_error_mean_mm"]
-    b = evaluate(BendingPerception.load("default-B"), frames=frames)["marker_error_mean_mm"]
-    assert b < 1.0 and a > 3 * b, (a, b)
+    frames = simulate_test_frames(80, seed=21_000, lighting=level)
+    a = evaluate(BendingPerception.load("default-A"), frames=frames)
+    b = evaluate(BendingPerception.load("default-B"), frames=frames)
+    assert b["marker_error_mean_mm"] <= LIGHTING_B_MAX_MM[level], b
+    assert b["direction_accuracy"] >= 0.995, b
+    assert a["marker_error_mean_mm"] >= LIGHTING_A_MIN_MM[level], a
 
 
 def test_shipped_weights_carry_their_provenance():

@@ -1,0 +1,268 @@
+"""Environment values against independent expectations: observation scaling, the valve's
+lag, the error and reward formulas, direction labels and reachability under disturbances.
+
+Each test names the figure it checks and where the expected value comes from (the
+paper, the model's documented constants, or a quantity computed here from the ground
+truth), so that a one-line change to the environment's arithmetic fails one of them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import softfinger_env  # noqa: F401  (registers the ids)
+
+# The paper's marker arc lengths (Fig. 2(d)) and finger length (Eq. 1 scale l), written
+# here as literals rather than read from the package, so a drift in either is caught.
+PAPER_MARKERS_AT_REST_MM = np.array([[0.0, 0.0, 40.0], [0.0, 0.0, 70.0], [0.0, 0.0, 100.0]])
+FINGER_LENGTH_MM = 100.0
+VALVE_TAU_S = 0.050  # model README: first-order valve, 50 ms
+CONTROL_DT_S = 0.033  # 33 physics steps of 1 ms
+P_MAX_KPA = 100.0
+
+
+def _action_for(pressure_kpa) -> np.ndarray:
+    """The documented linear map [0, P_max] kPa -> [-1, 1]."""
+    return (np.asarray(pressure_kpa, dtype=np.float64) / P_MAX_KPA * 2.0 - 1.0).astype(np.float32)
+
+
+def test_observation_at_rest_holds_the_papers_markers_over_the_finger_length():
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs["markers"], (PAPER_MARKERS_AT_REST_MM / FINGER_LENGTH_MM).ravel(), atol=1e-6)
+    np.testing.assert_allclose(info["markers_true_mm"], PAPER_MARKERS_AT_REST_MM, atol=1e-6)
+    np.testing.assert_array_equal(obs["pressure"], np.zeros(4, np.float32))
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ["SoftFingerReach-v0", "SoftFingerTrack-v0"])
+def test_observation_entries_equal_the_info_arrays_under_the_documented_scaling(env_id):
+    env = gym.make(env_id, obs_mode="state")
+    obs, info = env.reset(seed=3)
+    sim = env.unwrapped.sim
+    rng = np.random.default_rng(3)
+    for _ in range(15):
+        m = sim.markers_mm()
+        # info's markers are the simulator's, relative to the base marker.
+        np.testing.assert_allclose(info["markers_true_mm"], m[1:] - m[0], atol=1e-9)
+        np.testing.assert_allclose(obs["markers"], info["markers_true_mm"].ravel() / FINGER_LENGTH_MM, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(obs["target"], info["target_markers_mm"].ravel() / FINGER_LENGTH_MM, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(obs["pressure"], info["pressure_kpa"] / P_MAX_KPA, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(info["pressure_kpa"], sim.pressure_kpa(), atol=1e-12)
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+    env.close()
+
+
+def test_holding_a_targets_pressures_makes_the_observed_markers_meet_the_observed_target():
+    # Both entries must carry the same scale for a policy to compare them.
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    env.reset(seed=4)
+    action = _action_for(env.unwrapped.target.pressure_kpa)
+    for _ in range(60):
+        obs, *_ = env.step(action)
+    assert np.abs(obs["target"]).max() > 0.2  # a real bend, not the rest pose
+    np.testing.assert_allclose(obs["markers"], obs["target"], atol=5e-4)  # 0.05 mm
+    env.close()
+
+
+def test_measured_pressure_lags_a_step_command_by_the_valve_time_constant():
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    env.reset(seed=0)
+    up_full = np.array([1.0, -1.0, -1.0, 0.0], np.float32)  # up at P_max, right at P_max / 2
+    for k in range(1, 6):
+        obs, _, _, _, info = env.step(up_full)
+        lag = 1.0 - math.exp(-k * CONTROL_DT_S / VALVE_TAU_S)  # exact for a first-order valve
+        np.testing.assert_allclose(obs["pressure"], [lag, 0.0, 0.0, 0.5 * lag], rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(info["pressure_kpa"], [P_MAX_KPA * lag, 0.0, 0.0, 50.0 * lag], rtol=1e-4)
+    assert obs["pressure"][0] < 0.999  # still below the command after 5 steps (0.96)
+    env.close()
+
+
+def test_marker_tip_and_shape_errors_are_the_documented_distances():
+    env = gym.make("SoftFingerTrack-v0", obs_mode="state", trajectory="circle")
+    env.reset(seed=1)
+    sim = env.unwrapped.sim
+    seen_distinct = False
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        true, target = info["markers_true_mm"], info["target_markers_mm"]
+        per_marker = np.linalg.norm(true - target, axis=1)
+        assert info["tip_error_mm"] == pytest.approx(per_marker[2], abs=1e-9)
+        assert info["marker_error_mm"] == pytest.approx(per_marker.mean(), abs=1e-9)
+        backbone = sim.backbone_mm(20)
+        shape = np.linalg.norm(backbone - env.unwrapped.target.backbone_mm, axis=1).mean()
+        assert info["shape_error_mm"] == pytest.approx(shape, abs=1e-9)
+        seen_distinct |= abs(per_marker[2] - per_marker[0]) > 1.0 and abs(per_marker[2] - per_marker.mean()) > 0.5
+    assert seen_distinct  # the rollout tells the tip apart from the other markers
+    env.close()
+
+
+def test_control_cost_is_the_squared_change_of_the_clipped_action_over_a_sequence():
+    w = 0.25
+    env = gym.make("SoftFingerTrack-v0", obs_mode="state", ctrl_cost_weight=w)
+    env.reset(seed=0)
+    actions = np.array([
+        [-1.0, -1.0, -1.0, -1.0],  # the reset command (zero pressure): no change
+        [0.5, -1.0, -1.0, -1.0],
+        [0.5, -1.0, -1.0, -1.0],  # held: no change
+        [0.5, 0.2, -0.4, -1.0],
+        [-0.3, 0.2, 1.0, 0.6],
+        [2.0, 0.2, 1.0, 0.6],  # clipped to 1.0 before the cost
+    ], np.float32)
+    prev = -np.ones(4)
+    for a in actions:
+        _, r, _, _, info = env.step(a)
+        clipped = np.clip(a.astype(np.float64), -1, 1)
+        expected = -w * float(np.sum((clipped - prev) ** 2))
+        assert info["reward_ctrl"] == pytest.approx(expected, abs=1e-6), (a, prev)
+        assert r == pytest.approx(-info["marker_error_mm"] / 10.0 + expected, abs=1e-6)
+        prev = clipped
+    env.close()
+
+
+def test_control_cost_of_a_random_start_counts_from_the_start_pressures():
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", ctrl_cost_weight=1.0)
+    _, info = env.reset(seed=5, options={"initial": "random"})
+    start = info["pressure_kpa"]  # settled: measured = command
+    assert start.max() > 10.0
+    _, _, _, _, info = env.step(_action_for(start))
+    assert info["reward_ctrl"] == pytest.approx(0.0, abs=1e-9)
+    env.close()
+
+
+@pytest.mark.parametrize("chamber, name", [(0, "up"), (1, "down"), (2, "left"), (3, "right")])
+def test_direction_true_names_each_pure_bend_and_is_none_at_rest(chamber, name):
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    _, info = env.reset(seed=0)
+    assert info["direction_true"] == "none"
+    # 3 kPa: a tip displacement of a few mm, inside the documented 0.5 mm threshold's
+    # reach but below the 2 mm the CNN's labels use.
+    p = np.zeros(4)
+    p[chamber] = 3.0
+    for _ in range(45):
+        _, _, _, _, info = env.step(_action_for(p))
+    lateral = float(np.hypot(*info["markers_true_mm"][2, :2]))
+    assert 1.0 < lateral < 5.0, lateral
+    assert info["direction_true"] == name
+    p[chamber] = 0.5  # ~0.45 mm: below the threshold
+    for _ in range(45):
+        _, _, _, _, info = env.step(_action_for(p))
+    assert float(np.hypot(*info["markers_true_mm"][2, :2])) < 0.5
+    assert info["direction_true"] == "none"
+    env.close()
+
+
+def test_reach_targets_stay_reachable_with_payload_and_stiffness_set():
+    kw = {"tip_payload_g": 20.0, "stiffness_scale": 0.8}
+    nominal = gym.make("SoftFingerReach-v0", obs_mode="state")
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", **kw)
+    for seed in (0, 1):
+        nominal.reset(seed=seed)
+        env.reset(seed=seed)
+        target = env.unwrapped.target
+        # Same seed, same pressures, but the loaded, softer finger bends elsewhere.
+        np.testing.assert_array_equal(target.pressure_kpa, nominal.unwrapped.target.pressure_kpa)
+        assert np.linalg.norm(target.markers_mm - nominal.unwrapped.target.markers_mm, axis=1).max() > 2.0
+        # A payload adds a slow sideways mode (gravity cancels part of the stiffness):
+        # the loaded finger needs ~10 s, not the 3 s episode, to come to rest.
+        for _ in range(360):
+            _, _, _, _, info = env.step(_action_for(target.pressure_kpa))
+        assert info["marker_error_mm"] < 0.1 and info["is_success"], info["marker_error_mm"]
+    env.close()
+    nominal.close()
+
+
+def test_success_is_the_mean_marker_error_against_the_threshold():
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", success_threshold_mm=3.0)
+    env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    outcomes = set()
+    for _ in range(40):
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        assert info["is_success"] == (info["marker_error_mm"] <= 3.0)
+        outcomes.add(info["is_success"])
+    action = _action_for(env.unwrapped.target.pressure_kpa)
+    for _ in range(60):
+        _, _, _, _, info = env.step(action)
+    outcomes.add(info["is_success"])
+    assert outcomes == {True, False}
+    env.close()
+
+
+def _orange(frame: np.ndarray) -> np.ndarray:
+    r, g, b = (frame[..., k].astype(int) for k in range(3))
+    return (r > 180) & (g > 60) & (g < 190) & (b < 80)
+
+
+def _cyan(frame: np.ndarray) -> np.ndarray:
+    r, g, b = (frame[..., k].astype(int) for k in range(3))
+    return (r < 130) & (g > 150) & (b > 150)
+
+
+def test_rgb_array_frame_shows_target_and_true_curves_and_the_embedded_inset():
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", render_mode="rgb_array", render_size=(640, 480))
+    assert env.unwrapped.render_mode == "rgb_array"
+    env.reset(seed=4)
+    frame = env.render()
+    assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8
+    # Inset: the CNN view at its own size, in the top-left corner, and only there.
+    cnn = env.unwrapped.sim.render_embedded_cnn()
+    np.testing.assert_array_equal(frame[:115, :224], cnn)
+    assert not np.array_equal(frame[115:230, :224], cnn)
+    small = gym.make("SoftFingerReach-v0", obs_mode="state", render_mode="rgb_array", render_size=(200, 100))
+    small.reset(seed=4)
+    np.testing.assert_array_equal(small.render()[:, :], np.asarray(cnn[:100, :200]))  # cropped to the frame
+    small.close()
+    # The bent target (orange) and the straight finger's true curve (cyan) both show, apart.
+    orange, cyan = _orange(frame), _cyan(frame)
+    orange[:115, :224] = cyan[:115, :224] = False  # not the inset
+    assert orange.sum() > 200 and cyan.sum() > 200, (orange.sum(), cyan.sum())
+    ys_o, xs_o = np.nonzero(orange)
+    ys_c, xs_c = np.nonzero(cyan)
+    assert np.hypot(xs_o.mean() - xs_c.mean(), ys_o.mean() - ys_c.mean()) > 20
+    # Reaching the target puts the true curve under the (thicker) target curve.
+    action = _action_for(env.unwrapped.target.pressure_kpa)
+    for _ in range(60):
+        env.step(action)
+    reached = env.render()
+    hidden = _cyan(reached)
+    hidden[:115, :224] = False
+    assert hidden.sum() < 0.2 * cyan.sum()
+    env.close()
+    plain = gym.make("SoftFingerReach-v0", obs_mode="state")
+    plain.reset(seed=0)
+    assert plain.render() is None
+    plain.close()
+
+
+def test_display_detection_reads_both_display_variables(monkeypatch):
+    from softfinger_env.envs import base
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert base._has_display() is False
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert base._has_display() is True
+    monkeypatch.delenv("DISPLAY")
+    monkeypatch.setenv("WAYLAND_DISPLAY", "wayland-0")
+    assert base._has_display() is True
+    monkeypatch.setenv("WAYLAND_DISPLAY", "")
+    assert base._has_display() is False
+
+
+def test_pickling_drops_an_open_viewer():
+    import pickle
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    env.reset(seed=0)
+    env.unwrapped._viewer = lambda: None  # stands in for a live viewer, which cannot be pickled
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.unwrapped._viewer is None
+    env.unwrapped._viewer = None
+    env.close()
+    clone.close()

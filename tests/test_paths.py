@@ -1,0 +1,119 @@
+"""Pressure paths: the scripted trajectories' values against their documented shapes,
+the net-command mapping, and the moving target that follows them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import softfinger_env  # noqa: F401
+from softfinger_env import FingerSim
+from softfinger_env.envs.targets import (
+    CirclePath,
+    MovingTarget,
+    RandomWalkPath,
+    SweepPath,
+    net_to_chambers,
+    sample_reachable_pressure,
+    steady_state,
+)
+
+P_MAX = 100.0
+UP, DOWN, LEFT, RIGHT = range(4)
+
+
+def _net(p: np.ndarray) -> np.ndarray:
+    """Net command (right - left, down - up) / P_max of chamber pressures."""
+    return np.array([p[RIGHT] - p[LEFT], p[DOWN] - p[UP]]) / P_MAX
+
+
+def test_net_command_splits_onto_one_chamber_per_axis_and_clips():
+    np.testing.assert_allclose(net_to_chambers(np.array([0.5, -0.25]), P_MAX), [25.0, 0.0, 0.0, 50.0])
+    np.testing.assert_allclose(net_to_chambers(np.array([-1.0, 1.0]), P_MAX), [0.0, 100.0, 100.0, 0.0])
+    np.testing.assert_allclose(net_to_chambers(np.array([3.0, -2.0]), 80.0), [80.0, 0.0, 0.0, 80.0])
+    np.testing.assert_allclose(net_to_chambers(np.zeros(2), P_MAX), 0.0)
+
+
+def test_reachable_pressures_cover_the_whole_command_square():
+    rng = np.random.default_rng(0)
+    nets = np.array([_net(sample_reachable_pressure(rng, P_MAX)) for _ in range(4000)])
+    assert nets.min() >= -1.0 and nets.max() <= 1.0
+    # Uniform on [-1, 1]^2: a quarter in each quadrant, mean 0, variance 1/3 per axis.
+    np.testing.assert_allclose(nets.mean(axis=0), 0.0, atol=0.04)
+    np.testing.assert_allclose(nets.var(axis=0), 1 / 3, atol=0.02)
+    assert (np.abs(nets) > 0.95).any(axis=1).mean() > 0.08  # the edges are drawn, not only the middle
+
+
+def test_sweep_goes_out_to_each_direction_in_turn_and_back():
+    path = SweepPath(np.random.default_rng(1), P_MAX)
+    assert 0.5 <= path.amplitude <= 1.0
+    leg = 1.25  # out for 1.25 s, back for 1.25 s: 2.5 s a direction
+    for k, chamber in enumerate((UP, DOWN, LEFT, RIGHT)):
+        t0 = 2 * leg * k
+        np.testing.assert_allclose(path(t0), 0.0, atol=1e-9)
+        peak = np.zeros(4)
+        peak[chamber] = path.amplitude * P_MAX
+        np.testing.assert_allclose(path(t0 + leg), peak, atol=1e-9)
+        # Cosine ramp: half way out at a quarter of the leg's period, symmetric back.
+        np.testing.assert_allclose(path(t0 + leg / 2), peak / 2, atol=1e-9)
+        np.testing.assert_allclose(path(t0 + 1.5 * leg), peak / 2, atol=1e-9)
+        np.testing.assert_allclose(path(t0 + 0.25 * leg)[chamber], peak[chamber] * (0.5 - 0.5 * math.cos(math.pi / 4)), rtol=1e-9)
+    np.testing.assert_allclose(path(10.0 + leg), path(leg), atol=1e-9)  # repeats every 10 s
+
+
+def test_circle_turns_the_net_command_at_constant_amplitude_after_its_ramp():
+    for seed in range(4):
+        path = CirclePath(np.random.default_rng(seed), P_MAX)
+        assert 0.3 <= path.amplitude <= 0.8 and path.sign in (-1.0, 1.0)
+        np.testing.assert_allclose(path(0.0), 0.0, atol=1e-12)
+        # Half way through the 1 s ramp: half the amplitude (cosine ramp).
+        assert np.linalg.norm(_net(path(0.5))) == pytest.approx(0.5 * path.amplitude, rel=1e-9)
+        angles = []
+        for t in np.arange(1.0, 5.0, 0.25):
+            net = _net(path(t))
+            assert np.linalg.norm(net) == pytest.approx(path.amplitude, rel=1e-9)
+            angles.append(math.atan2(net[1], net[0]))
+        turn = np.diff(np.unwrap(angles))
+        # 4 s a turn: 2 pi / 16 per 0.25 s, in the drawn sense.
+        np.testing.assert_allclose(turn, path.sign * 2 * math.pi / 16, atol=1e-9)
+        ang0 = path.phase0 + path.sign * 2 * math.pi * 1.0 / 4.0
+        np.testing.assert_allclose(_net(path(1.0)), path.amplitude * np.array([math.cos(ang0), math.sin(ang0)]), atol=1e-9)
+    assert {CirclePath(np.random.default_rng(s), P_MAX).sign for s in range(10)} == {-1.0, 1.0}
+
+
+def test_random_walk_starts_at_rest_reflects_at_the_edges_and_interpolates_its_knots():
+    path = RandomWalkPath(np.random.default_rng(2), P_MAX)
+    np.testing.assert_allclose(path(0.0), 0.0)
+    t = np.arange(0.0, 400.0, path.dt)
+    nets = np.array([_net(path(float(s))) for s in t])
+    assert nets.min() >= -1.0 and nets.max() <= 1.0
+    knots = np.array(path.knots[: len(t)])
+    np.testing.assert_allclose(nets, knots, atol=1e-9)  # at knot times the path is the knot
+    steps = np.diff(knots, axis=0)
+    inside = np.all(np.abs(knots[1:]) < 0.9, axis=1) & np.all(np.abs(knots[:-1]) < 0.9, axis=1)
+    # Increments of speed * sqrt(dt) away from the edges (0.25 * sqrt(0.05) = 0.056).
+    np.testing.assert_allclose(steps[inside].std(axis=0), 0.25 * math.sqrt(0.05), rtol=0.08)
+    np.testing.assert_allclose(steps[inside].mean(axis=0), 0.0, atol=0.006)
+    # Reflection, not clipping: the walk does not pile up on the boundary.
+    assert (np.abs(knots) == 1.0).mean() < 0.001 and (np.abs(knots) > 0.9).any()
+    mid = _net(path(1.5 * path.dt))
+    np.testing.assert_allclose(mid, 0.5 * (knots[1] + knots[2]), atol=1e-9)
+    again = RandomWalkPath(np.random.default_rng(2), P_MAX)
+    np.testing.assert_array_equal(again(7.3), path(7.3))
+    assert not np.array_equal(RandomWalkPath(np.random.default_rng(3), P_MAX)(7.3), path(7.3))
+
+
+def test_a_moving_target_that_starts_bent_starts_settled_there():
+    shadow = FingerSim()
+    start = np.array([0.0, 0.0, 0.0, 60.0])
+    moving = MovingTarget(shadow, lambda t: start)
+    reference = steady_state(FingerSim(), start)
+    np.testing.assert_allclose(moving.current.markers_mm, reference.markers_mm, atol=0.05)
+    assert moving.current.markers_mm[2, 0] > 20.0  # bent right, not at rest
+    assert shadow.time_s == 0.0
+    before = moving.current.markers_mm.copy()
+    after = moving.advance(33).markers_mm
+    np.testing.assert_allclose(after, before, atol=0.01)  # holding the same command: it stays
+    shadow.close()

@@ -6,28 +6,27 @@
     softfinger eval-perception --weights default-B [--n 600]
     softfinger export-onnx --weights default-B --out default-B.onnx
     softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json --out data/real
-    softfinger reproduce-weights            # collect + train both shipped models
+    softfinger reproduce-weights --out runs/reproduce-weights   # collect + train both shipped models
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 from typing import Sequence
 
 
 def _contact_sheet(args: argparse.Namespace) -> int:
-    from softfinger_env.contact_sheet import make_contact_sheet
+    from softfinger_env.datagen.contact_sheet import make_contact_sheet
 
     print(f"wrote {make_contact_sheet(args.out)}")
     return 0
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from softfinger_env.collect import CollectConfig, collect
+    from softfinger_env.datagen.collect import CollectConfig, collect
 
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
                         lighting=args.lighting, save_label_images=args.save_label_images)
@@ -76,20 +75,15 @@ def _import_recording(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from perception.inference import WEIGHTS_DIR
     from perception.train import TrainConfig, train
-    from softfinger_env.collect import CollectConfig, collect
+    from softfinger_env.datagen.collect import CollectConfig, collect
 
-    data = collect(Path(args.work) / "data_default", CollectConfig())
+    out = Path(args.out)
+    data = collect(out / "data_default", CollectConfig())
     for method in ("A", "B"):
         # TrainConfig(method=...) picks the method's own defaults (B trains for 200 epochs).
-        model = train(data, Path(args.work) / f"run_{method}", TrainConfig(method=method))
-        for suffix in (".pt", ".json"):
-            dst = WEIGHTS_DIR / f"default-{method}{suffix}"
-            tmp = dst.with_name(dst.name + ".tmp")
-            shutil.copyfile(model.with_suffix(suffix), tmp)
-            tmp.replace(dst)
-        print(f"installed {WEIGHTS_DIR / f'default-{method}.pt'}")
+        model = train(data, out / f"default-{method}", TrainConfig(method=method))
+        print(f"default-{method}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
     return 0
 
 
@@ -143,8 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_import_recording)
 
-    p = sub.add_parser("reproduce-weights", help="collect the default dataset and train the shipped weights for A and B")
-    p.add_argument("--work", default="runs/reproduce", help="folder for the dataset and the runs (default: %(default)s)")
+    p = sub.add_parser("reproduce-weights", help="collect the default dataset and train the shipped weights for A and B (resumes)")
+    p.add_argument("--out", default="runs/reproduce-weights",
+                   help="folder for the dataset and both runs; nothing is written into the installed package (default: %(default)s)")
     p.set_defaults(func=_reproduce)
     return parser
 

@@ -13,7 +13,7 @@ import torch
 from perception.inference import BendingPerception
 from perception.dataset import row_markers
 from perception.directions import DIRECTIONS
-from softfinger_env.collect import CollectConfig, simulate
+from softfinger_env.datagen.collect import CollectConfig, simulate
 
 # Fresh test sets use seeds far from the training dataset's (seed 0).
 EVAL_SEED = 10_000

@@ -22,7 +22,7 @@ import softfinger_env  # noqa: F401  (first: headless GL before mujoco loads; re
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from softfinger_env.sim.mjcf import build_scene_xml  # noqa: E402
+from softfinger_env.sim.mjcf import compile_scene  # noqa: E402
 from softfinger_env.sim.rendering import EMBEDDED_GROUPS, OffscreenRenderer, scene_option  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def env_steps_per_s(mode: str, steps: int, seed: int) -> float:
 
 
 def raw_steps_per_s(steps: int, frame_skip: int, seed: int) -> float:
-    model = mujoco.MjModel.from_xml_string(build_scene_xml())
+    model = compile_scene()
     data = mujoco.MjData(model)
     renderer = OffscreenRenderer(model)
     cam = model.cam("embedded_cnn").id

@@ -16,7 +16,7 @@ import numpy as np
 
 import softfinger_env  # noqa: F401
 from perception.dataset import row_markers  # noqa: E402
-from softfinger_env.collect import CollectConfig, simulate  # noqa: E402
+from softfinger_env.datagen.collect import CollectConfig, simulate  # noqa: E402
 
 
 def main() -> None:

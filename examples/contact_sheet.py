@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from softfinger_env.contact_sheet import make_contact_sheet
+from softfinger_env.datagen.contact_sheet import make_contact_sheet
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from .dataset import atomic_write_bytes, atomic_write_text
+from .files import atomic_write_bytes, atomic_write_text
 from .directions import DIRECTIONS
 from .model import BendingNet, NetConfig
 

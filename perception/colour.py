@@ -14,6 +14,16 @@ from dataclasses import dataclass
 import numpy as np
 
 BACKGROUND, RED, BLUE, YELLOW = 0, 1, 2, 3
+
+
+def as_rgb_image(image: np.ndarray) -> np.ndarray:
+    """`image` as an array, checked to be an RGB uint8 image (H, W, 3)."""
+    arr = np.asarray(image)
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {arr.dtype} {arr.shape}")
+    return arr
+
+
 REGION_LABELS: dict[str, int] = {"red": RED, "blue": BLUE, "yellow": YELLOW}
 
 
@@ -41,9 +51,7 @@ class ChannelRelation:
 
     def classify(self, image_rgb: np.ndarray) -> np.ndarray:
         """(H, W) uint8 label map: 0 none, 1 red, 2 blue, 3 yellow."""
-        img = np.asarray(image_rgb)
-        if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-            raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {img.dtype} {img.shape}")
+        img = as_rgb_image(image_rgb)
         rgb = img.astype(np.float32)
         r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
         top = np.maximum(np.maximum(r, g), b)

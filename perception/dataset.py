@@ -35,10 +35,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-import cv2
 import numpy as np
 
 from .directions import direction_name
+from .files import atomic_write_text, read_png
 
 FORMAT = "softfinger-dataset"
 VERSION = 1
@@ -59,32 +59,11 @@ class DatasetError(ValueError):
     """A dataset folder is incomplete, of another format, or has a bad file."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
-def write_png(path: Path, image_rgb: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    atomic_write_bytes(path, buf.tobytes())
-
-
-def read_png(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+def read_image(path: Path) -> np.ndarray:
+    img = read_png(path)
     if img is None:
         raise DatasetError(f"cannot read image {path}: missing or not an image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def make_row(
@@ -187,7 +166,7 @@ class Dataset:
         raise ValueError(f"label source must be 'label_images' or 'ground_truth', got {source!r}")
 
     def load_image(self, i: int) -> np.ndarray:
-        return read_png(self.image_paths[i])
+        return read_image(self.image_paths[i])
 
 
 def load_dataset(root: str | os.PathLike[str]) -> Dataset:

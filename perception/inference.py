@@ -25,7 +25,7 @@ from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
 from .directions import DIRECTIONS
 from .model import BendingNet
-from .preprocess import CropScale, MethodB
+from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED = ("default-A", "default-B")
@@ -64,8 +64,7 @@ class BendingPerception:
         self.marker_scale_mm = float(metadata["marker_scale_mm"])
         crop = CropScale(crop_px=tuple(metadata.get("crop_px", CropScale().crop_px)),
                          output_px=(int(metadata["input_hw"][1]), int(metadata["input_hw"][0])))
-        self._crop = crop
-        self._boundary = MethodB(crop=crop)
+        self.preprocessor = preprocessor(self.method, crop)
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike[str] = "default-B") -> BendingPerception:
@@ -75,11 +74,8 @@ class BendingPerception:
     # ------------------------------------------------------------------ preprocessing
     def preprocess(self, images: np.ndarray) -> torch.Tensor:
         """(N, H, W, 3) uint8 frames (640x480, or already the 224x115 view) -> the CNN's input tensor."""
-        if self.method == "A":
-            batch = np.stack([self._crop(im) for im in images])
-            return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
-        batch = np.stack([self._boundary.boundary(im) for im in images])
-        return torch.from_numpy(batch).unsqueeze(1).float()
+        method = self.preprocessor
+        return torch.from_numpy(method.to_input(np.stack([method.compact(im) for im in images])))
 
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()

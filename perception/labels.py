@@ -5,21 +5,38 @@ components, take their centroids, and normalise them to the fixed reference dot
 (paper Eq. 1). Pure NumPy/OpenCV: it runs on a real outer camera's frames as well
 as on simulated ones.
 
-Two orthogonal views (one looking at the up/down bending plane, one at the
-left/right plane) give 3-D marker positions: `fuse_orthogonal_views`.
+`extract_markers(images, calibration)` is the one entry point, used by simulated
+collection and by real recordings alike. The outer camera is described by a
+`LabelCalibration`: one or two orthographic views, each a horizontal slice of the
+outer frame, mapping pixels to base-frame millimetres. Two orthogonal views (one at
+the up/down bending plane, one at the left/right plane) give 3-D markers
+(`fuse_orthogonal_views`); one view gives the two coordinates it sees and sets the
+third to 0, the paper's planar assumption.
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
+from .colour import as_rgb_image
+
+
+# Paper Eq. 1's scale coefficient l: marker coordinates divided by the finger's length
+# (100 mm) are the CNN's regression targets and the environments' observations.
+MARKER_SCALE_MM = 100.0
+
 
 class MarkerExtractionError(ValueError):
     """The dots in a label image could not be found or told apart."""
+
+
+class CalibrationError(ValueError):
+    """A label-camera calibration is malformed."""
 
 
 @dataclass(frozen=True)
@@ -43,7 +60,7 @@ class DotDetector:
             raise ValueError(f"margin must be in [0, 255], got {self.margin!r}")
 
     def binarise(self, image_rgb: np.ndarray) -> np.ndarray:
-        img = _check_rgb(image_rgb)
+        img = as_rgb_image(image_rgb)
         c = img[..., self.channel].astype(np.int16)
         others = [img[..., k].astype(np.int16) for k in range(3) if k != self.channel]
         mask = (c - others[0] > self.margin) & (c - others[1] > self.margin)
@@ -60,13 +77,6 @@ class DotDetector:
         areas = areas[keep]
         order = np.argsort(-areas, kind="stable")
         return pts[order].astype(np.float64), areas[order].astype(np.int64)
-
-
-def _check_rgb(image: np.ndarray) -> np.ndarray:
-    arr = np.asarray(image)
-    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {arr.dtype} {arr.shape}")
-    return arr
 
 
 def normalise_to_reference(points: np.ndarray, reference: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
@@ -101,7 +111,8 @@ class OrthographicView:
 
     `axes` names the base-frame axis (with sign) that runs along image +x (right)
     and image +y (down); `centre_mm` is the base-frame position of the image centre
-    along those two axes.
+    along those two axes. `name` tells views apart and `x0_px` is the column where
+    the view starts in an outer frame that holds several views side by side.
     """
 
     width_px: int
@@ -109,6 +120,8 @@ class OrthographicView:
     mm_per_px: float
     axes: tuple[str, str]  # e.g. ("-y", "+z")
     centre_mm: tuple[float, float]
+    name: str = "view"
+    x0_px: int = 0
 
     def to_mm(self, pixels: np.ndarray) -> np.ndarray:
         """(k, 2) continuous pixel coordinates -> (k, 2) signed base coordinates along `axes`' axes,
@@ -183,3 +196,106 @@ def fuse_orthogonal_views(
         out[:, 2] = p_pts[:, 1]
     return out
 
+
+
+VIEW_KEYS = ("name", "x0_px", "width_px", "height_px", "mm_per_px", "axes", "centre_mm")
+
+
+@dataclass(frozen=True)
+class LabelCalibration:
+    """The outer (label) camera: one or two orthographic views and where the reference
+    dot sits in them. JSON form (`to_dict`, `from_dict`)::
+
+        {"views": [{"name": "side", "x0_px": 0, "width_px": 640, "height_px": 480,
+                    "mm_per_px": 0.25, "axes": ["-y", "+z"], "centre_mm": [0, 50]},
+                   {"name": "front", "x0_px": 640, ...}],
+         "reference_mm": [0, 0]}
+    """
+
+    views: tuple[OrthographicView, ...]
+    reference_mm: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.views) <= 2:
+            raise CalibrationError(f"a label calibration has one or two views, got {len(self.views)}")
+        names = [v.name for v in self.views]
+        if len(set(names)) != len(names):
+            raise CalibrationError(f"label views need distinct names, got {names}")
+        for v in self.views:
+            if len(v.axes) != 2 or any(a[:1] not in "+-" or a[1:] not in ("x", "y", "z") for a in v.axes):
+                raise CalibrationError(f"view {v.name!r}: axes must be two of +x, -x, +y, -y, +z, -z, got {v.axes!r}")
+            if not (v.width_px > 0 and v.height_px > 0 and v.mm_per_px > 0 and v.x0_px >= 0):
+                raise CalibrationError(f"view {v.name!r}: sizes and scale must be positive, got {v!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> LabelCalibration:
+        views = d.get("views") if isinstance(d, Mapping) else None
+        if not isinstance(views, list) or not 1 <= len(views) <= 2:
+            raise CalibrationError(f"'views' must list one or two views, got {views!r}")
+        out = []
+        for v in views:
+            missing = [k for k in VIEW_KEYS if k not in v]
+            if missing:
+                raise CalibrationError(f"view {v.get('name', '?')!r} lacks {', '.join(map(repr, missing))}")
+            try:
+                out.append(OrthographicView(
+                    int(v["width_px"]), int(v["height_px"]), float(v["mm_per_px"]),
+                    (str(v["axes"][0]), str(v["axes"][1])), (float(v["centre_mm"][0]), float(v["centre_mm"][1])),
+                    name=str(v["name"]), x0_px=int(v["x0_px"]),
+                ))
+            except (TypeError, ValueError, IndexError) as exc:
+                raise CalibrationError(f"view {v.get('name', '?')!r} has a malformed value: {exc}") from exc
+        ref = d.get("reference_mm", (0.0, 0.0))
+        return cls(tuple(out), (float(ref[0]), float(ref[1])))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "views": [
+                {"name": v.name, "x0_px": v.x0_px, "width_px": v.width_px, "height_px": v.height_px,
+                 "mm_per_px": v.mm_per_px, "axes": list(v.axes), "centre_mm": list(v.centre_mm)}
+                for v in self.views
+            ],
+            "reference_mm": list(self.reference_mm),
+        }
+
+    def split(self, outer_rgb: np.ndarray) -> dict[str, np.ndarray]:
+        """The views' images, cut from one outer-camera frame that holds them side by side."""
+        img = as_rgb_image(outer_rgb)
+        out = {}
+        for v in self.views:
+            if img.shape[0] < v.height_px or img.shape[1] < v.x0_px + v.width_px:
+                raise MarkerExtractionError(
+                    f"outer frame of {img.shape[1]}x{img.shape[0]} is too small for view {v.name!r} "
+                    f"({v.width_px}x{v.height_px} at column {v.x0_px})"
+                )
+            out[v.name] = np.ascontiguousarray(img[: v.height_px, v.x0_px : v.x0_px + v.width_px])
+        return out
+
+
+def extract_markers(
+    images: Mapping[str, np.ndarray],
+    calibration: LabelCalibration | Mapping[str, Any],
+    n_dots: int = 4,
+    detector: DotDetector | None = None,
+) -> np.ndarray:
+    """Marker positions (n_dots, 3), mm, base frame, relative to the reference dot (Eq. 1
+    with a scale of 1 mm; the first row is the reference, 0), from the label views'
+    images ({view name: RGB image}) and their calibration."""
+    cal = calibration if isinstance(calibration, LabelCalibration) else LabelCalibration.from_dict(calibration)
+    found = []
+    for view in cal.views:
+        if view.name not in images:
+            raise MarkerExtractionError(f"no image for label view {view.name!r}; got views {sorted(images)}")
+        found.append((dots_in_view(images[view.name], view, cal.reference_mm, n_dots, detector), view.axis_names))
+    if len(found) == 2:
+        (a, a_axes), (b, b_axes) = found
+        pts = fuse_orthogonal_views(a, a_axes, b, b_axes, n_dots)
+    else:
+        ((a, axes),) = found
+        if len(a) != n_dots:
+            raise MarkerExtractionError(f"found {len(a)} dots in the only view, expected {n_dots}")
+        pts = np.zeros((n_dots, 3))
+        index = {"x": 0, "y": 1, "z": 2}
+        pts[:, index[axes[0]]] = a[:, 0]
+        pts[:, index[axes[1]]] = a[:, 1]
+    return normalise_to_reference(pts, pts[0], 1.0)

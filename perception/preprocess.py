@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .colour import BLUE, RED, YELLOW, ChannelRelation
+from .colour import BLUE, RED, YELLOW, ChannelRelation, as_rgb_image
 
 CNN_INPUT_SIZE: tuple[int, int] = (224, 115)  # (width, height), paper §3.1 (4)
 FULL_SIZE: tuple[int, int] = (640, 480)
@@ -36,7 +36,7 @@ class CropScale:
     output_px: tuple[int, int] = CNN_INPUT_SIZE
 
     def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
-        img = _check_image(image_rgb)
+        img = as_rgb_image(image_rgb)
         ow, oh = self.output_px
         if img.shape[1] == ow and img.shape[0] == oh:
             return img  # already the CNN view
@@ -51,23 +51,30 @@ class CropScale:
         return cv2.resize(img[y0 : y0 + ch, x0 : x0 + cw], (ow, oh), interpolation=cv2.INTER_AREA)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
-    arr = np.asarray(image)
-    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {arr.dtype} {arr.shape}")
-    return arr
-
-
 @dataclass(frozen=True)
 class MethodA:
-    """Paper method A: the cropped, scaled image divided by 255; (3, 115, 224) float32."""
+    """Paper method A: the cropped, scaled image divided by 255; (3, 115, 224) float32.
+
+    Each method owns its rule in two steps, so that datasets can be preprocessed once
+    and stored compactly: `compact` (a frame -> the uint8 array the method keeps) and
+    `to_input` (a batch of those -> the CNN's float32 input, (N, C, H, W)).
+    """
 
     crop: CropScale = field(default_factory=CropScale)
-    channels: int = 3
+    name: str = field(default="A", init=False)
+    channels: int = field(default=3, init=False)
+    normalisation: str = field(default="x / 255, RGB", init=False)
+
+    def compact(self, image_rgb: np.ndarray) -> np.ndarray:
+        """The cropped, scaled frame (115, 224, 3) uint8."""
+        return self.crop(image_rgb)
+
+    def to_input(self, batch: np.ndarray) -> np.ndarray:
+        """(N, 115, 224, 3) uint8 -> (N, 3, 115, 224) float32 in [0, 1]."""
+        return np.ascontiguousarray(np.asarray(batch).transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255.0)
 
     def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
-        small = self.crop(image_rgb)
-        return np.ascontiguousarray(small.transpose(2, 0, 1), dtype=np.float32) / 255.0
+        return self.to_input(self.compact(image_rgb)[None])[0]
 
 
 @dataclass(frozen=True)
@@ -77,7 +84,9 @@ class MethodB:
     crop: CropScale = field(default_factory=CropScale)
     relation: ChannelRelation = field(default_factory=ChannelRelation)
     morphology_iterations: int = 2  # paper: 3x3 dilation and erosion, twice
-    channels: int = 1
+    name: str = field(default="B", init=False)
+    channels: int = field(default=1, init=False)
+    normalisation: str = field(default="boundary pixels 1, others 0", init=False)
 
     def regions(self, image_rgb: np.ndarray) -> np.ndarray:
         """Label map (115, 224) uint8 of the cropped image after denoising each colour region."""
@@ -101,14 +110,26 @@ class MethodB:
         edges = cv2.Canny(levels, 40, 80, L2gradient=True)
         return (edges > 0).astype(np.uint8)
 
+    def compact(self, image_rgb: np.ndarray) -> np.ndarray:
+        """The boundary image (115, 224) uint8 in {0, 1}."""
+        return self.boundary(image_rgb)
+
+    def to_input(self, batch: np.ndarray) -> np.ndarray:
+        """(N, 115, 224) uint8 in {0, 1} -> (N, 1, 115, 224) float32."""
+        return np.asarray(batch, dtype=np.float32)[:, None]
+
     def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
-        return self.boundary(image_rgb)[None].astype(np.float32)
+        return self.to_input(self.compact(image_rgb)[None])[0]
 
 
-def preprocessor(method: str) -> MethodA | MethodB:
-    """The preprocessing of method "A" or "B"."""
+Method = MethodA | MethodB
+
+
+def preprocessor(method: str, crop: CropScale | None = None) -> Method:
+    """The preprocessing of method "A" or "B", with the paper's crop unless `crop` is given."""
+    crop = crop or CropScale()
     if method == "A":
-        return MethodA()
+        return MethodA(crop=crop)
     if method == "B":
-        return MethodB()
+        return MethodB(crop=crop)
     raise ValueError(f"method must be 'A' or 'B', got {method!r}")

@@ -4,7 +4,8 @@ same marker extraction as simulated data (paper §4.1: "we record the bending pr
 forming as videos via embedded and outer cameras, which are later cut into images
 frame-by-frame").
 
-The outer camera's calibration is a JSON file::
+The outer camera's calibration is a JSON file in `perception.labels.LabelCalibration`'s
+format (the simulator writes the same for its label views)::
 
     {"views": [{"name": "side", "x0_px": 0, "width_px": 640, "height_px": 480,
                 "mm_per_px": 0.25, "axes": ["-y", "+z"], "centre_mm": [0, 50]},
@@ -28,9 +29,10 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from .dataset import DatasetError, finalize, make_row, write_png
+from .dataset import DatasetError, finalize, make_row
+from .files import write_png
 from .directions import direction_class
-from .labels import MarkerExtractionError, OrthographicView, dots_in_view, fuse_orthogonal_views
+from .labels import CalibrationError, LabelCalibration, MarkerExtractionError, extract_markers
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -63,48 +65,24 @@ def iter_frames(source: str | os.PathLike[str]) -> Iterator[np.ndarray]:
         cap.release()
 
 
-def load_calibration(path: str | os.PathLike[str]) -> dict[str, Any]:
+def load_calibration(path: str | os.PathLike[str]) -> LabelCalibration:
+    """The outer camera's calibration from a JSON file (format: `perception.labels.LabelCalibration`)."""
     p = Path(path)
     try:
-        cal = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        return LabelCalibration.from_dict(json.loads(p.read_text()))
+    except (OSError, json.JSONDecodeError, CalibrationError) as exc:
         raise DatasetError(f"{p}: cannot read the calibration JSON ({exc})") from exc
-    views = cal.get("views")
-    if not isinstance(views, list) or not 1 <= len(views) <= 2:
-        raise DatasetError(f"{p}: 'views' must list one or two views, got {views!r}")
-    for v in views:
-        for key in ("name", "x0_px", "width_px", "height_px", "mm_per_px", "axes", "centre_mm"):
-            if key not in v:
-                raise DatasetError(f"{p}: view {v.get('name', '?')!r} lacks {key!r}")
-    return cal
 
 
-def extract_markers(outer_rgb: np.ndarray, calibration: dict[str, Any]) -> np.ndarray:
+def markers_from_outer_frame(outer_rgb: np.ndarray, calibration: LabelCalibration) -> np.ndarray:
     """Markers (3, 3) in mm relative to the reference dot from one outer-camera frame."""
-    ref = tuple(calibration.get("reference_mm", (0.0, 0.0)))
-    found = []
-    for v in calibration["views"]:
-        x0, w = int(v["x0_px"]), int(v["width_px"])
-        view = OrthographicView(w, int(v["height_px"]), float(v["mm_per_px"]), tuple(v["axes"]), tuple(v["centre_mm"]))
-        crop = np.ascontiguousarray(outer_rgb[: view.height_px, x0 : x0 + w])
-        found.append((dots_in_view(crop, view, ref), view.axis_names))
-    if len(found) == 2:
-        (a, a_axes), (b, b_axes) = found
-        pts = fuse_orthogonal_views(a, a_axes, b, b_axes)
-    else:
-        (a, axes), = found
-        if len(a) != 4:
-            raise MarkerExtractionError(f"found {len(a)} dots in the only view, expected 4")
-        pts = np.zeros((4, 3))
-        pts[:, {"x": 0, "y": 1, "z": 2}[axes[0]]] = a[:, 0]
-        pts[:, {"x": 0, "y": 1, "z": 2}[axes[1]]] = a[:, 1]
-    return (pts - pts[0])[1:]
+    return extract_markers(calibration.split(outer_rgb), calibration)[1:]
 
 
 def import_recording(
     embedded: str | os.PathLike[str],
     outer: str | os.PathLike[str],
-    calibration: dict[str, Any],
+    calibration: LabelCalibration | dict[str, Any],
     out_dir: str | os.PathLike[str],
     test_fraction: float = 0.1,
     seed: int = 0,
@@ -112,6 +90,8 @@ def import_recording(
     """Cut both recordings frame by frame into a dataset at `out_dir`."""
     from .dataset import load_dataset
 
+    if not isinstance(calibration, LabelCalibration):
+        calibration = LabelCalibration.from_dict(calibration)
     root = Path(out_dir)
     if (root / "dataset.json").exists():
         return Path(load_dataset(root).root)
@@ -122,7 +102,7 @@ def import_recording(
     for i, (emb, out) in enumerate(zip(emb_iter, out_iter)):
         write_png(root / "images" / f"{i:06d}.png", emb)
         try:
-            markers = extract_markers(out, calibration)
+            markers = markers_from_outer_frame(out, calibration)
         except MarkerExtractionError:
             markers = np.full((3, 3), np.nan)
             failures += 1
@@ -137,9 +117,9 @@ def import_recording(
         raise DatasetError(f"the {longer} recording has more frames than the other ({len(rows)}); they must be cut from the same run")
     if not rows:
         raise DatasetError("the recordings hold no frames")
-    notes = {"label_extraction_failures": failures, "views": [v["name"] for v in calibration["views"]]}
-    if len(calibration["views"]) == 1:
+    notes = {"label_extraction_failures": failures, "views": [v.name for v in calibration.views]}
+    if len(calibration.views) == 1:
         notes["planar"] = "one outer view: the coordinate it cannot see is set to 0"
     finalize(root, rows, {"collect_config": {"source": "recording", "embedded": str(embedded), "outer": str(outer)},
-                          "finger_config": None, "calibration": calibration, "notes": notes})
+                          "finger_config": None, "calibration": calibration.to_dict(), "notes": notes})
     return root

@@ -25,13 +25,12 @@ import numpy as np
 import torch
 
 from .checkpoint import save_weights
-from .dataset import Dataset, atomic_write_bytes, atomic_write_text, load_dataset
+from .dataset import Dataset, load_dataset
+from .files import atomic_write_bytes, atomic_write_text
 from .directions import DIRECTIONS
 from .model import BendingNet, LossWeights, NetConfig, multitask_loss
-from .preprocess import CropScale, MethodB
-
-MARKER_SCALE_MM = 100.0  # paper Eq. 1 scale coefficient l: the finger's length
-
+from .labels import MARKER_SCALE_MM
+from .preprocess import Method, preprocessor
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -71,31 +70,23 @@ class TrainConfig:
         return asdict(self)
 
 
-def preprocess_all(ds: Dataset, method: str, progress: bool = False) -> np.ndarray:
-    """Every image of `ds` cropped and scaled (A: (N, 115, 224, 3) uint8; B: (N, 115, 224) uint8 in {0, 1})."""
-    crop = CropScale()
-    boundary = MethodB(crop=crop)
+def preprocess_all(ds: Dataset, method: Method, progress: bool = False) -> np.ndarray:
+    """Every image of `ds` in the method's compact form (A: (N, 115, 224, 3) uint8;
+    B: (N, 115, 224) uint8 in {0, 1})."""
     it = range(len(ds))
     if progress:
         from tqdm import tqdm
 
         it = tqdm(it, desc="preprocess", unit="img")
-    out = []
-    for i in it:
-        img = ds.load_image(i)
-        out.append(crop(img) if method == "A" else boundary.boundary(img))
-    return np.stack(out)
+    return np.stack([method.compact(ds.load_image(i)) for i in it])
 
 
-def to_tensor(batch: np.ndarray, method: str) -> torch.Tensor:
-    """Paper §3.2 normalisation: A divides by 255 (3 channels), B is 0/1 (1 channel)."""
-    x = torch.from_numpy(batch)
-    if method == "A":
-        return x.permute(0, 3, 1, 2).float().div_(255.0)
-    return x.unsqueeze(1).float()
+def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
+    """The CNN's input for a batch of compact arrays (paper §3.2 normalisation)."""
+    return torch.from_numpy(method.to_input(batch))
 
 
-def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: str, weights: LossWeights) -> dict[str, float]:
+def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: Method, weights: LossWeights) -> dict[str, float]:
     net.eval()
     logits_all, markers_all = [], []
     with torch.inference_mode():
@@ -170,7 +161,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     val_idx = np.flatnonzero(ds.split == "test")
     if len(train_idx) == 0 or len(val_idx) == 0:
         raise ValueError(f"{ds.root}: needs both train and test samples, has {len(train_idx)} and {len(val_idx)}")
-    x = preprocess_all(ds, cfg.method, progress=progress)
+    method = preprocessor(cfg.method)
+    x = preprocess_all(ds, method, progress=progress)
     y_dir = ds.direction_index
     y_mk = markers / MARKER_SCALE_MM
 
@@ -211,7 +203,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         sums: dict[str, float] = {}
         for s in range(0, len(order), cfg.batch_size):
             b = order[s : s + cfg.batch_size]
-            logits, pred = net(to_tensor(x[b], cfg.method))
+            logits, pred = net(to_tensor(x[b], method))
             loss, terms = multitask_loss(
                 logits, pred, torch.from_numpy(y_dir[b]), torch.from_numpy(y_mk[b]).float(), cfg.loss
             )
@@ -223,7 +215,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
                 sums[k] = sums.get(k, 0.0) + v * len(b)
         row: dict[str, float] = {"epoch": epoch + 1, "lr": sched.get_last_lr()[0]}
         row.update({k: v / len(order) for k, v in sums.items()})
-        row.update(_metrics(net, x[val_idx], y_dir[val_idx], ds.markers_gt_mm[val_idx], cfg.method, cfg.loss))
+        row.update(_metrics(net, x[val_idx], y_dir[val_idx], ds.markers_gt_mm[val_idx], method, cfg.loss))
         log_rows.append(row)
         _save_state(
             last,
@@ -250,8 +242,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "method": cfg.method,
         "input_channels": cfg.net.in_channels,
         "input_hw": list(cfg.net.input_hw),
-        "crop_px": list(CropScale().crop_px),
-        "normalisation": "x / 255, RGB" if cfg.method == "A" else "boundary pixels 1, others 0",
+        "crop_px": list(method.crop.crop_px),
+        "normalisation": method.normalisation,
         "marker_scale_mm": MARKER_SCALE_MM,
         "marker_arclengths_mm": [40.0, 70.0, 100.0],
         "class_names": list(DIRECTIONS),

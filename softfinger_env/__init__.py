@@ -28,7 +28,14 @@ from .sim.frames import DIRECTIONS  # noqa: E402
 
 __version__ = "0.1.0"
 
-from .envs import register_envs  # noqa: E402
+from .envs import (  # noqa: E402
+    OBS_MODES,
+    Push,
+    SoftFingerEnv,
+    SoftFingerReachEnv,
+    SoftFingerTrackEnv,
+    register_envs,
+)
 
 register_envs()
 
@@ -36,6 +43,11 @@ __all__ = [
     "CHAMBERS",
     "DIRECTIONS",
     "LIGHTING_LEVELS",
+    "OBS_MODES",
+    "Push",
+    "SoftFingerEnv",
+    "SoftFingerReachEnv",
+    "SoftFingerTrackEnv",
     "ChamberConfig",
     "EmbeddedCameraConfig",
     "FingerConfig",

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from perception.labels import extract_markers
 import pytest
 
 from perception.colour import BLUE, RED, YELLOW, ChannelRelation, region_fractions
@@ -154,13 +156,24 @@ def _poses():
 @pytest.mark.parametrize("pressure", _poses(), ids=lambda p: "-".join(f"{v:.0f}" for v in p))
 def test_markers_found_in_the_label_images_match_the_ground_truth(sim, pressure):
     settle(sim, pressure)
-    found = sim.extract_markers_mm()
+    found = extract_markers(sim.render_labels(), sim.label_calibration())
     # Eq. 1: relative to the fixed reference dot, which is the base-frame origin.
     np.testing.assert_array_equal(found[0], 0.0)
     err = np.linalg.norm(found - sim.markers_mm(), axis=1)
     # Measured: 0.015 mm mean, 0.062 mm worst over 200 frames (benchmarks/bench_labels.py);
     # the bound leaves 60 % headroom and still fails on a 0.1 mm shift of any dot.
     assert err.max() < 0.1, err
+
+
+def test_marker_extraction_is_relative_to_the_reference_dot_whatever_the_calibration_offset(sim):
+    # Eq. 1 on the production path: a calibration whose origin is off by (5, -7) mm in
+    # every view moves every dot alike, and the markers relative to the reference do not move.
+    settle(sim, [0, 40, 0, 70])
+    images, cal = sim.render_labels(), sim.label_calibration()
+    shifted = {**cal, "views": [{**v, "centre_mm": [v["centre_mm"][0] + 5.0, v["centre_mm"][1] - 7.0]} for v in cal["views"]],
+               "reference_mm": [5.0, -7.0]}
+    np.testing.assert_allclose(extract_markers(images, shifted), extract_markers(images, cal), atol=1e-9)
+    assert np.abs(extract_markers(images, cal)[1:]).max() > 10.0
 
 
 def test_renders_any_size_and_rejects_sizes_beyond_the_buffer(sim):

@@ -6,7 +6,7 @@ import json
 
 import cv2
 
-from softfinger_env.contact_sheet import characteristic_poses, make_contact_sheet
+from softfinger_env.datagen.contact_sheet import characteristic_poses, make_contact_sheet
 
 
 def test_contact_sheet_has_a_row_per_pose_and_records_the_bends(tmp_path):

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-import softfinger_env.collect as collect_mod
+import softfinger_env.datagen.collect as collect_mod
 from perception.dataset import DatasetError, load_dataset
 from perception.recordings import import_recording, load_calibration
 from perception.train import TrainConfig, train
-from softfinger_env.collect import CollectConfig, collect, frames_per_sequence
-from softfinger_env.recording import write_recording
+from softfinger_env.datagen.collect import CollectConfig, collect, frames_per_sequence
+from softfinger_env.datagen.recording import write_recording
 
 SMALL = CollectConfig(n_samples=40, frame_stride=4, test_fraction=0.25, seed=3)
 

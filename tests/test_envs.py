@@ -274,12 +274,35 @@ def test_vector_envs_run_several_copies():
 
 
 @pytest.mark.parametrize("cls", [SoftFingerReachEnv, SoftFingerTrackEnv])
-def test_class_docstring_specifies_every_keyword(cls):
-    doc = inspect.getdoc(cls)
-    for heading in ("## Action space", "## Observation space", "## Reward", "## Episode end", "## Keywords", "## Version history"):
-        assert heading in doc, heading
-    keywords = set(inspect.signature(softfinger_env.envs.SoftFingerEnv.__init__).parameters) - {"self"}
-    if cls is SoftFingerTrackEnv:
-        keywords.add("trajectory")
-    for kw in keywords:
-        assert f"`{kw}`" in doc, kw
+def test_docstrings_specify_every_section_and_keyword(cls):
+    # The base class's docstring is the shared spec; the task's adds its target and keywords.
+    shared, own = inspect.getdoc(softfinger_env.SoftFingerEnv), inspect.getdoc(cls)
+    for heading in ("## Action space", "## Observation space", "## Reward", "## Episode end", "## Info", "## Keywords"):
+        assert heading in shared, heading
+    for heading in ("## Description", "## Version history"):
+        assert heading in own, heading
+    assert "SoftFingerEnv" in own  # and it says where the rest is
+    for kw in set(inspect.signature(softfinger_env.SoftFingerEnv.__init__).parameters) - {"self"}:
+        assert f"`{kw}`" in shared, kw
+    for kw in set(inspect.signature(cls.__init__).parameters) - {"self", "kwargs"}:
+        if kw not in inspect.signature(softfinger_env.SoftFingerEnv.__init__).parameters:
+            assert f"`{kw}`" in own, kw
+
+
+def test_render_fps_follows_the_control_rate():
+    for hz, fps in ((30.0, 30), (10.0, 10), (50.0, 50)):
+        env = gym.make("SoftFingerReach-v0", control_hz=hz)
+        assert env.unwrapped.metadata["render_fps"] == fps
+        assert env.metadata["render_fps"] == fps
+        env.close()
+    assert softfinger_env.SoftFingerEnv.metadata["render_fps"] == 30  # the class default is untouched
+
+
+def test_action_and_pressure_map_onto_each_other():
+    from softfinger_env.envs import action_to_pressure, pressure_to_action
+
+    np.testing.assert_allclose(action_to_pressure(np.array([-1.0, 0.0, 0.5, 1.0]), 100.0), [0.0, 50.0, 75.0, 100.0])
+    a = pressure_to_action(np.array([0.0, 50.0, 75.0, 100.0]), 100.0)
+    assert a.dtype == np.float32
+    np.testing.assert_allclose(a, [-1.0, 0.0, 0.5, 1.0])
+    assert pressure_to_action(np.array([20.0, 0, 0, 0]), 80.0, dtype=np.float64).dtype == np.float64

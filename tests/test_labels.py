@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-import ast
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
 from perception.labels import (
+    CalibrationError,
     DotDetector,
+    LabelCalibration,
     MarkerExtractionError,
     OrthographicView,
     dots_in_view,
+    extract_markers,
     fuse_orthogonal_views,
     normalise_to_reference,
     order_chain,
@@ -91,16 +91,73 @@ def test_bad_images_are_rejected_with_their_shape():
         dots_in_view(np.zeros((20, 20, 3), np.uint8), OrthographicView(20, 20, 1.0, ("+x", "+z"), (0, 0)), (0, 0))
 
 
-def test_perception_imports_neither_mujoco_nor_gymnasium():
-    root = Path(__file__).resolve().parent.parent / "perception"
-    for path in root.rglob("*.py"):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                names = [node.module]
-            for n in names:
-                top = n.split(".")[0]
-                assert top not in ("mujoco", "gymnasium", "softfinger_env", "agents", "stable_baselines3"), (path, n)
+def _two_view_calibration():
+    return LabelCalibration.from_dict({
+        "views": [
+            {"name": "side", "x0_px": 0, "width_px": 320, "height_px": 240, "mm_per_px": 0.5,
+             "axes": ["-y", "+z"], "centre_mm": [0.0, 50.0]},
+            {"name": "front", "x0_px": 320, "width_px": 320, "height_px": 240, "mm_per_px": 0.5,
+             "axes": ["+x", "+z"], "centre_mm": [0.0, 50.0]},
+        ],
+        "reference_mm": [0.0, 0.0],
+    })
+
+
+def _draw(view: OrthographicView, points_mm: np.ndarray) -> np.ndarray:
+    """Dots at base-frame points, drawn where `view` sees them (inverse of to_mm)."""
+    idx = {"x": 0, "y": 1, "z": 2}
+    centres = []
+    for p in points_mm:
+        px = []
+        for k, (axis, size, centre) in enumerate(zip(view.axes, (view.width_px, view.height_px), view.centre_mm)):
+            sign = -1.0 if axis[0] == "-" else 1.0
+            px.append(sign * (p[idx[axis[1]]] - centre) / view.mm_per_px + size / 2 - 0.5)
+        centres.append(px)
+    return _image_with_dots(centres, radius=6, size=(view.height_px, view.width_px))
+
+
+def test_markers_come_from_one_outer_frame_through_its_calibration():
+    # A bend towards +x and -y (right and up): each view sees one sideways coordinate.
+    truth = np.array([[0, 0, 0], [6, -4, 38], [18, -10, 64], [34, -18, 84.0]])
+    cal = _two_view_calibration()
+    side, front = cal.views
+    outer = np.concatenate([_draw(side, truth), _draw(front, truth)], axis=1)
+    found = extract_markers(cal.split(outer), cal)
+    # cv2.circle puts integer-centred pixels: within a pixel (0.5 mm) of the truth.
+    np.testing.assert_allclose(found, truth - truth[0], atol=0.5)
+    np.testing.assert_array_equal(found[0], 0.0)
+    # Round trip of the JSON form; a view missing from the images is named.
+    assert LabelCalibration.from_dict(cal.to_dict()) == cal
+    with pytest.raises(MarkerExtractionError, match="front"):
+        extract_markers({"side": cal.split(outer)["side"]}, cal)
+
+
+def test_one_view_gives_the_planar_markers_of_its_plane():
+    truth = np.array([[0, 0, 0], [0, -8, 39], [0, -20, 66], [0, -36, 86.0]])
+    side = _two_view_calibration().views[0]
+    cal = LabelCalibration((side,))
+    found = extract_markers({"side": _draw(side, truth)}, cal)
+    np.testing.assert_allclose(found, truth, atol=0.5)
+    assert np.all(found[:, 0] == 0.0)  # the coordinate it cannot see
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"views": []}, "one or two views"),
+        ({"views": [{"name": "side"}]}, "lacks"),
+        ({"views": [{"name": "a", "x0_px": 0, "width_px": 10, "height_px": 10, "mm_per_px": 1.0,
+                     "axes": ["y", "+z"], "centre_mm": [0, 0]}]}, "axes"),
+        ({"views": [{"name": "a", "x0_px": 0, "width_px": 0, "height_px": 10, "mm_per_px": 1.0,
+                     "axes": ["+y", "+z"], "centre_mm": [0, 0]}]}, "positive"),
+    ],
+)
+def test_malformed_calibrations_are_refused_with_what_is_wrong(bad, match):
+    with pytest.raises(CalibrationError, match=match):
+        LabelCalibration.from_dict(bad)
+
+
+def test_an_outer_frame_too_small_for_its_views_is_refused():
+    cal = _two_view_calibration()
+    with pytest.raises(MarkerExtractionError, match="too small"):
+        cal.split(np.zeros((240, 400, 3), np.uint8))

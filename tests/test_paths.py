@@ -10,14 +10,16 @@ import pytest
 
 import softfinger_env  # noqa: F401
 from softfinger_env import FingerSim
-from softfinger_env.envs.targets import (
+from softfinger_env.envs.targets import MovingTarget, sample_reachable_pressure, steady_state
+from softfinger_env.sim.paths import (
     CirclePath,
-    MovingTarget,
+    LissajousPath,
+    RampPath,
     RandomWalkPath,
     SweepPath,
+    cosine_ramp,
     net_to_chambers,
-    sample_reachable_pressure,
-    steady_state,
+    rise_and_fall,
 )
 
 P_MAX = 100.0
@@ -34,6 +36,32 @@ def test_net_command_splits_onto_one_chamber_per_axis_and_clips():
     np.testing.assert_allclose(net_to_chambers(np.array([-1.0, 1.0]), P_MAX), [0.0, 100.0, 100.0, 0.0])
     np.testing.assert_allclose(net_to_chambers(np.array([3.0, -2.0]), 80.0), [80.0, 0.0, 0.0, 80.0])
     np.testing.assert_allclose(net_to_chambers(np.zeros(2), P_MAX), 0.0)
+
+
+def test_cosine_ramps_rise_and_fall_smoothly_and_clamp():
+    assert [rise_and_fall(u) for u in (-1.0, 0.0, 0.5, 1.0, 1.5, 2.0, 3.0)] == pytest.approx([0, 0, 0.5, 1, 0.5, 0, 0], abs=1e-12)
+    assert rise_and_fall(0.25) == pytest.approx(0.5 - 0.5 * math.cos(math.pi / 4), rel=1e-12)
+    assert [cosine_ramp(u) for u in (-1.0, 0.0, 0.5, 1.0, 1.5, 5.0)] == pytest.approx([0, 0, 0.5, 1, 1, 1], abs=1e-12)
+    # Zero slope at the ends: a tiny step moves the level by O(step^2).
+    assert cosine_ramp(1e-4) < 1e-7 and 1 - cosine_ramp(1 - 1e-4) < 1e-7
+
+
+def test_a_ramp_raises_its_chambers_together_and_lowers_them_back():
+    path = RampPath((0, 3), 80.0, ramp_s=1.2)
+    np.testing.assert_allclose(path(0.0), 0.0)
+    np.testing.assert_allclose(path(1.2), [80.0, 0.0, 0.0, 80.0], atol=1e-12)
+    np.testing.assert_allclose(path(0.6), [40.0, 0.0, 0.0, 40.0], atol=1e-12)
+    np.testing.assert_allclose(path(1.8), [40.0, 0.0, 0.0, 40.0], atol=1e-12)
+    np.testing.assert_allclose(path(2.4), 0.0, atol=1e-12)
+    np.testing.assert_allclose(path(9.0), 0.0, atol=1e-12)
+
+
+def test_lissajous_covers_the_square_with_its_drawn_sines():
+    path = LissajousPath(np.random.default_rng(5), P_MAX)
+    assert np.all((0.4 <= path.amp) & (path.amp <= 1.0)) and np.all((0.1 <= path.freq) & (path.freq <= 0.25))
+    for t in (0.0, 1.3, 7.7):
+        expected = path.amp * np.sin(2 * math.pi * path.freq * t + path.phase)
+        np.testing.assert_allclose(_net(path(t)), expected, atol=1e-12)
 
 
 def test_reachable_pressures_cover_the_whole_command_square():

@@ -237,7 +237,7 @@ def test_config_round_trips_through_a_dict():
 
 
 def test_shipped_model_files_match_the_generator():
-    # Regenerate with: python -m softfinger_env.regenerate_model
+    # Regenerate with: python -m softfinger_env.datagen.model_files
     assert (MODEL_DIR / "finger.xml").read_text() == build_finger_xml() + "\n"
     assert (MODEL_DIR / "scene.xml").read_text() == build_scene_xml() + "\n"
 

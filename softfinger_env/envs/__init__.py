@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from .base import OBS_MODES, Push, SoftFingerEnv
-from .reach import SoftFingerReachEnv, SoftFingerTrackEnv
+from .base import OBS_MODES, ObsMode, Push, SoftFingerEnv, action_to_pressure, pressure_to_action
+from .reach import SoftFingerReachEnv
+from .track import TRAJECTORIES, SoftFingerTrackEnv
 
 # Control runs at 0.033 s a step (33 physics steps of 1 ms).
 REACH_STEPS = 91  # 3.0 s
@@ -16,10 +17,21 @@ def register_envs() -> None:
     """Register SoftFingerReach-v0 and SoftFingerTrack-v0 (idempotent)."""
     for env_id, entry, steps in (
         ("SoftFingerReach-v0", "softfinger_env.envs.reach:SoftFingerReachEnv", REACH_STEPS),
-        ("SoftFingerTrack-v0", "softfinger_env.envs.reach:SoftFingerTrackEnv", TRACK_STEPS),
+        ("SoftFingerTrack-v0", "softfinger_env.envs.track:SoftFingerTrackEnv", TRACK_STEPS),
     ):
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry, max_episode_steps=steps)
 
 
-__all__ = ["OBS_MODES", "Push", "SoftFingerEnv", "SoftFingerReachEnv", "SoftFingerTrackEnv", "register_envs"]
+__all__ = [
+    "OBS_MODES",
+    "ObsMode",
+    "Push",
+    "SoftFingerEnv",
+    "SoftFingerReachEnv",
+    "SoftFingerTrackEnv",
+    "TRAJECTORIES",
+    "action_to_pressure",
+    "pressure_to_action",
+    "register_envs",
+]

@@ -1,26 +1,90 @@
 """The base Gymnasium environment: owns the simulated finger, stepping, observations,
-disturbances and rendering. Tasks (Reach, Track) write only their targets."""
+disturbances and rendering. Tasks (`reach.py`, `track.py`) write only their targets.
+
+Its class docstring is the specification every task shares (action, observation,
+reward, episode end, info, keywords); each task's docstring adds its target and its
+own keywords."""
 
 from __future__ import annotations
 
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from perception.curve import bezier_curve
+from perception.labels import MARKER_SCALE_MM
 from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from ..sim.finger import FingerSim, GroundTruth
+from ..sim.finger import SETTLE_S, FingerSim, GroundTruth
 from .targets import BACKBONE_STATIONS, Target
 
-OBS_MODES: tuple[str, ...] = ("state", "image", "boundary")
-MARKER_SCALE_MM = 100.0  # paper Eq. 1 scale coefficient l: markers / finger length
+
+
+def action_to_pressure(action: np.ndarray, max_kpa: float) -> np.ndarray:
+    """Chamber pressure commands (kPa) of an action in [-1, 1]^4: -1 -> 0 kPa, +1 -> max_kpa."""
+    return (np.asarray(action, dtype=np.float64) + 1.0) * 0.5 * max_kpa
+
+
+def pressure_to_action(pressure_kpa: np.ndarray, max_kpa: float, dtype: Any = np.float32) -> np.ndarray:
+    """The action in [-1, 1]^4 that commands `pressure_kpa`; inverse of action_to_pressure."""
+    return (np.asarray(pressure_kpa, dtype=np.float64) / max_kpa * 2.0 - 1.0).astype(dtype)
+
+
+def _markers_entry(markers_mm: np.ndarray) -> np.ndarray:
+    """(3, 3) markers relative to the base marker, mm -> the flat observation entry (Eq. 1 scale)."""
+    return (np.asarray(markers_mm).reshape(-1) / MARKER_SCALE_MM).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ObsMode:
+    """An observation mode: the entries it adds to `target` and `pressure`, as spaces
+    (from the env) and as values (from the env and the step's ground truth)."""
+
+    spaces: Callable[[SoftFingerEnv], dict[str, spaces.Space]]
+    build: Callable[[SoftFingerEnv, GroundTruth], dict[str, np.ndarray]]
+
+
+def _cnn_hw(env: SoftFingerEnv) -> tuple[int, int]:
+    w, h = env.finger_config.embedded_camera.cnn_input_px
+    return h, w
+
+
+def _state_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
+    return {"markers": spaces.Box(-1.2, 1.2, shape=(9,), dtype=np.float32)}
+
+
+def _state_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
+    return {"markers": _markers_entry(gt.markers_mm[1:] - gt.markers_mm[0])}
+
+
+def _image_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
+    return {"image": spaces.Box(0, 255, shape=(*_cnn_hw(env), 3), dtype=np.uint8)}
+
+
+def _image_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
+    return {"image": env.sim.render_embedded_cnn()}
+
+
+def _boundary_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
+    return {"boundary": spaces.Box(0, 255, shape=(*_cnn_hw(env), 1), dtype=np.uint8)}
+
+
+def _boundary_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
+    return {"boundary": (env._boundary.boundary(env.sim.render_embedded_cnn()) * 255)[..., None]}
+
+
+# Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
+OBS_MODES: dict[str, ObsMode] = {
+    "state": ObsMode(_state_spaces, _state_obs),
+    "image": ObsMode(_image_spaces, _image_obs),
+    "boundary": ObsMode(_boundary_spaces, _boundary_obs),
+}
 
 
 @dataclass(frozen=True)
@@ -73,7 +137,97 @@ HUMAN_NEEDS_DISPLAY = (
 
 
 class SoftFingerEnv(gym.Env[dict, np.ndarray]):
-    """Base class; see SoftFingerReachEnv and SoftFingerTrackEnv for the full specification."""
+    """The soft finger under chamber-pressure control: what every task shares.
+
+    Tasks subclass it and set the target (`SoftFingerReachEnv`, `SoftFingerTrackEnv`);
+    this docstring is the shared part of their specification.
+
+    ## Action space
+
+    `Box(-1, 1, (4,), float32)`: the pressure commands of the four chambers, mapped
+    linearly to `[0, P_max]` (`P_max` = 100 kPa by default). Each chamber's measured
+    pressure follows its command through a first-order valve (50 ms).
+
+    | index | chamber | bends the tip towards | command at -1 / +1 |
+    |-------|---------|-----------------------|--------------------|
+    | 0     | up      | base -y               | 0 kPa / P_max      |
+    | 1     | down    | base +y               | 0 kPa / P_max      |
+    | 2     | left    | base -x               | 0 kPa / P_max      |
+    | 3     | right   | base +x               | 0 kPa / P_max      |
+
+    Control runs at `control_hz` (30 Hz, the camera's rate): each step holds the
+    command for `frame_skip` = round(1 / (control_hz * 1 ms)) physics steps
+    (33 -> `control_dt_s` = 0.033 s); `metadata["render_fps"]` is 1 / `control_dt_s`,
+    rounded. `action_to_pressure` and `pressure_to_action` are the mapping.
+
+    ## Observation space
+
+    A `Dict`. Markers are the three moving marker dots (40, 70, 100 mm along the
+    finger) relative to the fixed base marker, in the base frame (x right, y down,
+    z along the finger, as the embedded camera sees it), normalised as in paper
+    Eq. 1 with the scale l = 100 mm (the finger's length), flattened (m1x, m1y, m1z,
+    m2x, ...).
+
+    | key        | modes         | space                               | content                                         | unit      |
+    |------------|---------------|-------------------------------------|-------------------------------------------------|-----------|
+    | `target`   | all           | Box(-1.2, 1.2, (9,), float32)       | target markers                                  | 100 mm    |
+    | `pressure` | all           | Box(0, 1, (4,), float32)            | measured chamber pressures / P_max              | P_max     |
+    | `markers`  | `"state"`     | Box(-1.2, 1.2, (9,), float32)       | true markers (privileged ground truth)          | 100 mm    |
+    | `image`    | `"image"`     | Box(0, 255, (115, 224, 3), uint8)   | embedded camera, the paper's CNN input (crop of the 640x480 frame scaled to 224x115, rendered directly at that size) | RGB |
+    | `boundary` | `"boundary"`  | Box(0, 255, (115, 224, 1), uint8)   | method-B boundary image of that view: 255 on colour-region boundaries, 0 elsewhere | - |
+
+    ## Reward
+
+    `reward = reward_marker + reward_ctrl`, with
+    `reward_marker = -marker_error_mm / reward_scale_mm` (mean distance between the
+    true and target moving markers) and
+    `reward_ctrl = -ctrl_cost_weight * ||a_t - a_{t-1}||^2`. Both terms are in `info`.
+
+    ## Episode end
+
+    Truncation after `max_episode_steps` (registered: Reach 91 steps = 3.0 s, Track
+    303 steps = 10.0 s), left to Gymnasium's TimeLimit. Termination only if
+    `terminate_on_success=True` and `is_success`, or if the physics diverges
+    (`info["physics_diverged"]`).
+
+    ## Info
+
+    | key | content |
+    |-----|---------|
+    | `marker_error_mm` | mean distance of the three moving markers, true vs target |
+    | `tip_error_mm` | distance of the tip marker, true vs target |
+    | `shape_error_mm` | mean distance of true vs target backbone at 20 arc-length stations |
+    | `markers_true_mm` | (3, 3) true markers relative to the base marker, base frame |
+    | `target_markers_mm` | (3, 3) target markers, same frame |
+    | `pressure_kpa` | (4,) measured chamber pressures |
+    | `direction_true` | nearest of up/down/left/right to the tip's sideways displacement from rest; "none" within 0.5 mm of rest |
+    | `bend_angle_deg` | angle between tip tangent and base axis |
+    | `is_success` | `marker_error_mm <= success_threshold_mm` (2 mm) |
+    | `reward_marker`, `reward_ctrl` | reward terms; they sum to the reward |
+    | `physics_diverged` | MuJoCo reported instability (step only) |
+
+    `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in
+    every mode.
+
+    ## Keywords
+
+    | keyword | default | meaning |
+    |---------|---------|---------|
+    | `obs_mode` | `"state"` | a key of `OBS_MODES`: `"state"`, `"image"` or `"boundary"` (see above) |
+    | `control_hz` | 30.0 | control (and camera) rate |
+    | `finger_config` | `FingerConfig()` | the simulated finger (dict or FingerConfig) |
+    | `reward_scale_mm` | 10.0 | marker error giving a reward of -1 |
+    | `ctrl_cost_weight` | 0.0 | weight of the action-change penalty |
+    | `success_threshold_mm` | 2.0 | success when the mean marker error is at most this |
+    | `terminate_on_success` | False | end the episode on success |
+    | `tip_payload_g` | 0.0 | point mass hung at the tip, grams |
+    | `stiffness_scale` | 1.0 | bending stiffness (and damping) relative to nominal |
+    | `push` | None | `Push(force_n=(fx, fy), start_s, duration_s)`: lateral force at the tip, N, base frame |
+    | `lighting` | `"common"` | `"dark"`, `"a_bit_dark"`, `"common"`, `"bright"`, `"random"` (seeded per episode), or a LightingConfig |
+    | `camera_noise_std` | 0.0 | Gaussian sensor noise, 8-bit grey levels |
+    | `render_mode` | None | `"rgb_array"`: outside view with target (orange) and true (cyan) curves, embedded inset; `"human"`: MuJoCo viewer (needs a display) |
+    | `render_size` | (480, 480) | width, height of the rgb_array frame |
+    """
 
     # "human" is offered only where the viewer can open, so checkers exercise what works here.
     metadata = {"render_modes": ["rgb_array", "human"] if _has_display() else ["rgb_array"], "render_fps": 30}
@@ -96,7 +250,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         render_size: tuple[int, int] = (480, 480),
     ) -> None:
         if obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+            raise ValueError(f"obs_mode must be one of {tuple(OBS_MODES)}, got {obs_mode!r}")
         if render_mode == "human" and not _has_display():
             raise RuntimeError(HUMAN_NEEDS_DISPLAY)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -131,22 +285,17 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             s.set_stiffness_scale(self.stiffness_scale)
         self.frame_skip = max(1, int(round(1.0 / (control_hz * self.sim.timestep_s))))
         self.control_dt_s = self.frame_skip * self.sim.timestep_s
+        # Frames come once per control step (as MuJoCo's Gymnasium envs: 1 / dt).
+        self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        obs = {
+        self.observation_space = spaces.Dict({
             "target": spaces.Box(-1.2, 1.2, shape=(9,), dtype=np.float32),
             "pressure": spaces.Box(0.0, 1.0, shape=(4,), dtype=np.float32),
-        }
-        w, h = self.finger_config.embedded_camera.cnn_input_px
-        if obs_mode == "state":
-            obs["markers"] = spaces.Box(-1.2, 1.2, shape=(9,), dtype=np.float32)
-        elif obs_mode == "image":
-            obs["image"] = spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8)
-        elif obs_mode == "boundary":
-            obs["boundary"] = spaces.Box(0, 255, shape=(h, w, 1), dtype=np.uint8)
-        self.observation_space = spaces.Dict(obs)
+            **OBS_MODES[obs_mode].spaces(self),
+        })
 
         self.target: Target | None = None
         self._prev_action = np.zeros(4)
@@ -160,12 +309,18 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         assert self.target is not None
         return self.target
 
+    def _start_at(self, pressure_kpa: np.ndarray) -> None:
+        """Start the episode settled at `pressure_kpa` instead of at rest (for tasks'
+        `_reset_target`); the control cost then counts from that command."""
+        self.sim.settle_at(pressure_kpa, SETTLE_S)
+        self._prev_action = pressure_to_action(pressure_kpa, self.max_kpa, dtype=np.float64)
+
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.sim.reset(seed=int(self.np_random.integers(2**31)))
         self.sim.apply_tip_force([0.0, 0.0, 0.0])
-        self._prev_action = -np.ones(4)  # zero pressure
+        self._prev_action = -np.ones(4)  # zero pressure; _start_at may change both
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
         return self._observation(gt), self._info(gt, self._errors(gt), {})
@@ -177,7 +332,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         if a.shape != (4,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 4 finite numbers in [-1, 1] (up, down, left, right), got {action!r}")
         a = np.clip(a, -1.0, 1.0)
-        self.sim.set_pressure_command((a + 1.0) * 0.5 * self.max_kpa)
+        self.sim.set_pressure_command(action_to_pressure(a, self.max_kpa))
         self._apply_push()
         self.sim.step(self.frame_skip)
         self.target = self._advance_target()
@@ -205,18 +360,11 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     # ------------------------------------------------------------------ observation, reward, info
     def _observation(self, gt: GroundTruth) -> dict[str, np.ndarray]:
         assert self.target is not None
-        obs = {
-            "target": (self.target.markers_mm.reshape(-1) / MARKER_SCALE_MM).astype(np.float32),
+        return {
+            "target": _markers_entry(self.target.markers_mm),
             "pressure": np.clip(gt.pressure_kpa / self.max_kpa, 0.0, 1.0).astype(np.float32),
+            **OBS_MODES[self.obs_mode].build(self, gt),
         }
-        if self.obs_mode == "state":
-            m = gt.markers_mm
-            obs["markers"] = ((m[1:] - m[0]).reshape(-1) / MARKER_SCALE_MM).astype(np.float32)
-        elif self.obs_mode == "image":
-            obs["image"] = self.sim.render_embedded_cnn()
-        elif self.obs_mode == "boundary":
-            obs["boundary"] = (self._boundary.boundary(self.sim.render_embedded_cnn()) * 255)[..., None]
-        return obs
 
     def _errors(self, gt: GroundTruth) -> dict[str, float]:
         assert self.target is not None

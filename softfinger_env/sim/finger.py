@@ -14,21 +14,34 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Mapping, Sequence
+from typing import Literal, Sequence
 
 import mujoco
 import numpy as np
 
-from perception.labels import OrthographicView, dots_in_view, fuse_orthogonal_views
-
 from .config import CHAMBERS, FingerConfig, LightingConfig
 from .derived import DerivedParameters, derive
 from .frames import nearest_direction
-from .mjcf import build_scene_xml
+from .mjcf import LABEL_VIEWS as _LABEL_VIEW_AXES, compile_scene, label_calibration
 from .rendering import EMBEDDED_GROUPS, LABEL_GROUPS, LightingState, OffscreenRenderer, scene_option
 
 LabelView = Literal["side", "front"]
-LABEL_VIEWS: tuple[str, ...] = ("side", "front")
+LABEL_VIEWS: tuple[str, ...] = tuple(_LABEL_VIEW_AXES)
+
+# Holding a pressure for SETTLE_S brings the nominal finger to rest: > 7 periods of the
+# first bending mode (0.2 s) and, with the valve's lag, > 30 of its time constants (50 ms).
+SETTLE_S = 1.5
+# A tip payload adds a slow, nearly neutral sideways mode (gravity's moment cancels part
+# of the bending stiffness): with 20 g the shape still creeps by millimetres after
+# SETTLE_S. `settle_to_rest` therefore holds on until the tip moves less than
+# REST_TOLERANCE_MM within REST_WINDOW_S, for at most MAX_SETTLE_S.
+REST_TOLERANCE_MM = 1e-3
+REST_WINDOW_S = 0.25
+MAX_SETTLE_S = 60.0
+
+
+class SettleError(RuntimeError):
+    """The finger diverged or never came to rest under a held pressure."""
 
 
 @dataclass(frozen=True)
@@ -53,7 +66,7 @@ class FingerSim:
     def __init__(self, config: FingerConfig | None = None) -> None:
         self.config = config or FingerConfig()
         self.params: DerivedParameters = derive(self.config)
-        self.model = mujoco.MjModel.from_xml_string(build_scene_xml(self.config))
+        self.model = compile_scene(self.config)
         self.data = mujoco.MjData(self.model)
         m = self.model
         g = self.config.geometry
@@ -173,15 +186,36 @@ class FingerSim:
             raise ValueError(f"duration_s must be finite and >= 0, got {duration_s!r}")
         self.step(int(round(duration_s / self.timestep_s)))
 
-    def settle_at(self, pressure_kpa: Sequence[float] | np.ndarray, duration_s: float = 1.5, reset_clock: bool = True) -> None:
-        """Hold `pressure_kpa` with the valves already there (no lag) until the finger is at
-        rest: 1.5 s is > 7 periods of the first bending mode. The clock restarts at 0 unless
+    def settle_at(self, pressure_kpa: Sequence[float] | np.ndarray, duration_s: float = SETTLE_S, reset_clock: bool = True) -> None:
+        """Hold `pressure_kpa` with the valves already there (no lag) for `duration_s`
+        (SETTLE_S brings the nominal finger to rest). The clock restarts at 0 unless
         `reset_clock` is False."""
         self.set_pressure_command(pressure_kpa)
         self.data.act[:] = self.data.ctrl
         self.advance(duration_s)
         if reset_clock:
             self.data.time = 0.0
+
+    def settle_to_rest(self, pressure_kpa: Sequence[float] | np.ndarray, min_s: float = SETTLE_S) -> None:
+        """`settle_at` for at least `min_s`, then on until the tip moves less than
+        REST_TOLERANCE_MM in REST_WINDOW_S; the clock restarts at 0. Raises SettleError
+        if the physics diverges or the finger still moves after MAX_SETTLE_S."""
+        self.settle_at(pressure_kpa, min_s, reset_clock=False)
+        tip = self.tip_position_mm()
+        while True:
+            where = (f"at {np.round(np.asarray(pressure_kpa, dtype=float), 2).tolist()} kPa "
+                     f"(payload {self._payload_g} g, stiffness scale {self._stiffness_scale})")
+            if self.has_diverged():
+                raise SettleError(f"the finger diverged while settling {where}")
+            if self.time_s >= MAX_SETTLE_S:
+                raise SettleError(f"the finger still moves after {MAX_SETTLE_S} s {where}: no steady state")
+            self.advance(REST_WINDOW_S)
+            nxt = self.tip_position_mm()
+            moved = float(np.linalg.norm(nxt - tip))
+            tip = nxt
+            if moved < REST_TOLERANCE_MM:
+                break
+        self.data.time = 0.0
 
     def has_diverged(self) -> bool:
         """True once MuJoCo reported instability or the state holds NaN/inf."""
@@ -377,27 +411,15 @@ class FingerSim:
         self._set_lights(embedded=False)
         return self.renderer.render(self.data, self._cam[f"label_{view}"], self._opt_label, lab.width_px, lab.height_px)
 
-    def label_view(self, view: LabelView) -> OrthographicView:
-        """Calibration of a label view: pixel -> base-frame mm (see mjcf.py for the camera poses)."""
-        if view not in LABEL_VIEWS:
-            raise ValueError(f"label view must be one of {LABEL_VIEWS}, got {view!r}")
-        lab = self.config.label_camera
-        axes = ("-y", "+z") if view == "side" else ("+x", "+z")
-        return OrthographicView(lab.width_px, lab.height_px, lab.mm_per_px, axes, (0.0, lab.centre_arclength_mm))
+    def render_labels(self) -> dict[str, np.ndarray]:
+        """Both label views, {"side": image, "front": image}: the outer camera's frame."""
+        return {view: self.render_label(view) for view in LABEL_VIEWS}
 
-    def extract_markers_mm(self, label_images: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
-        """Marker positions (4, 3) found in the label images the paper's way; renders the
-        two views unless `label_images` ({"side": ..., "front": ...}) already holds them."""
-        pts = {}
-        for view in LABEL_VIEWS:
-            image = label_images[view] if label_images is not None else self.render_label(view)
-            pts[view] = dots_in_view(image, self.label_view(view), (0.0, 0.0))
-        side_axes = self.label_view("side").axis_names
-        front_axes = self.label_view("front").axis_names
-        fused = fuse_orthogonal_views(pts["side"], side_axes, pts["front"], front_axes)
-        # Relative to the fixed reference dot (paper Eq. 1 with a scale of 1 mm), which
-        # is the base-frame origin.
-        return fused - fused[0]
+    def label_calibration(self) -> dict[str, object]:
+        """The label views' calibration as data (pixel -> base-frame mm), in the JSON form
+        of `perception.labels.LabelCalibration`, which finds the markers in the images:
+        `extract_markers(sim.render_labels(), sim.label_calibration())`."""
+        return label_calibration(self.config)
 
     def base_to_world(self, points_mm: np.ndarray) -> np.ndarray:
         """World positions (m) of base-frame points given in mm."""
@@ -427,4 +449,4 @@ class FingerSim:
         return self.renderer.draw(width, height)
 
 
-__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS"]
+__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS", "SETTLE_S", "SettleError"]

@@ -1,8 +1,9 @@
 """Builds the finger's MJCF from a FingerConfig: the one place the model is written.
 
 `build_finger_xml(config)` gives the robot-only model (finger, chambers, cameras,
-the endoscope LED); `build_scene_xml(config)` adds the outside world (label-camera
-lights, an overview camera). `python -m softfinger_env.regenerate_model` regenerates the
+the endoscope LED); `build_scene_xml(config)` is the scene that includes it and adds
+the outside world (label-camera lights, an overview camera), as MuJoCo Menagerie's
+model folders do. `python -m softfinger_env.datagen.model_files` regenerates the
 shipped files in ``softfinger_env/models/softfinger/``.
 
 Visibility groups (MuJoCo geom and skin groups), so that each camera draws only
@@ -19,6 +20,7 @@ import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from .config import CHAMBERS, FingerConfig
@@ -43,6 +45,24 @@ OUTER_RGB = (0.92, 0.90, 0.86)
 # The finger base hangs here in the world (m): high enough that a hanging finger clears the origin.
 BASE_WORLD_POS_M = (0.0, 0.0, 0.2)
 LABEL_CAMERA_DISTANCE_M = 0.3
+# The two orthographic label views, in the order an outer frame holds them side by side:
+# the base-frame axes (with sign) along image right and image down, and the camera's
+# xyaxes (image right, image up) in the base frame that make it so.
+LABEL_VIEWS: dict[str, tuple[tuple[str, str], tuple[int, ...]]] = {
+    "side": (("-y", "+z"), (0, -1, 0, 0, 0, -1)),  # looks along -x at the y-z (up/down) plane
+    "front": (("+x", "+z"), (1, 0, 0, 0, 0, -1)),  # looks along -y at the x-z (left/right) plane
+}
+
+
+def label_calibration(config: FingerConfig | None = None) -> dict[str, object]:
+    """The label views' calibration as plain data (perception.labels.LabelCalibration's
+    JSON form): an outer frame holding the views side by side, pixel -> base-frame mm."""
+    lab = (config or FingerConfig()).label_camera
+    views = []
+    for i, (name, (axes, _)) in enumerate(LABEL_VIEWS.items()):
+        views.append({"name": name, "x0_px": i * lab.width_px, "width_px": lab.width_px, "height_px": lab.height_px,
+                      "mm_per_px": lab.mm_per_px, "axes": list(axes), "centre_mm": [0.0, lab.centre_arclength_mm]})
+    return {"views": views, "reference_mm": [0.0, 0.0]}
 
 
 def _fmt(values: object) -> str:
@@ -138,17 +158,54 @@ def _tube_skin(
         )
 
 
+FINGER_FILE = "finger.xml"
+
+
 def build_finger_xml(config: FingerConfig | None = None) -> str:
     """The robot-only MJCF of the finger described by `config`."""
-    return ET.tostring(_build(config or FingerConfig(), scene=False), encoding="unicode")
+    return ET.tostring(_build_finger(config or FingerConfig()), encoding="unicode")
 
 
 def build_scene_xml(config: FingerConfig | None = None) -> str:
-    """The finger plus the outside world: label-camera lights and an overview camera."""
-    return ET.tostring(_build(config or FingerConfig(), scene=True), encoding="unicode")
+    """The scene: `finger.xml` included, plus the outside world (the label views' lights
+    and an overview camera). Compile it with `compile_scene`, or from the model folder."""
+    return ET.tostring(_build_scene(config or FingerConfig()), encoding="unicode")
 
 
-def _build(cfg: FingerConfig, scene: bool) -> ET.Element:
+def compile_scene(config: FingerConfig | None = None) -> mujoco.MjModel:
+    """The scene of `config` as a MuJoCo model, without writing any file."""
+    assets = {FINGER_FILE: build_finger_xml(config).encode()}
+    return mujoco.MjModel.from_xml_string(build_scene_xml(config), assets=assets)
+
+
+def _build_scene(cfg: FingerConfig) -> ET.Element:
+    lab = cfg.label_camera
+    root = ET.Element("mujoco", model="softfinger scene")
+    _sub(root, "include", file=FINGER_FILE)
+    world = _sub(root, "worldbody")
+    base_w = np.asarray(BASE_WORLD_POS_M)
+    rot = quat_to_mat(base_quat(cfg.base_orientation))
+    c, d = lab.centre_arclength_mm * 1e-3, LABEL_CAMERA_DISTANCE_M
+    # Outside light for the label cameras (the LED inside is off for them and vice versa),
+    # shining along each view's line of sight; directions and positions are the base
+    # frame's, turned into the world.
+    for name, pos_b, dir_b, ambient in (("side", (d, 0.0, c), (-1.0, 0.0, 0.0), (0.35, 0.35, 0.35)),
+                                        ("front", (0.0, d, c), (0.0, -1.0, 0.0), (0.0, 0.0, 0.0))):
+        _sub(world, "light", name=f"label_light_{name}", type="directional", pos=base_w + rot @ np.array(pos_b),
+             dir=rot @ np.array(dir_b), castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=ambient,
+             specular=(0, 0, 0))
+    # Overview: from the front-right, slightly above, at the middle of the workspace.
+    centre = base_w + rot @ np.array([0.0, 0.0, 0.05])
+    eye = centre + np.array([0.2, -0.2, 0.08])
+    fwd = (centre - eye) / np.linalg.norm(centre - eye)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    _sub(world, "camera", name="overview", pos=eye, xyaxes=(*right, *np.cross(right, fwd)), fovy=50)
+    ET.indent(root, space="  ")
+    return root
+
+
+def _build_finger(cfg: FingerConfig) -> ET.Element:
     p = derive(cfg)
     g, ch, cam, lab, phys = cfg.geometry, cfg.chambers, cfg.embedded_camera, cfg.label_camera, cfg.physics
     mm = 1e-3
@@ -228,12 +285,11 @@ def _build(cfg: FingerConfig, scene: bool) -> ET.Element:
     # Label cameras: orthographic; fovy is the vertical extent in metres.
     c = lab.centre_arclength_mm * mm
     d = LABEL_CAMERA_DISTANCE_M
-    # side: looks along -x at the y-z (up/down) plane; image right = -y ("up"), image down = +z.
-    _sub(base, "camera", name="label_side", projection="orthographic", fovy=lab.extent_mm * mm,
-         pos=(d, 0.0, c), xyaxes=(0, -1, 0, 0, 0, -1))
-    # front: looks along -y at the x-z (left/right) plane; image right = +x, image down = +z.
-    _sub(base, "camera", name="label_front", projection="orthographic", fovy=lab.extent_mm * mm,
-         pos=(0.0, d, c), xyaxes=(1, 0, 0, 0, 0, -1))
+    # Each looks at the finger from distance d along the axis its image does not show.
+    label_pos = {"side": (d, 0.0, c), "front": (0.0, d, c)}
+    for name, (_, xyaxes) in LABEL_VIEWS.items():
+        _sub(base, "camera", name=f"label_{name}", projection="orthographic", fovy=lab.extent_mm * mm,
+             pos=label_pos[name], xyaxes=xyaxes)
 
     # The clamp that holds the base, behind the reference dot (never in front of it).
     _sub(base, "geom", name="mount", type="cylinder", size=(g.outer_radius_mm * 1.3 * mm, 8 * mm),
@@ -273,21 +329,6 @@ def _build(cfg: FingerConfig, scene: bool) -> ET.Element:
     _sub(tip, "geom", name="outer_cap", type="cylinder", size=(g.outer_radius_mm * mm, wall_mm / 2 * mm),
          pos=(0, 0, seg_m + wall_mm / 2 * mm), material="outer", group=str(GROUP_OUTER))
 
-    if scene:
-        # Outside light for the label cameras (the LED inside is off for them and vice versa).
-        _sub(base, "light", name="label_light_side", type="directional", pos=(d, 0, c), dir=(-1, 0, 0),
-             castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=(0.35, 0.35, 0.35), specular=(0, 0, 0))
-        _sub(base, "light", name="label_light_front", type="directional", pos=(0, d, c), dir=(0, -1, 0),
-             castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=(0, 0, 0), specular=(0, 0, 0))
-        # Overview: from the front-right, slightly above, at the middle of the workspace.
-        base_w = np.asarray(BASE_WORLD_POS_M)
-        centre = base_w + quat_to_mat(base_quat(cfg.base_orientation)) @ np.array([0.0, 0.0, 0.05])
-        eye = centre + np.array([0.2, -0.2, 0.08])
-        fwd = (centre - eye) / np.linalg.norm(centre - eye)
-        right = np.cross(fwd, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        _sub(world, "camera", name="overview", pos=eye, xyaxes=(*right, *np.cross(right, fwd)), fovy=50)
-
     tendon = _sub(root, "tendon")
     # Sum of hinge angles = total bend in each plane. "x": towards +x (right), a
     # rotation about +y; "y": towards +y (down), a rotation about -x.
@@ -322,17 +363,3 @@ def _build(cfg: FingerConfig, scene: bool) -> ET.Element:
 
 
 MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "softfinger"
-
-
-def write_model_files(directory: Path = MODEL_DIR, config: FingerConfig | None = None) -> list[Path]:
-    """Write finger.xml and scene.xml of `config` (default: the paper's finger)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    out = []
-    for fname, text in (("finger.xml", build_finger_xml(config)), ("scene.xml", build_scene_xml(config))):
-        path = directory / fname
-        tmp = path.with_suffix(".xml.tmp")
-        tmp.write_text(text + "\n")
-        tmp.replace(path)
-        out.append(path)
-    return out
-

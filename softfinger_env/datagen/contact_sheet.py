@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .sim.config import CHAMBERS, FingerConfig
-from .sim.finger import FingerSim
+from perception.files import atomic_write_bytes, atomic_write_json, encode_png
 
-SETTLE_S = 1.5  # > 10 valve time constants and ~5 periods of the first bending mode
+from ..sim.config import CHAMBERS, FingerConfig
+from ..sim.finger import SETTLE_S, FingerSim
 
 
 def characteristic_poses(max_kpa: float) -> list[tuple[str, np.ndarray]]:
@@ -80,11 +79,6 @@ def make_contact_sheet(out_dir: str | os.PathLike[str], config: FingerConfig | N
             )
         config_dict = sim.config.to_dict()
     sheet = np.concatenate(rows, axis=0)
-    path = out / "contact_sheet.png"
-    tmp = out / ".contact_sheet.tmp.png"
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {tmp}")
-    os.replace(tmp, path)
-    meta = out / "poses.json"
-    meta.write_text(json.dumps({"poses": records, "config": config_dict}, indent=2))
+    path = atomic_write_bytes(out / "contact_sheet.png", encode_png(sheet))
+    atomic_write_json(out / "poses.json", {"poses": records, "config": config_dict})
     return path

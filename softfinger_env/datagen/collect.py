@@ -12,6 +12,9 @@ has the same mix:
   Lissajous-like curve over the whole workspace, starting from wherever it begins
   (the finger settled there first).
 
+The paths are `softfinger_env.sim.paths`' (`RampPath`, `LissajousPath`), the same family
+the environments' scripted targets use.
+
 Every sequence is seeded from (seed, sequence index), so an interrupted collection
 resumes with exactly the frames it would have made.
 """
@@ -27,13 +30,14 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from perception.dataset import DatasetError, finalize, load_dataset, make_row, row_markers, write_png
+from perception.dataset import DatasetError, finalize, load_dataset, make_row, row_markers
 from perception.directions import direction_class
-from perception.labels import MarkerExtractionError
+from perception.files import write_png
+from perception.labels import LabelCalibration, MarkerExtractionError, extract_markers
 
-from .envs.targets import net_to_chambers
-from .sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from .sim.finger import LABEL_VIEWS, FingerSim
+from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
+from ..sim.finger import SETTLE_S, FingerSim
+from ..sim.paths import LissajousPath, PressurePath, RampPath
 
 KINDS = ("pure", "diagonal", "mixed")
 _ROTATION = ["pure"] * 8 + ["diagonal"] * 3 + ["mixed"] * 9  # 40 / 15 / 45 %
@@ -73,64 +77,39 @@ class CollectConfig:
         return LightingConfig(level=self.lighting)  # type: ignore[arg-type]
 
 
-class _LissajousPath:
-    """net(t) = (a_x sin(2 pi f_x t + p_x), a_y sin(2 pi f_y t + p_y)), split onto the chambers."""
-
-    def __init__(self, rng: np.random.Generator, max_kpa: float) -> None:
-        self.amp = rng.uniform(0.4, 1.0, 2)
-        self.freq = rng.uniform(0.1, 0.25, 2)
-        self.phase = rng.uniform(0.0, 2 * math.pi, 2)
-        self.max_kpa = max_kpa
-
-    def __call__(self, t: float) -> np.ndarray:
-        net = self.amp * np.sin(2 * math.pi * self.freq * t + self.phase)
-        return net_to_chambers(net, self.max_kpa)
-
-
-class _RampPath:
-    def __init__(self, chambers: tuple[int, ...], peak_kpa: float, ramp_s: float) -> None:
-        self.chambers, self.peak, self.ramp_s = chambers, peak_kpa, ramp_s
-
-    def __call__(self, t: float) -> np.ndarray:
-        u = min(max(t / self.ramp_s, 0.0), 2.0)
-        level = 0.5 - 0.5 * math.cos(math.pi * u)  # 0 -> 1 -> 0, smooth
-        p = np.zeros(4)
-        p[list(self.chambers)] = self.peak * level
-        return p
-
-
-def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str, Any, np.random.Generator]:
+def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str, PressurePath, np.random.Generator]:
     """Kind, pressure path and RNG of sequence k."""
     rng = np.random.default_rng([seed, k])
     kind = _ROTATION[k % len(_ROTATION)]
     if kind == "pure":
         n_pure_before = sum(1 for j in range(k) if _ROTATION[j % len(_ROTATION)] == "pure")
-        path: Any = _RampPath((n_pure_before % 4,), rng.uniform(0.7, 1.0) * max_kpa, ramp_s)
+        path: PressurePath = RampPath((n_pure_before % 4,), rng.uniform(0.7, 1.0) * max_kpa, ramp_s)
     elif kind == "diagonal":
         pair = _DIAGONALS[int(rng.integers(4))]
-        path = _RampPath(pair, rng.uniform(0.5, 0.8) * max_kpa, ramp_s)
+        path = RampPath(pair, rng.uniform(0.5, 0.8) * max_kpa, ramp_s)
     else:
-        path = _LissajousPath(rng, max_kpa)
+        path = LissajousPath(rng, max_kpa)
     return kind, path, rng
 
 
 def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, start_index: int) -> Iterator[Sample]:
     """Simulate bending process k and yield its frames, cut at the camera rate."""
     kind, path, rng = sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.ramp_s)
+    calibration = LabelCalibration.from_dict(sim.label_calibration())
     sim.reset(seed=int(rng.integers(2**31)))
     frame_steps = int(round(1.0 / (sim.config.embedded_camera.frame_rate_hz * sim.timestep_s)))
     rest = sim.tip_position_mm()
     p0 = path(0.0)
     if np.any(p0 > 0):  # start settled at the path's first command
-        sim.settle_at(p0)
+        sim.settle_at(p0, SETTLE_S)
     for f in range(n_frames):
         for _ in range(cfg.frame_stride):
             sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))
             sim.step(frame_steps)
         image = sim.render_embedded()
-        labels = {view: sim.render_label(view) for view in LABEL_VIEWS}
+        labels = sim.render_labels()
         try:
-            found = sim.extract_markers_mm(labels)[1:]
+            found = extract_markers(labels, calibration)[1:]
         except MarkerExtractionError:
             found = np.full((3, 3), np.nan)
         gt = sim.markers_mm()

@@ -4,30 +4,23 @@ calibration, for `perception.recordings.import_recording` and its tests."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from perception.dataset import atomic_write_text, row_markers
+from perception.dataset import row_markers
+from perception.files import atomic_write_json
 
+from ..sim.config import FingerConfig
+from ..sim.mjcf import LABEL_VIEWS, label_calibration
 from .collect import CollectConfig, simulate
-from .sim.config import FingerConfig
 
 
 def outer_calibration(finger: FingerConfig | None = None) -> dict:
-    lab = (finger or FingerConfig()).label_camera
-    common = {"width_px": lab.width_px, "height_px": lab.height_px, "mm_per_px": lab.mm_per_px,
-              "centre_mm": [0.0, lab.centre_arclength_mm]}
-    return {
-        "views": [
-            {"name": "side", "x0_px": 0, "axes": ["-y", "+z"], **common},
-            {"name": "front", "x0_px": lab.width_px, "axes": ["+x", "+z"], **common},
-        ],
-        "reference_mm": [0.0, 0.0],
-    }
+    """The outer camera's calibration: the simulator's two label views side by side."""
+    return label_calibration(finger)
 
 
 def write_recording(out_dir: str | Path, n_frames: int = 60, seed: int = 0, fourcc: str = "FFV1", suffix: str = ".avi") -> dict[str, Path]:
@@ -44,7 +37,7 @@ def write_recording(out_dir: str | Path, n_frames: int = 60, seed: int = 0, four
     writers: dict[str, cv2.VideoWriter] = {}
     truth = []
     for s in simulate(cfg):
-        outer = np.concatenate([s.label_images["side"], s.label_images["front"]], axis=1)
+        outer = np.concatenate([s.label_images[view] for view in LABEL_VIEWS], axis=1)  # as outer_calibration
         for key, frame in (("embedded", s.image), ("outer", outer)):
             if key not in writers:
                 writers[key] = cv2.VideoWriter(str(paths[key]), cv2.VideoWriter_fourcc(*fourcc), 30.0,
@@ -55,6 +48,6 @@ def write_recording(out_dir: str | Path, n_frames: int = 60, seed: int = 0, four
         truth.append(row_markers(s.row, "gt").tolist())
     for w in writers.values():
         w.release()
-    atomic_write_text(paths["calibration"], json.dumps(outer_calibration(), indent=2))
-    atomic_write_text(paths["ground_truth"], json.dumps({"markers_mm": truth}))
+    atomic_write_json(paths["calibration"], outer_calibration())
+    atomic_write_json(paths["ground_truth"], {"markers_mm": truth})
     return paths

@@ -6,8 +6,8 @@
     python benchmarks/mutation_score.py --diffs         # also print each survivor's diff
 
 Which modules are mutated, and how, is `[tool.mutmut]` in pyproject.toml: the
-environment's step, observation and reward (`envs/base.py`, `envs/reach.py`), targets
-(`envs/targets.py`), label extraction (`perception/labels.py`), preprocessing
+environment's step, observation and reward (`envs/base.py`, `envs/reach.py`,
+`envs/track.py`), targets and pressure paths (`envs/targets.py`, `sim/paths.py`), label extraction (`perception/labels.py`), preprocessing
 (`perception/preprocess.py`) and the loss (`perception/model.py`). mutmut works in
 `mutants/` (git-ignored) and only runs the tests that reach a mutated function; a second
 run resumes and re-checks only what changed. On 2 cores a full run takes tens of minutes.

@@ -4,8 +4,9 @@
     python benchmarks/planted_bugs.py --only 3 7 # some of them
 
 Each bug is a textual edit of one line in a copy of the repository (the working tree is
-never touched). The copy's tests run with `-x`; a bug counts as caught when pytest
-fails. A bug whose `old` text is no longer in its file is reported as "stale" (the code
+never touched). The unchanged copy's suite must pass first; then each bug's copy runs
+the suite with `-x`, and a bug counts as caught when pytest fails. The first failing
+test is printed beside each bug, so that a catch for the wrong reason shows. A bug whose `old` text is no longer in its file is reported as "stale" (the code
 moved): update the table rather than let it pass silently.
 """
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -59,11 +61,30 @@ BUGS: list[tuple[str, str, str, str]] = [
      "softfinger_env/envs/base.py", 'bool(e["marker_error_mm"] <= self.success_threshold_mm)',
      'bool(e["tip_error_mm"] <= self.success_threshold_mm)'),
     ("method A divides by 256",
-     "perception/preprocess.py", "dtype=np.float32) / 255.0", "dtype=np.float32) / 256.0"),
+     "perception/preprocess.py", "dtype=np.float32) / np.float32(255.0)", "dtype=np.float32) / np.float32(256.0)"),
     ("a random start's control cost counted from zero pressure instead of the start",
      "softfinger_env/envs/base.py", "self._prev_action = pressure_to_action(pressure_kpa, self.max_kpa, dtype=np.float64)",
      "self._prev_action = -np.ones(4)"),
 ]
+
+
+# Top-level folders that are not part of the project (the tests' own tests/data stays).
+_NOT_COPIED = {".git", ".venv", "mutants", "runs", "out", "data"}
+
+
+def _ignore(folder: str, names: list[str]) -> set[str]:
+    skip = {n for n in names if n == "__pycache__" or n.endswith(".egg-info")}
+    if Path(folder).resolve() == ROOT:
+        skip |= _NOT_COPIED & set(names)
+    return skip
+
+
+def run_suite(copy: Path, workers: int) -> tuple[int, list[str]]:
+    """pytest -x in `copy`, importing the copy rather than the installed package."""
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-n", str(workers)]
+    proc = subprocess.run(cmd, cwd=copy, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(copy)})
+    failed = [ln.split(" - ")[0].removeprefix("FAILED ") for ln in proc.stdout.splitlines() if ln.startswith("FAILED")]
+    return proc.returncode, failed
 
 
 def plant(copy: Path, file: str, old: str, new: str) -> bool:
@@ -87,7 +108,12 @@ def main() -> int:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "repo"
-        shutil.copytree(ROOT, base, ignore=shutil.ignore_patterns(".git", ".venv", "mutants", "runs", "out", "data", "__pycache__"))
+        shutil.copytree(ROOT, base, ignore=_ignore)
+        # The unplanted copy must pass, or a "caught" would mean nothing.
+        code, failed = run_suite(base, args.workers)
+        if code != 0:
+            raise SystemExit(f"the suite fails on the unchanged copy ({failed[:3]}); fix that first")
+        print("baseline: the suite passes on the unchanged copy", flush=True)
         for n in chosen:
             what, file, old, new = BUGS[n - 1]
             copy = Path(tmp) / f"bug{n}"
@@ -97,12 +123,8 @@ def main() -> int:
                 print(f"{n:2d} STALE   {what} ({file}: text not found once)", flush=True)
                 continue
             t0 = time.perf_counter()
-            cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-n", str(args.workers)]
-            # The copy must be imported, not the installed package: run from it with it first on the path.
-            proc = subprocess.run(cmd, cwd=copy, capture_output=True, text=True,
-                                  env={**__import__("os").environ, "PYTHONPATH": str(copy)})
-            failed = [ln.split(" - ")[0].removeprefix("FAILED ") for ln in proc.stdout.splitlines() if ln.startswith("FAILED")]
-            caught = proc.returncode != 0
+            code, failed = run_suite(copy, args.workers)
+            caught = code != 0
             results.append({"n": n, "bug": what, "result": "caught" if caught else "MISSED",
                             "first_failing_test": failed[0] if failed else None,
                             "seconds": round(time.perf_counter() - t0, 1)})

@@ -194,6 +194,26 @@ def test_success_is_the_mean_marker_error_against_the_threshold():
     env.close()
 
 
+def test_success_counts_the_mean_of_all_three_markers_not_the_tip_alone():
+    # Half way to a target the tip is further off than the mean: put the threshold
+    # between the two and replay the same episode.
+    def approach(threshold_mm: float) -> dict:
+        env = gym.make("SoftFingerReach-v0", obs_mode="state", success_threshold_mm=threshold_mm)
+        env.reset(seed=0)
+        action = _action_for(env.unwrapped.target.pressure_kpa)
+        for _ in range(4):
+            _, _, _, _, info = env.step(action)
+        env.close()
+        return info
+
+    probe = approach(2.0)
+    assert probe["tip_error_mm"] > probe["marker_error_mm"] + 0.5, probe
+    threshold = 0.5 * (probe["tip_error_mm"] + probe["marker_error_mm"])
+    info = approach(threshold)
+    assert info["marker_error_mm"] <= threshold < info["tip_error_mm"]
+    assert info["is_success"] is True
+
+
 def _orange(frame: np.ndarray) -> np.ndarray:
     r, g, b = (frame[..., k].astype(int) for k in range(3))
     return (r > 180) & (g > 60) & (g < 190) & (b < 80)

@@ -161,3 +161,54 @@ def test_an_outer_frame_too_small_for_its_views_is_refused():
     cal = _two_view_calibration()
     with pytest.raises(MarkerExtractionError, match="too small"):
         cal.split(np.zeros((240, 400, 3), np.uint8))
+
+
+def test_chain_order_minimises_the_path_length_not_its_squares():
+    # Found by search: here the shortest path (0-1-2-3, 80.0 mm) is not the path of
+    # least squared lengths (0-2-1-3), so a chain that minimised the wrong measure fails.
+    pts = np.array([[28.0, 49.0], [21.0, 42.0], [4.0, 44.0], [47.0, 13.0]])
+    assert order_chain(pts, 0).tolist() == [0, 1, 2, 3]
+    assert order_chain(np.arange(16, dtype=float).reshape(8, 2), 0).tolist() == list(range(8))
+    with pytest.raises(ValueError, match="at most 8 dots, got 9"):
+        order_chain(np.zeros((9, 2)), 0)
+
+
+def test_fusion_takes_z_from_the_view_that_sees_the_bend_when_the_views_disagree():
+    # A bend towards +x: the front view (x, z) sees it; the side view (y, z) sees a
+    # straight line and, here, its z readings are off by 2 mm for one dot (beyond the
+    # 1.5 mm the views may differ by), so they are matched by nearest z instead.
+    truth = np.array([[0, 0, 0], [10, 0, 38], [30, 0, 62], [55, 0, 76.0]])
+    front = truth[:, [0, 2]]
+    side = np.array([[0, 0], [0.2, 38], [0.4, 64.0], [0.6, 76]])
+    out = fuse_orthogonal_views(side, ("y", "z"), front, ("x", "z"))
+    np.testing.assert_allclose(out[:, 2], truth[:, 2])  # z from the front view, not averaged
+    np.testing.assert_allclose(out[:, 0], truth[:, 0])
+    np.testing.assert_allclose(out[:, 1], side[:, 0])  # each dot takes its nearest-z partner's y
+    # Exactly 1.5 mm apart is already a disagreement.
+    side_edge = np.array([[0, 0], [0.2, 39.5], [0.4, 62.0], [0.6, 76]])
+    np.testing.assert_allclose(fuse_orthogonal_views(side_edge, ("y", "z"), front, ("x", "z"))[:, 2], truth[:, 2])
+    # Within 1.5 mm the views agree and z is their mean.
+    side_close = np.array([[0, 0], [0.2, 39.0], [0.4, 62.0], [0.6, 76]])
+    np.testing.assert_allclose(fuse_orthogonal_views(side_close, ("y", "z"), front, ("x", "z"))[1, 2], 38.5)
+
+
+def test_fusion_matches_a_hidden_dot_to_its_nearest_partner_along_the_finger():
+    # A diagonal bend seen complete in the side view; the front view lost a dot behind
+    # another (the 70 and 100 mm dots share x here), so it has three.
+    truth = np.array([[0, 0, 0], [5, -20, 36], [12, -40, 55], [12, -60, 62.0]])
+    side = truth[:, [1, 2]]
+    front = np.array([[0, 0], [5, 36], [12, 58.5]])
+    out = fuse_orthogonal_views(side, ("y", "z"), front, ("x", "z"))
+    np.testing.assert_allclose(out[:, 1:], truth[:, 1:])
+    np.testing.assert_allclose(out[:, 0], [0, 5, 12, 12])
+
+
+@pytest.mark.parametrize(
+    "side_axes, front_axes, match",
+    [(("y", "x"), ("x", "z"), "side view must give"), (("y", "z"), ("z", "z"), "front view must give"),
+     (("y", "z"), ("y", "z"), "x and y between them")],
+)
+def test_fusion_refuses_views_that_do_not_share_z_or_miss_an_axis(side_axes, front_axes, match):
+    pts = np.array([[0, 0], [0, 40], [0, 70], [0, 100.0]])
+    with pytest.raises(ValueError, match=match):
+        fuse_orthogonal_views(pts, side_axes, pts, front_axes)

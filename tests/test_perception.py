@@ -204,3 +204,10 @@ def test_onnx_export_gives_torchs_outputs_in_onnx_runtime(tmp_path, sim):
     np.testing.assert_allclose(ort_logits, logits.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ort_markers, markers.numpy(), rtol=1e-4, atol=1e-5)
     assert np.ptp(ort_markers, axis=0).max() > 0  # different frames, different outputs
+
+
+def test_loss_weights_take_zero_but_refuse_negative_or_missing_weights():
+    assert LossWeights(beta=(0.0, 0.5, 1.0), lam=0.0).beta == (0.0, 0.5, 1.0)  # zero switches a term off
+    for beta, lam in (((1.0, 1.0), 1.0), ((1.0, -0.1, 1.0), 1.0), ((1.0, 1.0, 1.0), -1.0), ((1.0, 1.0, 1.0, 1.0), 1.0)):
+        with pytest.raises(ValueError, match="three beta >= 0 and lambda >= 0"):
+            LossWeights(beta=beta, lam=lam)

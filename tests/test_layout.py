@@ -102,8 +102,9 @@ def test_the_readme_has_python_blocks():
 
 
 @pytest.mark.parametrize("index", range(len(_python_blocks())))
-def test_every_python_block_of_the_readme_runs_as_written(index, tmp_path):
+def test_every_python_block_of_the_readme_runs_as_written(index):
+    # From the repository root, where a reader of the README runs them.
     code = _python_blocks()[index]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, f"README python block {index} failed:\n{code}\n{proc.stderr[-3000:]}"

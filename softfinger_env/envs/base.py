@@ -22,6 +22,7 @@ from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import SETTLE_S, FingerSim, GroundTruth
+from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
 from .targets import BACKBONE_STATIONS, Target
 
 
@@ -44,10 +45,12 @@ def _markers_entry(markers_mm: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class ObsMode:
     """An observation mode: the entries it adds to `target` and `pressure`, as spaces
-    (from the env) and as values (from the env and the step's ground truth)."""
+    (from the env) and as values (from the env and the step's ground truth), and the
+    entries it adds to `info` (after `build`, from the env and the ground truth)."""
 
     spaces: Callable[[SoftFingerEnv], dict[str, spaces.Space]]
     build: Callable[[SoftFingerEnv, GroundTruth], dict[str, np.ndarray]]
+    info: Callable[[SoftFingerEnv, GroundTruth], dict[str, Any]] | None = None
 
 
 def _cnn_hw(env: SoftFingerEnv) -> tuple[int, int]:
@@ -79,11 +82,28 @@ def _boundary_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
     return {"boundary": (env._boundary.boundary(env.sim.render_embedded_cnn()) * 255)[..., None]}
 
 
+def _perception_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
+    return perception_spaces()
+
+
+def _perception_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
+    assert env._perceiver is not None
+    markers, probs = env._perceiver(env.sim.render_embedded_cnn()[None])
+    env._perceived = (markers[0], probs[0])
+    return Perceiver.observation(markers[0], probs[0])
+
+
+def _perception_info(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, Any]:
+    assert env._perceived is not None
+    return Perceiver.info(*env._perceived, gt.markers_mm[1:] - gt.markers_mm[0])
+
+
 # Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
 OBS_MODES: dict[str, ObsMode] = {
     "state": ObsMode(_state_spaces, _state_obs),
     "image": ObsMode(_image_spaces, _image_obs),
     "boundary": ObsMode(_boundary_spaces, _boundary_obs),
+    "perception": ObsMode(_perception_spaces, _perception_obs, _perception_info),
 }
 
 
@@ -175,6 +195,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `markers`  | `"state"`     | Box(-1.2, 1.2, (9,), float32)       | true markers (privileged ground truth)          | 100 mm    |
     | `image`    | `"image"`     | Box(0, 255, (115, 224, 3), uint8)   | embedded camera, the paper's CNN input (crop of the 640x480 frame scaled to 224x115, rendered directly at that size) | RGB |
     | `boundary` | `"boundary"`  | Box(0, 255, (115, 224, 1), uint8)   | method-B boundary image of that view: 255 on colour-region boundaries, 0 elsewhere | - |
+    | `markers`  | `"perception"` | Box(-1.2, 1.2, (9,), float32)      | the CNN's markers from that view (`perception_model`), same key, scale and frame as `"state"` | 100 mm |
+    | `direction_probs` | `"perception"` | Box(0, 1, (4,), float32)    | the CNN's softmax over up, down, left, right (paper Eq. 2) | - |
 
     ## Reward
 
@@ -205,6 +227,9 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `is_success` | `marker_error_mm <= success_threshold_mm` (2 mm) |
     | `reward_marker`, `reward_ctrl` | reward terms; they sum to the reward |
     | `physics_diverged` | MuJoCo reported instability (step only) |
+    | `markers_pred_mm` | (3, 3) the CNN's markers, as `markers_true_mm` (`"perception"` only) |
+    | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
+    | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
 
     `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in
     every mode.
@@ -213,7 +238,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
 
     | keyword | default | meaning |
     |---------|---------|---------|
-    | `obs_mode` | `"state"` | a key of `OBS_MODES`: `"state"`, `"image"` or `"boundary"` (see above) |
+    | `obs_mode` | `"state"` | a key of `OBS_MODES`: `"state"`, `"image"`, `"boundary"` or `"perception"` (see above) |
     | `control_hz` | 30.0 | control (and camera) rate |
     | `finger_config` | `FingerConfig()` | the simulated finger (dict or FingerConfig) |
     | `reward_scale_mm` | 10.0 | marker error giving a reward of -1 |
@@ -227,6 +252,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `camera_noise_std` | 0.0 | Gaussian sensor noise, 8-bit grey levels |
     | `render_mode` | None | `"rgb_array"`: outside view with target (orange) and true (cyan) curves, embedded inset; `"human"`: MuJoCo viewer (needs a display) |
     | `render_size` | (480, 480) | width, height of the rgb_array frame |
+    | `perception_model` | `"default-B"` | `"perception"` mode's CNN: a shipped name, a model.pt or a training run folder |
+    | `perception_threads` | 1 | torch threads for that CNN's forward pass (0: torch's default) |
     """
 
     # "human" is offered only where the viewer can open, so checkers exercise what works here.
@@ -248,6 +275,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         camera_noise_std: float = 0.0,
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
+        perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
+        perception_threads: int = 1,
     ) -> None:
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {tuple(OBS_MODES)}, got {obs_mode!r}")
@@ -289,6 +318,9 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
+        # The CNN is loaded only where it is used.
+        self._perceiver = Perceiver(perception_model, perception_threads) if obs_mode == "perception" else None
+        self._perceived: tuple[np.ndarray, np.ndarray] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({
@@ -323,7 +355,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._prev_action = -np.ones(4)  # zero pressure; _start_at may change both
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
-        return self._observation(gt), self._info(gt, self._errors(gt), {})
+        obs = self._observation(gt)
+        return obs, self._info(gt, self._errors(gt), {})
 
     def step(self, action: np.ndarray):
         if self.target is None:
@@ -341,13 +374,14 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         terms = self._reward_terms(errors, a)
         self._prev_action = a
         reward = float(sum(terms.values()))
+        obs = self._observation(gt)
         info = self._info(gt, errors, terms)
         diverged = self.sim.has_diverged()
         info["physics_diverged"] = diverged
         terminated = bool(diverged or (self.terminate_on_success and info["is_success"]))
         if self.render_mode == "human":
             self.render()
-        return self._observation(gt), reward, terminated, False, info
+        return obs, reward, terminated, False, info
 
     def _apply_push(self) -> None:
         if self.push is None:
@@ -393,6 +427,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             "bend_angle_deg": math.degrees(gt.bend_angle_rad),
             "is_success": bool(e["marker_error_mm"] <= self.success_threshold_mm),
             **terms,
+            **(mode.info(self, gt) if (mode := OBS_MODES[self.obs_mode]).info else {}),
         }
 
     # ------------------------------------------------------------------ rendering

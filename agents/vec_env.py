@@ -1,0 +1,93 @@
+"""Stable-Baselines3 vector environments observed through the CNN, batched.
+
+    from agents.vec_env import make_perceived_sb3_vec
+    venv = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=8, seed=0)   # SubprocVecEnv workers
+    model = SAC("MultiInputPolicy", venv)
+
+Workers render (`obs_mode="image"`) and step the physics; `VecPerceived` runs the CNN
+once per step over all their frames in this process, under `torch.inference_mode()`,
+and gives exactly the observations and infos of `obs_mode="perception"` (including
+each `terminal_observation`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
+
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
+
+
+class VecPerceived(VecEnvWrapper):
+    """An SB3 `VecEnv` of softfinger envs in `obs_mode="image"`, observed through the CNN."""
+
+    def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
+                 perception_threads: int = 0) -> None:
+        single = venv.observation_space
+        if not (isinstance(single, spaces.Dict) and "image" in single.spaces):
+            raise ValueError(
+                "VecPerceived needs envs with obs_mode='image' (they render, the wrapper perceives); "
+                f"got an observation space with keys {list(getattr(single, 'spaces', {}))}"
+            )
+        self.perceiver = Perceiver(perception_model, perception_threads)
+        keep = {k: v for k, v in single.spaces.items() if k != "image"}
+        super().__init__(venv, observation_space=spaces.Dict({**keep, **perception_spaces()}))
+
+    def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        markers, probs = self.perceiver(obs["image"])
+        out = {k: v for k, v in obs.items() if k != "image"}
+        out.update(Perceiver.observation(markers, probs))
+        return out, markers, probs
+
+    def reset(self) -> dict[str, np.ndarray]:
+        obs, _, _ = self._perceive(self.venv.reset())
+        return obs
+
+    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        obs, markers, probs = self._perceive(obs)
+        for i, info in enumerate(infos):
+            if "markers_true_mm" in info and not dones[i]:
+                info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"]))
+        # After an episode ends, obs is the next episode's first; the info belongs to the
+        # last step, whose frame is terminal_observation["image"]: perceive those together.
+        ended = [i for i in range(len(infos)) if dones[i] and "terminal_observation" in infos[i]]
+        if ended:
+            last = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
+            last_obs, last_markers, last_probs = self._perceive(last)
+            for j, i in enumerate(ended):
+                infos[i]["terminal_observation"] = {k: v[j] for k, v in last_obs.items()}
+                if "markers_true_mm" in infos[i]:
+                    infos[i].update(Perceiver.info(last_markers[j], last_probs[j], infos[i]["markers_true_mm"]))
+        return obs, rewards, dones, infos
+
+
+def make_perceived_sb3_vec(
+    env_id: str,
+    n_envs: int,
+    seed: int | None = None,
+    vec_env_cls: type[VecEnv] = SubprocVecEnv,
+    perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
+    perception_threads: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+) -> VecPerceived:
+    """SB3's `make_vec_env` of `n_envs` rendering softfinger envs, wrapped in `VecPerceived`.
+    Subprocess workers start by "forkserver" (a fork of a process that has rendered would
+    inherit its GL context) and import softfinger_env through the "module:id" form."""
+    env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in ("perception_model", "perception_threads")}
+    if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
+        raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
+    env_kwargs["obs_mode"] = "image"
+    vec_env_kwargs = dict(vec_env_kwargs or {})
+    if vec_env_cls is SubprocVecEnv:
+        vec_env_kwargs.setdefault("start_method", "forkserver")
+    full_id = env_id if ":" in env_id else f"softfinger_env:{env_id}"
+    venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
+                        env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs)
+    return VecPerceived(venv, perception_model, perception_threads)

@@ -1,0 +1,181 @@
+"""The perceived observation: the embedded camera's CNN view passed through the trained
+perception (`perception.inference.BendingPerception`), the same object that reads
+real frames.
+
+- `Perceiver` runs the CNN on a batch of frames and turns its output into observation
+  entries (`markers` with exactly the key, scaling and frame of `obs_mode="state"`,
+  and `direction_probs`) and info entries (`markers_pred_mm`, `direction_pred`,
+  `perception_error_mm`).
+- `obs_mode="perception"` uses it inside each environment, one frame a step.
+- `PerceivedVectorEnv` wraps a Gymnasium vector env whose sub-envs render
+  (`obs_mode="image"`) and runs the CNN once per step over all their frames in the
+  main process; `make_perceived_vec` builds one. `agents.vec_env.VecPerceived` is the
+  same for Stable-Baselines3's `VecEnv`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+from typing import Any, Iterator
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import VectorEnv, VectorWrapper
+from gymnasium.vector.utils import batch_space
+
+from perception.directions import DIRECTIONS
+from perception.inference import BendingPerception, resolve_weights
+from perception.labels import MARKER_SCALE_MM
+
+DEFAULT_PERCEPTION_MODEL = "default-B"
+PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm")
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str) -> BendingPerception:
+    # One copy per process however many environments use it: inference has no state.
+    return BendingPerception.load(path)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run with `n` torch threads (0: leave torch's setting), restoring it afterwards."""
+    before = torch.get_num_threads()
+    if n and n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n and n != before:
+            torch.set_num_threads(before)
+
+
+def perception_spaces() -> dict[str, spaces.Space]:
+    """The entries the perceived observation adds to `target` and `pressure`."""
+    return {
+        "markers": spaces.Box(-1.2, 1.2, shape=(9,), dtype=np.float32),
+        "direction_probs": spaces.Box(0.0, 1.0, shape=(len(DIRECTIONS),), dtype=np.float32),
+    }
+
+
+class Perceiver:
+    """The trained CNN as an observation: `model` is a shipped name ("default-A",
+    "default-B"), a model.pt or a training run folder; `num_threads` torch threads
+    for its forward pass (0: torch's default)."""
+
+    def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 1) -> None:
+        if not (isinstance(num_threads, (int, np.integer)) and num_threads >= 0):
+            raise ValueError(f"perception_threads must be an integer >= 0 (0: torch's default), got {num_threads!r}")
+        self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
+        self.num_threads = int(num_threads)
+        meta = self.model.metadata
+        self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
+
+    @property
+    def model(self) -> BendingPerception:
+        return _load(self.path)
+
+    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Markers (N, 3, 3) mm and direction probabilities (N, 4) of a batch of CNN views
+        (N, 115, 224, 3) uint8 (or full 640x480 frames)."""
+        m = self.model
+        with _torch_threads(self.num_threads):
+            probs, markers = m.forward(m.preprocess(np.asarray(images)))
+        return markers.astype(np.float64), probs.astype(np.float32)
+
+    @staticmethod
+    def observation(markers_mm: np.ndarray, probs: np.ndarray) -> dict[str, np.ndarray]:
+        """Observation entries of one prediction ((3, 3), (4,)) or a batch ((N, 3, 3), (N, 4))."""
+        lead = markers_mm.shape[:-2]
+        return {
+            "markers": (markers_mm.reshape(*lead, 9) / MARKER_SCALE_MM).astype(np.float32),
+            "direction_probs": np.asarray(probs, dtype=np.float32).copy(),
+        }
+
+    @staticmethod
+    def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray) -> dict[str, Any]:
+        """Info entries of one prediction, measured against the true markers (3, 3) mm."""
+        return {
+            "markers_pred_mm": np.array(markers_mm, dtype=np.float64),
+            "direction_pred": DIRECTIONS[int(np.argmax(probs))],
+            "perception_error_mm": float(np.linalg.norm(markers_mm - markers_true_mm, axis=-1).mean()),
+        }
+
+
+class PerceivedVectorEnv(VectorWrapper):
+    """A Gymnasium vector env of softfinger sub-envs in `obs_mode="image"`, observed
+    through the CNN: one batched forward per step for all sub-envs, in this process.
+
+    Observations and infos are those of `obs_mode="perception"`, batched (infos carry
+    Gymnasium's `_key` masks); `image` is dropped. Build one with `make_perceived_vec`.
+    """
+
+    def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
+                 perception_threads: int = 0) -> None:
+        super().__init__(env)
+        single = env.single_observation_space
+        if not (isinstance(single, spaces.Dict) and "image" in single.spaces):
+            raise ValueError(
+                "PerceivedVectorEnv needs sub-envs with obs_mode='image' (they render, the wrapper perceives); "
+                f"got an observation space with keys {list(getattr(single, 'spaces', {}))}"
+            )
+        self.perceiver = Perceiver(perception_model, perception_threads)
+        if tuple(single["image"].shape[:2]) != self.perceiver.input_hw:
+            raise ValueError(f"the sub-envs render {single['image'].shape[:2]} images, the model reads {self.perceiver.input_hw}")
+        keep = {k: v for k, v in single.spaces.items() if k != "image"}
+        self.single_observation_space = spaces.Dict({**keep, **perception_spaces()})
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+
+    def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        markers, probs = self.perceiver(obs["image"])
+        out = {k: v for k, v in obs.items() if k != "image"}
+        out.update(Perceiver.observation(markers, probs))
+        info = dict(info)
+        true = info.get("markers_true_mm")
+        info["markers_pred_mm"] = markers
+        info["direction_pred"] = np.array([DIRECTIONS[i] for i in probs.argmax(axis=1)], dtype=object)
+        if true is not None:
+            info["perception_error_mm"] = np.linalg.norm(markers - np.asarray(true, dtype=np.float64), axis=-1).mean(axis=1)
+        for key in PERCEPTION_INFO_KEYS:
+            if key in info:
+                info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+        return out, info
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._perceive(obs, info)
+
+    def step(self, actions: np.ndarray):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        obs, info = self._perceive(obs, info)
+        return obs, reward, terminated, truncated, info
+
+
+def make_perceived_vec(
+    env_id: str,
+    num_envs: int,
+    vectorization_mode: str = "async",
+    perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
+    perception_threads: int = 0,
+    vector_kwargs: dict[str, Any] | None = None,
+    **env_kwargs: Any,
+) -> PerceivedVectorEnv:
+    """`gym.make_vec` of `num_envs` sub-envs that render, wrapped so that the CNN runs
+    once per step over all of them. Async workers start by "forkserver": a fork of a
+    process that has rendered would inherit its GL context."""
+    if "obs_mode" in env_kwargs and env_kwargs["obs_mode"] not in ("perception", "image"):
+        raise ValueError(f"make_perceived_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
+    env_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("obs_mode", "perception_model", "perception_threads")}
+    vector_kwargs = dict(vector_kwargs or {})
+    if vectorization_mode == "async":
+        vector_kwargs.setdefault("context", "forkserver")
+    venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
+                        vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
+    return PerceivedVectorEnv(venv, perception_model, perception_threads)
+
+
+__all__ = ["DEFAULT_PERCEPTION_MODEL", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]

@@ -1,0 +1,160 @@
+"""The perceived observation: the CNN in the loop, in one environment and batched across
+Gymnasium and Stable-Baselines3 vector environments."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import softfinger_env  # noqa: F401
+from perception.checkpoint import CheckpointError
+from perception.inference import BendingPerception
+from softfinger_env.envs.perceived import Perceiver, make_perceived_vec
+
+ACTIONS = np.random.default_rng(0).uniform(-1, 1, (12, 4)).astype(np.float32)
+
+
+def _single_rollout(env_id: str, seed: int, n: int, **kw):
+    env = gym.make(env_id, obs_mode="perception", **kw)
+    obs, info = env.reset(seed=seed)
+    out = [(obs, info)]
+    for a in ACTIONS[:n]:
+        obs, _, _, _, info = env.step(a)
+        out.append((obs, info))
+    env.close()
+    return out
+
+
+@pytest.mark.parametrize("env_id", ["SoftFingerReach-v0", "SoftFingerTrack-v0"])
+def test_perception_mode_passes_both_checkers_without_warnings(env_id):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id, obs_mode="perception")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        sb3_check_env(env.unwrapped)
+    env.close()
+    assert [str(w.message) for w in caught] == []
+
+
+def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_modes_scaling():
+    env = gym.make("SoftFingerReach-v0", obs_mode="perception")
+    env.reset(seed=1)
+    model = BendingPerception.load("default-B")
+    for a in ACTIONS[:6]:
+        obs, _, _, _, info = env.step(a)
+        pred = model.predict(env.unwrapped.sim.render_embedded_cnn())
+        np.testing.assert_allclose(obs["markers"], pred.markers_mm.ravel() / 100.0, atol=1e-6)
+        np.testing.assert_allclose(obs["direction_probs"], pred.probabilities, atol=1e-6)
+        np.testing.assert_allclose(info["markers_pred_mm"], pred.markers_mm, atol=1e-4)
+        assert info["direction_pred"] == pred.direction
+        err = np.linalg.norm(info["markers_pred_mm"] - info["markers_true_mm"], axis=1).mean()
+        assert info["perception_error_mm"] == pytest.approx(err, abs=1e-9)
+    # Same key, scale and frame as the state mode: at rest (well inside the model's
+    # training distribution) the two observations agree to a fraction of a millimetre.
+    p_obs, _ = env.reset(seed=2)
+    state = gym.make("SoftFingerReach-v0", obs_mode="state")
+    s_obs, _ = state.reset(seed=2)
+    np.testing.assert_allclose(p_obs["markers"], s_obs["markers"], atol=0.005)  # 0.5 mm
+    np.testing.assert_array_equal(p_obs["target"], s_obs["target"])
+    assert set(obs) == {"target", "pressure", "markers", "direction_probs"}
+    env.close()
+    state.close()
+
+
+def test_perception_mode_is_deterministic_and_a_bad_model_is_named():
+    a, b = _single_rollout("SoftFingerTrack-v0", 3, 5), _single_rollout("SoftFingerTrack-v0", 3, 5)
+    for (oa, ia), (ob, ib) in zip(a, b):
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+        assert ia["perception_error_mm"] == ib["perception_error_mm"]
+    with pytest.raises(CheckpointError, match="no-such-model"):
+        gym.make("SoftFingerReach-v0", obs_mode="perception", perception_model="no-such-model")
+    with pytest.raises(ValueError, match="perception_threads"):
+        Perceiver("default-B", num_threads=-1)
+
+
+class _Counting:
+    def __init__(self, inner: Perceiver) -> None:
+        self.inner, self.calls, self.sizes = inner, 0, []
+
+    def __call__(self, images):
+        self.calls += 1
+        self.sizes.append(len(images))
+        return self.inner(images)
+
+
+def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_env():
+    seeds = [11, 12, 13]
+    venv = make_perceived_vec("SoftFingerTrack-v0", num_envs=3, vectorization_mode="sync", trajectory="circle")
+    counter = _Counting(venv.perceiver)
+    venv.perceiver = counter
+    assert venv.single_observation_space == gym.make("SoftFingerTrack-v0", obs_mode="perception").observation_space
+    obs, info = venv.reset(seed=seeds)
+    batched = [(obs, info)]
+    for a in ACTIONS[:5]:
+        obs, _, _, _, info = venv.step(np.stack([a] * 3))
+        batched.append((obs, info))
+    venv.close()
+    assert counter.calls == 6 and counter.sizes == [3] * 6
+    for i, seed in enumerate(seeds):
+        single = _single_rollout("SoftFingerTrack-v0", seed, 5, trajectory="circle")
+        for (vo, vi), (so, si) in zip(batched, single):
+            for k in so:
+                np.testing.assert_allclose(vo[k][i], so[k], atol=1e-5, err_msg=k)
+            assert vi["direction_pred"][i] == si["direction_pred"]
+            assert vi["perception_error_mm"][i] == pytest.approx(si["perception_error_mm"], abs=1e-3)
+            assert vi["_perception_error_mm"][i]
+
+
+def test_async_gymnasium_workers_render_and_the_main_process_perceives():
+    venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2)  # async, forkserver workers
+    obs, info = venv.reset(seed=[0, 1])
+    obs, reward, *_ , info = venv.step(np.zeros((2, 4), np.float32))
+    assert obs["markers"].shape == (2, 9) and obs["direction_probs"].shape == (2, 4) and reward.shape == (2,)
+    assert np.all(info["perception_error_mm"] < 5.0)
+    venv.close()
+    with pytest.raises(ValueError, match="obs_mode"):
+        make_perceived_vec("SoftFingerReach-v0", num_envs=1, obs_mode="state")
+
+
+def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_trains():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.vec_env import make_perceived_sb3_vec
+
+    venv = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=2, seed=5, vec_env_cls=DummyVecEnv)
+    obs = venv.reset()
+    single = gym.make("SoftFingerReach-v0", obs_mode="perception")
+    s_obs, _ = single.reset(seed=5)  # make_vec_env seeds env i with seed + i
+    for k in s_obs:
+        np.testing.assert_allclose(obs[k][0], s_obs[k], atol=1e-5, err_msg=k)
+    steps = 0
+    while True:
+        obs, _, dones, infos = venv.step(np.zeros((2, 4), np.float32))
+        s_obs, _, _, trunc, s_info = single.step(np.zeros(4, np.float32))
+        steps += 1
+        if dones[0]:
+            break
+        np.testing.assert_allclose(obs["markers"][0], s_obs["markers"], atol=1e-5)
+        assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
+    assert steps == 91 and trunc
+    last = infos[0]["terminal_observation"]
+    assert set(last) == {"target", "pressure", "markers", "direction_probs"}
+    np.testing.assert_allclose(last["markers"], s_obs["markers"], atol=1e-5)
+    assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
+    venv.close()
+    single.close()
+
+    sub = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=2, seed=0)  # SubprocVecEnv, forkserver
+    model = PPO("MultiInputPolicy", sub, n_steps=32, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(64)
+    action, _ = model.predict(sub.reset(), deterministic=True)
+    assert action.shape == (2, 4)
+    sub.close()

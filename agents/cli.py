@@ -4,6 +4,7 @@
     softfinger collect --out data/default [--n-samples 2200] [--lighting common] [--seed 0]
     softfinger train-perception --data data/default --method B --out runs/default-B [--labels ground_truth]
     softfinger eval-perception --weights default-B [--n 600]
+    softfinger eval-perception --rollouts --randomize --out runs/eval   # the states the environments visit
     softfinger export-onnx --weights default-B --out default-B.onnx
     softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json --out data/real
     softfinger reproduce-weights --out runs/reproduce-weights   # collect + train both shipped models
@@ -45,16 +46,32 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     import softfinger_env  # noqa: F401
-    from agents.perception_eval import evaluate, latency, simulate_test_frames
+    from agents.perception_eval import evaluate, evaluate_rollouts, latency, plot_heatmap, rollout_frames, simulate_test_frames
+    from perception.files import atomic_write_json
     from perception.inference import BendingPerception
 
-    frames = simulate_test_frames(args.n, args.seed, args.lighting)
-    out = {}
-    for w in args.weights:
-        model = BendingPerception.load(w)
-        out[w] = evaluate(model, frames=frames, seed=args.seed, lighting=args.lighting)
-        out[w]["latency"] = latency(model, frames[0])
-    print(json.dumps(out, indent=2))
+    out: dict[str, object] = {}
+    if args.rollouts:
+        # The distribution controllers make: env rollouts, nominal or randomised.
+        frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True)
+        for w in args.weights:
+            out[w] = evaluate_rollouts(BendingPerception.load(w), frames)
+            out[w]["rollouts"] = {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
+                                  "lighting": args.lighting, "frames": int(len(frames.images))}
+            if args.out:
+                png = Path(args.out) / f"heatmap_{Path(str(w)).name}.png"
+                plot_heatmap(out[w], png)
+                out[w]["heatmap_png"] = str(png)
+    else:
+        frames = simulate_test_frames(args.n, args.seed, args.lighting)
+        for w in args.weights:
+            model = BendingPerception.load(w)
+            out[w] = evaluate(model, frames=frames, seed=args.seed, lighting=args.lighting)
+            out[w]["latency"] = latency(model, frames[0])
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        print(f"wrote {atomic_write_json(Path(args.out) / 'eval_perception.json', out)}", file=sys.stderr)
     return 0
 
 
@@ -121,6 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=600)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
+    p.add_argument("--rollouts", action="store_true",
+                   help="evaluate on environment rollouts (random steps, random walks, feedforward reaches) instead of "
+                        "the collection's bending processes; adds a heat map of tip error over the command square")
+    p.add_argument("--episodes", type=int, default=10, help="--rollouts: episodes per rollout policy (default: %(default)s)")
+    p.add_argument("--randomize", action="store_true", help="--rollouts: per-episode payload, stiffness, pushes and light")
+    p.add_argument("--out", default=None, help="folder for eval_perception.json (and heat maps with --rollouts)")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("export-onnx", help="export a perception CNN to ONNX")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import replace
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -119,3 +119,178 @@ def latency(model: BendingPerception, images: np.ndarray, repeats: int = 200, ba
         "batch_size": len(batch),
         "batched_threads": threads,
     }
+
+
+# ---------------------------------------------------------------- rollouts: the frames users' controllers make
+ROLLOUT_POLICIES = ("random_steps", "random_walk", "reach_feedforward")
+HEATMAP_BINS = 8  # cells per axis of the command square [-1, 1]^2
+
+
+@dataclass
+class RolloutFrames:
+    """CNN views from environment rollouts, with what was true when each was taken."""
+
+    images: np.ndarray  # (N, 115, 224, 3) uint8
+    markers_mm: np.ndarray  # (N, 3, 3) true markers, base frame
+    net_command: np.ndarray  # (N, 2) measured pressures as a net command (x right, y down) / P_max
+    policy: np.ndarray  # (N,) str
+    lighting: np.ndarray  # (N,) str: the level in effect
+
+
+def _policy_actions(policy: str, env: Any, rng: np.random.Generator, steps: int) -> Iterator[np.ndarray]:
+    """Actions of the scripted rollout policies (each a way controllers drive the finger)."""
+    from softfinger_env.envs import pressure_to_action
+
+    u = env.unwrapped
+    if policy == "random_steps":
+        # Steps between random commands held 5-15 steps: valve and bending transients,
+        # the whole square including its full-pressure corners, opposing chambers together.
+        a = np.zeros(4, np.float32)
+        hold = 0
+        for _ in range(steps):
+            if hold == 0:
+                corner = rng.random() < 0.3
+                a = (rng.choice([-1.0, 1.0], 4) if corner else rng.uniform(-1, 1, 4)).astype(np.float32)
+                hold = int(rng.integers(5, 16))
+            hold -= 1
+            yield a
+    elif policy == "random_walk":
+        for _ in range(steps):  # follow the Track target's own pressures (feedforward)
+            yield pressure_to_action(u._moving.path(u.sim.time_s), u.max_kpa)
+    elif policy == "reach_feedforward":
+        for _ in range(steps):
+            yield pressure_to_action(u.target.pressure_kpa, u.max_kpa)
+    else:
+        raise ValueError(f"rollout policy must be one of {ROLLOUT_POLICIES}, got {policy!r}")
+
+
+def rollout_frames(
+    n_episodes: int = 4,
+    seed: int = EVAL_SEED,
+    randomize: bool = False,
+    lighting: str = "common",
+    policies: tuple[str, ...] = ROLLOUT_POLICIES,
+    frame_stride: int = 2,
+    progress: bool = False,
+) -> RolloutFrames:
+    """Frames of `n_episodes` rollouts per policy (Reach for random steps and feedforward,
+    Track's random walk), every `frame_stride`-th step, nominal or randomised."""
+    import gymnasium as gym
+
+    import softfinger_env  # noqa: F401
+
+    if not (isinstance(n_episodes, int) and n_episodes > 0 and isinstance(frame_stride, int) and frame_stride > 0):
+        raise ValueError(f"n_episodes and frame_stride must be positive integers, got {n_episodes!r}, {frame_stride!r}")
+    images, markers, nets, names, lights = [], [], [], [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_episodes * len(policies), unit="episode", desc="rollouts")
+    for p_i, policy in enumerate(policies):
+        env_id, kw = ("SoftFingerTrack-v0", {"trajectory": "random_walk"}) if policy == "random_walk" else ("SoftFingerReach-v0", {})
+        env = gym.make(env_id, obs_mode="image", lighting=lighting, randomize=randomize, **kw)
+        steps = env.spec.max_episode_steps
+        for ep in range(n_episodes):
+            ep_seed = seed + 1000 * p_i + ep
+            obs, info = env.reset(seed=ep_seed)
+            rng = np.random.default_rng(ep_seed)
+            for t, action in enumerate(_policy_actions(policy, env, rng, steps)):
+                obs, _, terminated, truncated, info = env.step(action)
+                if t % frame_stride == 0:
+                    p = info["pressure_kpa"] / env.unwrapped.max_kpa
+                    images.append(obs["image"])
+                    markers.append(info["markers_true_mm"])
+                    nets.append((p[3] - p[2], p[1] - p[0]))
+                    names.append(policy)
+                    lights.append(info["randomization"]["lighting"]["level"] if "randomization" in info else lighting)
+                if terminated or truncated:
+                    break
+            if bar is not None:
+                bar.update(1)
+        env.close()
+    if bar is not None:
+        bar.close()
+    return RolloutFrames(np.stack(images), np.array(markers), np.array(nets), np.array(names), np.array(lights))
+
+
+def _stats(err: np.ndarray) -> dict[str, Any]:
+    """Mean, p95 and max of (N, 3) per-marker errors, overall and per marker."""
+    if len(err) == 0:
+        return {"n": 0}
+    return {
+        "n": int(len(err)),
+        "mean_mm": float(err.mean()),
+        "p95_mm": float(np.percentile(err, 95)),
+        "max_mm": float(err.max()),
+        "tip_mean_mm": float(err[:, 2].mean()),
+        "tip_p95_mm": float(np.percentile(err[:, 2], 95)),
+        "per_marker": {f"{s} mm": {"mean": float(err[:, i].mean()), "p95": float(np.percentile(err[:, i], 95)),
+                                  "max": float(err[:, i].max())} for i, s in enumerate((40, 70, 100))},
+    }
+
+
+def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64) -> dict[str, Any]:
+    """Marker errors on rollout frames: overall, per policy, per lighting level, and the
+    tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
+    pred = []
+    for s in range(0, len(frames.images), batch_size):
+        pred.append(model.forward(model.preprocess(frames.images[s : s + batch_size]))[1])
+    err = np.linalg.norm(np.concatenate(pred) - frames.markers_mm, axis=-1)
+    edges = np.linspace(-1.0, 1.0, HEATMAP_BINS + 1)
+    ix = np.clip(np.digitize(frames.net_command[:, 0], edges) - 1, 0, HEATMAP_BINS - 1)
+    iy = np.clip(np.digitize(frames.net_command[:, 1], edges) - 1, 0, HEATMAP_BINS - 1)
+    grid = np.full((HEATMAP_BINS, HEATMAP_BINS), np.nan)
+    count = np.zeros((HEATMAP_BINS, HEATMAP_BINS), dtype=int)
+    for y in range(HEATMAP_BINS):
+        for x in range(HEATMAP_BINS):
+            sel = (ix == x) & (iy == y)
+            count[y, x] = int(sel.sum())
+            if sel.any():
+                grid[y, x] = float(err[sel, 2].mean())
+    return {
+        "method": model.method,
+        "overall": _stats(err),
+        "per_policy": {p: _stats(err[frames.policy == p]) for p in dict.fromkeys(frames.policy.tolist())},
+        "per_lighting": {lv: _stats(err[frames.lighting == lv]) for lv in dict.fromkeys(frames.lighting.tolist())},
+        "heatmap": {
+            "what": "tip marker error mean (mm) per cell of the net command (x = (right - left) / P_max, "
+                    "y = (down - up) / P_max); rows y from -1 (up) to +1 (down)",
+            "edges": edges.tolist(),
+            "tip_error_mean_mm": [[None if np.isnan(v) else round(float(v), 4) for v in row] for row in grid],
+            "frames": count.tolist(),
+            "worst_cell_mm": float(np.nanmax(grid)),
+        },
+    }
+
+
+def plot_heatmap(result: dict[str, Any], path: Any, title: str = "") -> None:
+    """The command-square heat map of `evaluate_rollouts` as a PNG."""
+    import io as _io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from perception.files import atomic_write_bytes
+
+    h = result["heatmap"]
+    grid = np.array([[np.nan if v is None else v for v in row] for row in h["tip_error_mean_mm"]], dtype=float)
+    fig, ax = plt.subplots(figsize=(5.2, 4.4))
+    im = ax.imshow(grid, origin="upper", extent=(-1, 1, 1, -1), cmap="magma", vmin=0.0)
+    for y in range(grid.shape[0]):
+        for x in range(grid.shape[1]):
+            if not np.isnan(grid[y, x]):
+                cx, cy = -1 + (x + 0.5) * 2 / grid.shape[1], -1 + (y + 0.5) * 2 / grid.shape[0]
+                ax.text(cx, cy, f"{grid[y, x]:.1f}", ha="center", va="center", fontsize=7,
+                        color="white" if grid[y, x] < 0.6 * np.nanmax(grid) else "black")
+    ax.set_xlabel("net command x = (right - left) / P_max")
+    ax.set_ylabel("net command y = (down - up) / P_max")
+    ax.set_title(title or f"method {result['method']}: tip error (mm) over the command square", fontsize=9)
+    fig.colorbar(im, ax=ax, label="tip marker error, mean (mm)")
+    fig.tight_layout()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

@@ -158,3 +158,22 @@ def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_
     action, _ = model.predict(sub.reset(), deterministic=True)
     assert action.shape == (2, 4)
     sub.close()
+
+
+def test_rollout_evaluation_measures_the_states_controllers_visit(tmp_path):
+    from agents.perception_eval import ROLLOUT_POLICIES, evaluate_rollouts, plot_heatmap, rollout_frames
+
+    frames = rollout_frames(1, seed=7, randomize=True, frame_stride=6)
+    n = len(frames.images)
+    assert set(frames.policy) == set(ROLLOUT_POLICIES) and n == len(frames.markers_mm) == len(frames.net_command)
+    assert np.abs(frames.net_command).max() <= 1.0 + 1e-9 and len(set(frames.lighting)) >= 2
+    model = BendingPerception.load("default-B")
+    result = evaluate_rollouts(model, frames)
+    pred = model.predict(frames.images).markers_mm
+    err = np.linalg.norm(pred - frames.markers_mm, axis=-1)
+    assert result["overall"]["mean_mm"] == pytest.approx(err.mean(), rel=1e-5)
+    assert result["overall"]["max_mm"] == pytest.approx(err.max(), rel=1e-5)
+    assert sum(map(sum, result["heatmap"]["frames"])) == n
+    assert sum(v["n"] for v in result["per_policy"].values()) == n
+    plot_heatmap(result, tmp_path / "h.png")
+    assert (tmp_path / "h.png").stat().st_size > 5000

@@ -7,6 +7,7 @@ own keywords."""
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from perception.preprocess import MethodB
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import SETTLE_S, FingerSim, GroundTruth
 from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
+from .randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
 
 
@@ -230,6 +232,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `markers_pred_mm` | (3, 3) the CNN's markers, as `markers_true_mm` (`"perception"` only) |
     | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
+    | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 
     `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in
     every mode.
@@ -254,6 +257,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `render_size` | (480, 480) | width, height of the rgb_array frame |
     | `perception_model` | `"default-B"` | `"perception"` mode's CNN: a shipped name, a model.pt or a training run folder |
     | `perception_threads` | 1 | torch threads for that CNN's forward pass (0: torch's default) |
+    | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale`, `push` and `lighting`; drawn values in `info["randomization"]` |
     """
 
     # "human" is offered only where the viewer can open, so checkers exercise what works here.
@@ -277,6 +281,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         render_size: tuple[int, int] = (480, 480),
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
         perception_threads: int = 1,
+        randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {tuple(OBS_MODES)}, got {obs_mode!r}")
@@ -306,6 +311,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.tip_payload_g = float(tip_payload_g)
         self.stiffness_scale = float(stiffness_scale)
         self.push = Push.parse(push)
+        self.randomization = Randomization.parse(randomize)
+        self._drawn: dict[str, Any] | None = None
 
         self.sim = FingerSim(self.finger_config)
         self.shadow = FingerSim(self.finger_config.replace(lighting=LightingConfig()))
@@ -352,6 +359,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         super().reset(seed=seed)
         self.sim.reset(seed=int(self.np_random.integers(2**31)))
         self.sim.apply_tip_force([0.0, 0.0, 0.0])
+        if self.randomization is not None:
+            self._randomize()
         self._prev_action = -np.ones(4)  # zero pressure; _start_at may change both
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
@@ -382,6 +391,21 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, False, info
+
+    def _randomize(self) -> None:
+        """Draw this episode's disturbances (from the episode's seed) and apply them."""
+        assert self.randomization is not None
+        drawn = self.randomization.draw(self.np_random)
+        for s in (self.sim, self.shadow):
+            s.set_tip_payload(drawn["tip_payload_g"])
+            s.set_stiffness_scale(drawn["stiffness_scale"])
+        self.push = Push.parse(drawn["push"])
+        if drawn["lighting_level"] is not None:
+            self.sim.set_lighting(self.randomization.lighting_config(drawn["lighting_level"], self.finger_config.lighting.noise_std))
+        light = self.sim.lighting
+        drawn["lighting"] = {"level": light.level, "led_scale": light.led_scale, "ambient": light.ambient,
+                             "color_temperature_k": light.color_temperature_k, "noise_std": light.noise_std}
+        self._drawn = drawn
 
     def _apply_push(self) -> None:
         if self.push is None:
@@ -428,6 +452,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             "is_success": bool(e["marker_error_mm"] <= self.success_threshold_mm),
             **terms,
             **(mode.info(self, gt) if (mode := OBS_MODES[self.obs_mode]).info else {}),
+            **({"randomization": copy.deepcopy(self._drawn)} if self._drawn is not None else {}),
         }
 
     # ------------------------------------------------------------------ rendering

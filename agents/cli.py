@@ -30,7 +30,7 @@ def _collect(args: argparse.Namespace) -> int:
     from softfinger_env.datagen.collect import CollectConfig, collect
 
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
-                        lighting=args.lighting, save_label_images=args.save_label_images)
+                        lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode)
     print(f"dataset complete: {collect(args.out, cfg)}")
     return 0
 
@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
     p.add_argument("--save-label-images", action="store_true", help="also store the outer label views")
+    p.add_argument("--mode", choices=["paper", "loop"], default="paper",
+                   help="paper: the paper's bending processes; loop: what controllers make the finger do, with "
+                        "steps, walks, disturbances and every lighting level (default: %(default)s)")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")

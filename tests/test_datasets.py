@@ -154,3 +154,20 @@ def test_frame_folders_work_and_mismatched_recordings_are_refused(tmp_path):
     with pytest.raises(DatasetError, match="outer recording has more frames"):
         import_recording(tmp_path / "embedded_frames", tmp_path / "outer_frames",
                          load_calibration(paths["calibration"]), tmp_path / "ds")
+
+
+def test_loop_collection_records_the_states_controllers_visit(tmp_path):
+    cfg = CollectConfig(mode="loop", n_samples=90, seed=2, test_fraction=0.2)
+    assert cfg.frame_stride == 2 and frames_per_sequence(cfg) == 45
+    ds = load_dataset(collect(tmp_path / "loop", cfg, progress=False))
+    assert ds.info["collect_config"]["mode"] == "loop" and len(ds) == 90
+    assert all(str(v).startswith("loop:") for v in ds.lighting)
+    p = ds.pressure_kpa
+    net = np.c_[p[:, 3] - p[:, 2], p[:, 1] - p[:, 0]] / 100.0
+    assert np.abs(net).max() > 0.9  # out to the edge of the command square
+    err = np.linalg.norm(ds.markers_label_mm - ds.markers_gt_mm, axis=-1)
+    assert np.isfinite(err).all() and np.median(err) < 0.05
+    # The paper's mode is untouched by the loop mode's existence.
+    assert CollectConfig().frame_stride == 4 and CollectConfig().mode == "paper"
+    with pytest.raises(ValueError, match="mode"):
+        CollectConfig(mode="robot")

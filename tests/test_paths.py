@@ -16,6 +16,7 @@ from softfinger_env.sim.paths import (
     LissajousPath,
     RampPath,
     RandomWalkPath,
+    StepPath,
     SweepPath,
     cosine_ramp,
     net_to_chambers,
@@ -145,3 +146,17 @@ def test_a_moving_target_that_starts_bent_starts_settled_there():
     after = moving.advance(33).markers_mm
     np.testing.assert_allclose(after, before, atol=0.01)  # holding the same command: it stays
     shadow.close()
+
+
+def test_step_commands_hold_each_value_and_reach_the_corners_and_opposing_pairs():
+    path = StepPath(np.random.default_rng(4), P_MAX)
+    holds = np.diff(np.r_[0.0, path.switch_s])
+    assert holds.min() >= 0.15 - 1e-12 and holds.max() <= 0.6 + 1e-12
+    t0, t1 = path.switch_s[2], path.switch_s[3]
+    np.testing.assert_array_equal(path(t0 + 1e-6), path(t1 - 1e-6))  # constant within a hold
+    assert not np.array_equal(path(t0 - 1e-6), path(t0 + 1e-6))  # and a step at the switch
+    cmds = path.commands
+    assert cmds.min() >= 0.0 and cmds.max() <= P_MAX
+    nets = np.array([_net(c) for c in cmds])
+    assert (np.abs(nets).max(axis=1) == 1.0).mean() > 0.2  # full-pressure edges and corners
+    assert ((cmds[:, UP] > 20) & (cmds[:, DOWN] > 20)).any()  # opposing chambers together

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import softfinger_env  # noqa: F401
-from softfinger_env.envs.randomization import Randomization
+from softfinger_env.sim.randomization import Randomization
 
 
 def test_randomisation_is_off_by_default_and_follows_the_seed_when_on():

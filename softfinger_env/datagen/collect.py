@@ -37,29 +37,52 @@ from perception.labels import LabelCalibration, MarkerExtractionError, extract_m
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import SETTLE_S, FingerSim
-from ..sim.paths import LissajousPath, PressurePath, RampPath
+from ..sim.paths import LissajousPath, PressurePath, RampPath, RandomWalkPath, StepPath, net_to_chambers
+from ..sim.randomization import Randomization
 
 KINDS = ("pure", "diagonal", "mixed")
 _ROTATION = ["pure"] * 8 + ["diagonal"] * 3 + ["mixed"] * 9  # 40 / 15 / 45 %
 _DIAGONALS = ((0, 2), (0, 3), (1, 2), (1, 3))  # up-left, up-right, down-left, down-right
+# Mode "loop": what controllers make the finger do, under the disturbances they meet.
+LOOP_KINDS = ("steps", "walk", "reach")
+_LOOP_ROTATION = ["steps"] * 5 + ["walk"] * 3 + ["reach"] * 2  # 50 / 30 / 20 %
+MODES = ("paper", "loop")
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What to record. Defaults follow the paper: 2,200 samples, 10 % held out."""
+    """What to record. Defaults follow the paper: 2,200 samples, 10 % held out.
+
+    `mode="paper"` records the paper's bending processes (module docstring). `mode="loop"`
+    records what controllers make the finger do, for the perception in the loop: 3 s
+    sequences of random step commands (the whole command square, its full-pressure
+    corners, opposing chambers together), fast random walks and step-and-hold reaches,
+    each under its own disturbances drawn from `softfinger_env.sim.randomization`'s
+    defaults (payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every
+    lighting level with LED, ambient, colour temperature and sensor noise drawn).
+    """
 
     n_samples: int = 2200
     test_fraction: float = 0.1
     seed: int = 0
-    lighting: str = "common"  # a level, or "random": LED, ambient, colour temperature, noise per sequence
-    # Keep every 4th 30 Hz frame of a bending process: 18 frames per process, 122 processes
-    # in 2,200 samples; fewer, nearly identical neighbours and more distinct bends than
-    # keeping every frame, for the same number of samples.
-    frame_stride: int = 4
+    lighting: str = "common"  # paper mode: a level, or "random": LED, ambient, colour temperature, noise per sequence
+    # Paper mode keeps every 4th 30 Hz frame of a bending process: 18 frames per process,
+    # 122 processes in 2,200 samples; fewer, nearly identical neighbours and more distinct
+    # bends than keeping every frame, for the same number of samples. Loop mode keeps
+    # every 2nd, so that transients (the valve's 50 ms, the 0.2 s bending mode) are seen.
+    frame_stride: int | None = None
     ramp_s: float = 1.2  # a pure or diagonal ramp rises for ramp_s, then falls for ramp_s
     save_label_images: bool = False
+    mode: str = "paper"
+    sequence_s: float = 3.0  # loop mode: length of a sequence
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.frame_stride is None:
+            object.__setattr__(self, "frame_stride", 4 if self.mode == "paper" else 2)
+        if not (self.sequence_s > 0 and math.isfinite(self.sequence_s)):
+            raise ValueError(f"sequence_s must be > 0, got {self.sequence_s!r}")
         if not (isinstance(self.n_samples, int) and self.n_samples > 0):
             raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
         if not (0.0 <= self.test_fraction < 1.0):
@@ -92,19 +115,59 @@ def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str
     return kind, path, rng
 
 
+def loop_sequence_plan(k: int, seed: int, max_kpa: float) -> tuple[str, PressurePath, np.random.Generator, dict[str, Any]]:
+    """Kind, pressure path, RNG and disturbances of loop-mode sequence k."""
+    rng = np.random.default_rng([seed, k, 1])  # the trailing 1 keeps loop draws apart from paper ones
+    kind = _LOOP_ROTATION[k % len(_LOOP_ROTATION)]
+    if kind == "steps":
+        path: PressurePath = StepPath(rng, max_kpa)
+    elif kind == "walk":
+        path = RandomWalkPath(rng, max_kpa, speed=0.6)  # faster than Track's 0.25
+    else:
+        command = rng.uniform(0.0, max_kpa, 4) if rng.random() < 0.3 else net_to_chambers(rng.uniform(-1, 1, 2), max_kpa)
+        path = _Hold(command)
+    return kind, path, rng, Randomization().draw(rng)
+
+
+class _Hold:
+    def __init__(self, command: np.ndarray) -> None:
+        self.command = command
+
+    def __call__(self, t: float) -> np.ndarray:
+        return self.command.copy()
+
+
+def _apply_disturbances(sim: FingerSim, drawn: dict[str, Any] | None) -> None:
+    """Payload, stiffness and light of a loop sequence (nominal for paper sequences)."""
+    sim.set_tip_payload(0.0 if drawn is None else drawn["tip_payload_g"])
+    sim.set_stiffness_scale(1.0 if drawn is None else drawn["stiffness_scale"])
+    if drawn is not None and drawn["lighting_level"] is not None:
+        sim.set_lighting(Randomization().lighting_config(drawn["lighting_level"], 0.0))
+
+
 def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, start_index: int) -> Iterator[Sample]:
     """Simulate bending process k and yield its frames, cut at the camera rate."""
-    kind, path, rng = sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.ramp_s)
+    drawn: dict[str, Any] | None = None
+    if cfg.mode == "loop":
+        kind, path, rng, drawn = loop_sequence_plan(k, cfg.seed, sim.max_pressure_kpa)
+    else:
+        kind, path, rng = sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.ramp_s)
     calibration = LabelCalibration.from_dict(sim.label_calibration())
     sim.reset(seed=int(rng.integers(2**31)))
+    if cfg.mode == "loop" or sim.tip_payload_g or sim.stiffness_scale != 1.0:
+        _apply_disturbances(sim, drawn)
+    push = drawn["push"] if drawn is not None else None
     frame_steps = int(round(1.0 / (sim.config.embedded_camera.frame_rate_hz * sim.timestep_s)))
     rest = sim.tip_position_mm()
     p0 = path(0.0)
-    if np.any(p0 > 0):  # start settled at the path's first command
+    if cfg.mode == "paper" and np.any(p0 > 0):  # start settled at the path's first command
         sim.settle_at(p0, SETTLE_S)
     for f in range(n_frames):
         for _ in range(cfg.frame_stride):
             sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))
+            if push is not None:
+                on = push["start_s"] <= sim.time_s < push["start_s"] + push["duration_s"]
+                sim.apply_tip_force([*push["force_n"], 0.0] if on else [0.0, 0.0, 0.0])
             sim.step(frame_steps)
         image = sim.render_embedded()
         labels = sim.render_labels()
@@ -122,7 +185,8 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
             markers_gt_mm=gt[1:] - gt[0],
             markers_label_mm=found,
             pressure_kpa=sim.pressure_kpa(),
-            lighting=cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}",
+            lighting=f"loop:{sim.lighting.level}" if cfg.mode == "loop" else (
+                cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}"),
         )
         yield Sample(image, labels if cfg.save_label_images else None, row, kind)
 
@@ -147,7 +211,8 @@ def simulate(cfg: CollectConfig | None = None, finger: FingerConfig | None = Non
 
 
 def frames_per_sequence(cfg: CollectConfig, frame_rate_hz: float = 30.0) -> int:
-    return max(1, int(round(2 * cfg.ramp_s * frame_rate_hz / cfg.frame_stride)))
+    seconds = 2 * cfg.ramp_s if cfg.mode == "paper" else cfg.sequence_s
+    return max(1, int(round(seconds * frame_rate_hz / cfg.frame_stride)))
 
 
 def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: FingerConfig | None = None, progress: bool = True) -> Path:

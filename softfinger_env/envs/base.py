@@ -24,7 +24,7 @@ from perception.preprocess import MethodB
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import SETTLE_S, FingerSim, GroundTruth
 from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
-from .randomization import Randomization
+from ..sim.randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
 
 

@@ -1,11 +1,12 @@
-"""Per-episode domain randomisation of the environments (`randomize=` keyword).
+"""Domain randomisation of the simulated finger: the disturbances a controller meets.
 
-Off by default. When on, every `reset(seed=...)` draws, from the episode's seed, a tip
-payload, a stiffness scale, possibly a lateral push, and the light in the chamber;
-the controlled finger and the shadow finger that makes the target get the same
-payload and stiffness (so targets stay reachable), and the drawn values are in
-`info["randomization"]`. The nominal task is solved by a lookup table with no
-feedback; under randomisation only a closed loop succeeds.
+One `Randomization` is drawn per episode by the environments (`randomize=` keyword:
+every `reset(seed=...)` draws a tip payload, a stiffness scale, possibly a lateral
+push, and the light in the chamber; the controlled finger and the shadow finger that
+makes the target get the same payload and stiffness, so targets stay reachable; the
+drawn values are in `info["randomization"]`) and per sequence by the loop dataset
+collection (`softfinger_env.datagen.collect`, mode "loop"). The nominal task is solved
+by a lookup table with no feedback; under randomisation only a closed loop succeeds.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..sim.config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
+from .config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
 
 
 def _check_range(name: str, r: tuple[float, float], low: float, high: float = math.inf) -> None:

@@ -48,6 +48,9 @@ class TrainConfig:
     net: NetConfig = field(default_factory=NetConfig)
     seed: int = 0
     num_threads: int = 0  # 0: torch's default
+    # Train on the first `train_subset` training samples only (None: all): for measuring
+    # error against dataset size on one dataset.
+    train_subset: int | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -62,6 +65,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if not (self.learning_rate > 0 and self.weight_decay >= 0):
             raise ValueError(f"learning_rate must be > 0 and weight_decay >= 0, got {self.learning_rate!r}, {self.weight_decay!r}")
+        if self.train_subset is not None and not (isinstance(self.train_subset, int) and self.train_subset > 0):
+            raise ValueError(f"train_subset must be a positive integer or None, got {self.train_subset!r}")
         want = 3 if self.method == "A" else 1
         if self.net.in_channels != want:
             object.__setattr__(self, "net", NetConfig(**{**asdict(self.net), "in_channels": want}))
@@ -158,6 +163,10 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     markers = ds.markers(cfg.label_source)
     usable = np.all(np.isfinite(markers.reshape(len(ds), -1)), axis=1)
     train_idx = np.flatnonzero((ds.split == "train") & usable)
+    if cfg.train_subset is not None:
+        if cfg.train_subset > len(train_idx):
+            raise ValueError(f"train_subset {cfg.train_subset} exceeds the {len(train_idx)} usable training samples of {ds.root}")
+        train_idx = train_idx[: cfg.train_subset]
     val_idx = np.flatnonzero(ds.split == "test")
     if len(train_idx) == 0 or len(val_idx) == 0:
         raise ValueError(f"{ds.root}: needs both train and test samples, has {len(train_idx)} and {len(val_idx)}")

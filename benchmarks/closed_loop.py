@@ -1,0 +1,87 @@
+"""Closed loop through the sensor: Reach success of scripted controllers on ground-truth
+and on perceived markers, nominal and with a softer finger.
+
+    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, default-B
+    python benchmarks/closed_loop.py --models default-B runs/loop-B --episodes 100
+
+Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
+feedback) and the table plus an integral term on the observed markers. Observations:
+`obs_mode="state"` (true markers) and `obs_mode="perception"` (the CNN's). Success is
+`info["is_success"]` (mean marker error <= 2 mm) at the episode's last step. Prints
+JSON: success rate, final error median and max, the perception error along the
+trajectories (mean, p95) and env steps per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import softfinger_env  # noqa: F401
+from agents.scripted import LookupController, LookupIntegralController, SteadyStateTable
+
+SEEDS_FROM = 100_000  # held out: no other benchmark or test uses these Reach seeds
+
+
+def run(env_kw: dict, ctrl, episodes: int) -> dict:
+    env = gym.make("SoftFingerReach-v0", **env_kw)
+    success, final, perception = [], [], []
+    t0 = time.perf_counter()
+    steps = 0
+    for seed in range(SEEDS_FROM, SEEDS_FROM + episodes):
+        obs, info = env.reset(seed=seed)
+        ctrl.reset(obs)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(ctrl.act(obs))
+            steps += 1
+            done = terminated or truncated
+            if "perception_error_mm" in info:
+                perception.append(info["perception_error_mm"])
+        success.append(bool(info["is_success"]))
+        final.append(info["marker_error_mm"])
+    env.close()
+    out = {"success_rate": float(np.mean(success)), "final_error_median_mm": float(np.median(final)),
+           "final_error_max_mm": float(np.max(final)), "env_steps_per_s": round(steps / (time.perf_counter() - t0), 1)}
+    if perception:
+        out["perception_error_mean_mm"] = float(np.mean(perception))
+        out["perception_error_p95_mm"] = float(np.percentile(perception, 95))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", nargs="+", default=["default-B"], help="perception weights to put in the loop")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--stiffness", type=float, nargs="+", default=[1.0, 0.8])
+    ap.add_argument("--table", default=None, help="cache file for the steady-state table (built if missing)")
+    args = ap.parse_args()
+    if args.table and Path(args.table).exists():
+        table = pickle.loads(Path(args.table).read_bytes())
+    else:
+        table = SteadyStateTable.build()
+        if args.table:
+            Path(args.table).write_bytes(pickle.dumps(table))
+    results = {}
+    for k in args.stiffness:
+        cond = f"stiffness_scale={k}"
+        results[cond] = {
+            "lookup, true markers": run({"obs_mode": "state", "stiffness_scale": k}, LookupController(table), args.episodes),
+            "lookup + integral, true markers": run({"obs_mode": "state", "stiffness_scale": k},
+                                                   LookupIntegralController(table), args.episodes),
+        }
+        for m in args.models:
+            results[cond][f"lookup + integral, perceived ({m})"] = run(
+                {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}, LookupIntegralController(table), args.episodes)
+        print(json.dumps({cond: results[cond]}), flush=True)
+    print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -286,3 +286,23 @@ def test_pickling_drops_an_open_viewer():
     env.unwrapped._viewer = None
     env.close()
     clone.close()
+
+
+@pytest.mark.parametrize("mode, extra", [
+    ("state", {"markers": ((9,), np.float32, -1.2, 1.2)}),
+    ("image", {"image": ((115, 224, 3), np.uint8, 0, 255)}),
+    ("boundary", {"boundary": ((115, 224, 1), np.uint8, 0, 255)}),
+    ("perception", {"markers": ((9,), np.float32, -1.2, 1.2), "direction_probs": ((4,), np.float32, 0.0, 1.0)}),
+])
+def test_observation_spaces_are_the_documented_ones(mode, extra):
+    env = gym.make("SoftFingerReach-v0", obs_mode=mode)
+    spec = {"target": ((9,), np.float32, -1.2, 1.2), "pressure": ((4,), np.float32, 0.0, 1.0), **extra}
+    space = env.observation_space
+    assert set(space.spaces) == set(spec)
+    for key, (shape, dtype, low, high) in spec.items():
+        box = space[key]
+        assert box.shape == shape and box.dtype == dtype, key
+        assert np.all(box.low == low) and np.all(box.high == high), key
+    a = env.action_space
+    assert a.shape == (4,) and a.dtype == np.float32 and np.all(a.low == -1) and np.all(a.high == 1)
+    env.close()

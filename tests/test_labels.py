@@ -212,3 +212,12 @@ def test_fusion_refuses_views_that_do_not_share_z_or_miss_an_axis(side_axes, fro
     pts = np.array([[0, 0], [0, 40], [0, 70], [0, 100.0]])
     with pytest.raises(ValueError, match=match):
         fuse_orthogonal_views(pts, side_axes, pts, front_axes)
+
+
+def test_calibration_round_trips_with_its_reference_and_refuses_short_frames():
+    d = _two_view_calibration().to_dict()
+    d["reference_mm"] = [1.5, -2.0]
+    cal = LabelCalibration.from_dict(d)
+    assert cal.reference_mm == (1.5, -2.0) and LabelCalibration.from_dict(cal.to_dict()) == cal
+    with pytest.raises(MarkerExtractionError, match="outer frame of 640x200 is too small"):
+        cal.split(np.zeros((200, 640, 3), np.uint8))

@@ -160,3 +160,53 @@ def test_step_commands_hold_each_value_and_reach_the_corners_and_opposing_pairs(
     nets = np.array([_net(c) for c in cmds])
     assert (np.abs(nets).max(axis=1) == 1.0).mean() > 0.2  # full-pressure edges and corners
     assert ((cmds[:, UP] > 20) & (cmds[:, DOWN] > 20)).any()  # opposing chambers together
+
+
+def test_drawn_path_parameters_cover_their_documented_ranges():
+    rngs = [np.random.default_rng(s) for s in range(300)]
+    circles = [CirclePath(r, P_MAX) for r in rngs[:150]]
+    amps = np.array([c.amplitude for c in circles])
+    phases = np.array([c.phase0 for c in circles])
+    assert 0.3 <= amps.min() < 0.35 and 0.75 < amps.max() <= 0.8
+    assert phases.min() < 0.3 and phases.max() > 2 * math.pi - 0.3 and phases.max() < 2 * math.pi
+    lis = [LissajousPath(r, P_MAX) for r in rngs[150:]]
+    for p in lis:
+        assert p.amp.shape == p.freq.shape == p.phase.shape == (2,)
+    assert any(abs(p.amp[0] - p.amp[1]) > 0.1 for p in lis) and any(abs(p.freq[0] - p.freq[1]) > 0.05 for p in lis)
+    ph = np.concatenate([p.phase for p in lis])
+    assert ph.min() < 0.2 and 2 * math.pi - 0.2 < ph.max() < 2 * math.pi
+    sweeps = np.array([SweepPath(np.random.default_rng(s), P_MAX).amplitude for s in range(100)])
+    assert 0.5 <= sweeps.min() < 0.55 and 0.95 < sweeps.max() <= 1.0
+
+
+def test_circle_ramps_in_over_its_own_ramp_time():
+    path = CirclePath(np.random.default_rng(0), P_MAX, ramp_s=2.0)
+    assert np.linalg.norm(_net(path(1.0))) == pytest.approx(0.5 * path.amplitude, rel=1e-9)
+    assert np.linalg.norm(_net(path(2.0))) == pytest.approx(path.amplitude, rel=1e-9)
+
+
+def test_a_fast_random_walk_still_reflects_inside_the_square_on_both_axes_independently():
+    walks = [RandomWalkPath(np.random.default_rng(s), P_MAX, speed=3.0) for s in range(3)]
+    for w in walks:
+        knots = np.array([w._knot(i) for i in range(4000)])
+        assert knots.min() >= -1.0 and knots.max() <= 1.0
+        assert (knots < -0.95).any(axis=0).all() and (knots > 0.95).any(axis=0).all()  # both edges, both axes
+        steps = np.diff(knots, axis=0)
+        assert abs(np.corrcoef(steps[:, 0], steps[:, 1])[0, 1]) < 0.1  # x and y walk independently
+        assert (np.abs(knots) == 1.0).mean() < 0.01  # reflected, not clipped onto the edge
+    # A very fast walk overshoots past the far edge too: clipped into the square.
+    wild = RandomWalkPath(np.random.default_rng(9), P_MAX, speed=40.0)
+    knots = np.array([wild._knot(i) for i in range(500)])
+    assert knots.min() >= -1.0 and knots.max() <= 1.0
+    # Every episode seed gets its own walk.
+    firsts = {tuple(np.round(RandomWalkPath(np.random.default_rng(s), P_MAX)._knot(3), 12)) for s in range(300)}
+    assert len(firsts) == 300
+
+
+def test_a_moving_target_settles_even_a_small_first_command():
+    shadow = FingerSim()
+    start = np.array([0.0, 0.0, 0.0, 0.8])  # 0.8 kPa: a tip shift of under a millimetre
+    moving = MovingTarget(shadow, lambda t: start)
+    rest = MovingTarget(FingerSim(), lambda t: np.zeros(4)).current.markers_mm
+    assert np.abs(moving.current.markers_mm - rest).max() > 0.2
+    shadow.close()

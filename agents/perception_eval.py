@@ -259,7 +259,7 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
             "edges": edges.tolist(),
             "tip_error_mean_mm": [[None if np.isnan(v) else round(float(v), 4) for v in row] for row in grid],
             "frames": count.tolist(),
-            "worst_cell_mm": float(np.nanmax(grid)),
+            "worst_cell_mm": float(np.nanmax(grid)) if np.isfinite(grid).any() else None,
         },
     }
 

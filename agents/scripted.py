@@ -19,12 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.labels import MARKER_SCALE_MM
 from softfinger_env.envs import pressure_to_action
 from softfinger_env.sim.config import FingerConfig
 from softfinger_env.sim.finger import FingerSim
 from softfinger_env.sim.paths import net_to_chambers
-
-MARKER_SCALE_MM = 100.0
 
 
 @dataclass
@@ -34,6 +33,7 @@ class SteadyStateTable:
 
     grid: np.ndarray  # (n,)
     markers: np.ndarray  # (n, n, 9)
+    max_kpa: float = 100.0  # P_max of the finger the table was built on
 
     @classmethod
     def build(cls, finger: FingerConfig | None = None, n: int = 21) -> SteadyStateTable:
@@ -41,13 +41,14 @@ class SteadyStateTable:
         grid = np.linspace(-1.0, 1.0, n)
         out = np.zeros((n, n, 9))
         with FingerSim(finger) as sim:
+            max_kpa = sim.max_pressure_kpa
             for iy, y in enumerate(grid):
                 for ix, x in enumerate(grid):
                     sim.reset(seed=0)
                     sim.settle_to_rest(net_to_chambers(np.array([x, y]), sim.max_pressure_kpa))
                     m = sim.markers_mm()
                     out[iy, ix] = ((m[1:] - m[0]) / MARKER_SCALE_MM).ravel()
-        return cls(grid, out)
+        return cls(grid, out, max_kpa)
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of the markers at net command u."""
@@ -87,8 +88,8 @@ class SteadyStateTable:
 class LookupController:
     """Feedforward only: command the table's inverse of the target and hold it."""
 
-    def __init__(self, table: SteadyStateTable, max_kpa: float = 100.0) -> None:
-        self.table, self.max_kpa = table, max_kpa
+    def __init__(self, table: SteadyStateTable) -> None:
+        self.table, self.max_kpa = table, table.max_kpa
         self.u = np.zeros(2)
 
     def reset(self, obs: dict[str, np.ndarray]) -> None:
@@ -103,8 +104,8 @@ class LookupIntegralController(LookupController):
     mapped to the command through the table's local Jacobian (least squares):
     u += gain * J(u)^+ (target - markers) every step."""
 
-    def __init__(self, table: SteadyStateTable, gain: float = 0.15, max_kpa: float = 100.0) -> None:
-        super().__init__(table, max_kpa)
+    def __init__(self, table: SteadyStateTable, gain: float = 0.15) -> None:
+        super().__init__(table)
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
         self.gain = gain

@@ -5,7 +5,8 @@
     model = SAC("MultiInputPolicy", venv)
 
 Workers render (`obs_mode="image"`) and step the physics; `VecPerceived` runs the CNN
-once per step over all their frames in this process, under `torch.inference_mode()`,
+once per step over all their frames in this process, under `torch.inference_mode()`
+(once more, over the ended episodes' last frames, on a step where episodes end),
 and gives exactly the observations and infos of `obs_mode="perception"` (including
 each `terminal_observation`).
 """
@@ -35,6 +36,8 @@ class VecPerceived(VecEnvWrapper):
                 f"got an observation space with keys {list(getattr(single, 'spaces', {}))}"
             )
         self.perceiver = Perceiver(perception_model, perception_threads)
+        if tuple(single["image"].shape[:2]) != self.perceiver.input_hw:
+            raise ValueError(f"the envs render {single['image'].shape[:2]} images, the model reads {self.perceiver.input_hw}")
         keep = {k: v for k, v in single.spaces.items() if k != "image"}
         super().__init__(venv, observation_space=spaces.Dict({**keep, **perception_spaces()}))
 

@@ -207,6 +207,7 @@ def test_missing_gl_gives_a_message_naming_the_packages(monkeypatch):
         s.render_embedded()
 
 
+@pytest.mark.slow
 def test_headless_default_selects_egl_without_a_display():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
     code = "import softfinger_env, os; print(os.environ['MUJOCO_GL'])"
@@ -214,6 +215,7 @@ def test_headless_default_selects_egl_without_a_display():
     assert out.stdout.strip() == "egl"
 
 
+@pytest.mark.slow
 def test_rendering_works_when_mujoco_was_imported_before_softfinger_env():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
     code = "import mujoco, softfinger_env; s = softfinger_env.FingerSim(); print(s.render_embedded_cnn().mean() > 10)"

@@ -36,6 +36,7 @@ def test_collected_dataset_has_labels_images_and_config(small_dataset):
     assert set(ds.direction_index) <= {-1, 0, 1, 2, 3} and (ds.direction_index >= 0).any()
 
 
+@pytest.mark.slow
 def test_an_interrupted_collection_resumes_to_the_same_dataset(tmp_path, small_dataset, monkeypatch):
     calls = {"n": 0}
     real = collect_mod.iter_sequence
@@ -91,6 +92,7 @@ def test_damaged_datasets_give_errors_naming_the_file(tmp_path, small_dataset):
         load_dataset(tmp_path)
 
 
+@pytest.mark.slow
 def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, small_dataset, monkeypatch):
     import perception.train as train_mod
 
@@ -120,6 +122,7 @@ def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, s
     assert len(rows) == 3 and "val_marker_error_mm" in rows[0]
 
 
+@pytest.mark.slow
 def test_training_refuses_another_runs_checkpoint(tmp_path, small_dataset):
     cfg = TrainConfig(method="A", epochs=1, batch_size=8, num_threads=1)
     train(small_dataset, tmp_path / "run", cfg, progress=False)
@@ -127,6 +130,7 @@ def test_training_refuses_another_runs_checkpoint(tmp_path, small_dataset):
         train(small_dataset, tmp_path / "run", replace(cfg, learning_rate=0.001), progress=False)
 
 
+@pytest.mark.slow
 def test_simulated_videos_become_a_dataset_with_the_same_labels(tmp_path):
     paths = write_recording(tmp_path / "rec", n_frames=12, seed=5)
     root = import_recording(paths["embedded"], paths["outer"], load_calibration(paths["calibration"]), tmp_path / "ds")
@@ -158,7 +162,8 @@ def test_frame_folders_work_and_mismatched_recordings_are_refused(tmp_path):
 
 def test_loop_collection_records_the_states_controllers_visit(tmp_path):
     cfg = CollectConfig(mode="loop", n_samples=90, seed=2, test_fraction=0.2)
-    assert cfg.frame_stride == 2 and frames_per_sequence(cfg) == 45
+    assert cfg.stride == 2 and frames_per_sequence(cfg) == 45
+    assert replace(CollectConfig(), mode="loop").stride == 2 and CollectConfig(frame_stride=3, mode="loop").stride == 3
     ds = load_dataset(collect(tmp_path / "loop", cfg, progress=False))
     assert ds.info["collect_config"]["mode"] == "loop" and len(ds) == 90
     assert all(str(v).startswith("loop:") for v in ds.lighting)
@@ -168,6 +173,6 @@ def test_loop_collection_records_the_states_controllers_visit(tmp_path):
     err = np.linalg.norm(ds.markers_label_mm - ds.markers_gt_mm, axis=-1)
     assert np.isfinite(err).all() and np.median(err) < 0.05
     # The paper's mode is untouched by the loop mode's existence.
-    assert CollectConfig().frame_stride == 4 and CollectConfig().mode == "paper"
+    assert CollectConfig().stride == 4 and CollectConfig().mode == "paper"
     with pytest.raises(ValueError, match="mode"):
         CollectConfig(mode="robot")

@@ -160,7 +160,7 @@ def test_direction_true_names_each_pure_bend_and_is_none_at_rest(chamber, name):
 def test_reach_targets_stay_reachable_with_payload_and_stiffness_set():
     kw = {"tip_payload_g": 20.0, "stiffness_scale": 0.8}
     nominal = gym.make("SoftFingerReach-v0", obs_mode="state")
-    env = gym.make("SoftFingerReach-v0", obs_mode="state", **kw)
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", max_episode_steps=400, **kw)
     for seed in (0, 1):
         nominal.reset(seed=seed)
         env.reset(seed=seed)

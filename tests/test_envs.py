@@ -254,6 +254,7 @@ def test_human_rendering_without_a_display_fails_clearly(monkeypatch):
         SoftFingerReachEnv(render_mode="human")
 
 
+@pytest.mark.slow
 def test_vector_envs_run_several_copies():
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import SubprocVecEnv

@@ -101,6 +101,7 @@ def test_the_readme_has_python_blocks():
     assert len(_python_blocks()) >= 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", range(len(_python_blocks())))
 def test_every_python_block_of_the_readme_runs_as_written(index):
     # From the repository root, where a reader of the README runs them.

@@ -112,6 +112,7 @@ def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_e
             assert vi["_perception_error_mm"][i]
 
 
+@pytest.mark.slow
 def test_async_gymnasium_workers_render_and_the_main_process_perceives():
     venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2)  # async, forkserver workers
     obs, info = venv.reset(seed=[0, 1])
@@ -123,6 +124,7 @@ def test_async_gymnasium_workers_render_and_the_main_process_perceives():
         make_perceived_vec("SoftFingerReach-v0", num_envs=1, obs_mode="state")
 
 
+@pytest.mark.slow
 def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_trains():
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -177,3 +179,14 @@ def test_rollout_evaluation_measures_the_states_controllers_visit(tmp_path):
     assert sum(v["n"] for v in result["per_policy"].values()) == n
     plot_heatmap(result, tmp_path / "h.png")
     assert (tmp_path / "h.png").stat().st_size > 5000
+
+
+def test_importing_softfinger_env_loads_no_torch_and_same_step_autoreset_is_refused():
+    import subprocess
+    import sys
+
+    code = "import sys, softfinger_env, gymnasium as gym; gym.make('SoftFingerReach-v0', obs_mode='image'); print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+    with pytest.raises(ValueError, match="NEXT_STEP"):
+        make_perceived_vec("SoftFingerReach-v0", num_envs=1, vectorization_mode="sync",
+                           vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})

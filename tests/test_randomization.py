@@ -45,7 +45,7 @@ def test_draws_cover_their_ranges_and_every_lighting_level():
 
 
 def test_a_randomised_target_is_reached_by_its_own_pressures():
-    env = gym.make("SoftFingerReach-v0", randomize={"push_probability": 0.0, "tip_payload_g": (5.0, 10.0)})
+    env = gym.make("SoftFingerReach-v0", randomize={"push_probability": 0.0, "tip_payload_g": (5.0, 10.0)}, max_episode_steps=400)
     _, info = env.reset(seed=3)
     assert info["randomization"]["push"] is None
     action = (env.unwrapped.target.pressure_kpa / 50.0 - 1.0).astype(np.float32)

@@ -11,6 +11,8 @@ import pytest
 from agents.perception_eval import evaluate, simulate_test_frames
 from perception.inference import BendingPerception
 
+pytestmark = pytest.mark.slow  # simulates hundreds of frames; excluded from mutation runs
+
 # (direction accuracy >=, mean marker error <=, 95th percentile <=), mm, on the 300
 # frames below. Measured on them: A 100 %, 0.157 / 0.407 mm; B 100 %, 0.328 / 0.991 mm.
 # Bounds are those figures plus about 25 % (a fresh frame set moves the mean by ~10 %:

@@ -79,8 +79,6 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.frame_stride is None:
-            object.__setattr__(self, "frame_stride", 4 if self.mode == "paper" else 2)
         if not (self.sequence_s > 0 and math.isfinite(self.sequence_s)):
             raise ValueError(f"sequence_s must be > 0, got {self.sequence_s!r}")
         if not (isinstance(self.n_samples, int) and self.n_samples > 0):
@@ -89,10 +87,21 @@ class CollectConfig:
             raise ValueError(f"test_fraction must be in [0, 1), got {self.test_fraction!r}")
         if self.lighting not in (*LIGHTING_LEVELS, "random"):
             raise ValueError(f"lighting must be one of {LIGHTING_LEVELS} or 'random', got {self.lighting!r}")
-        if not (isinstance(self.frame_stride, int) and self.frame_stride >= 1):
-            raise ValueError(f"frame_stride must be an integer >= 1, got {self.frame_stride!r}")
+        if self.frame_stride is not None and not (isinstance(self.frame_stride, int) and self.frame_stride >= 1):
+            raise ValueError(f"frame_stride must be an integer >= 1 or None (the mode's default), got {self.frame_stride!r}")
         if not (self.ramp_s > 0 and math.isfinite(self.ramp_s)):
             raise ValueError(f"ramp_s must be > 0, got {self.ramp_s!r}")
+
+    @property
+    def stride(self) -> int:
+        """The frame stride in effect: `frame_stride`, or the mode's default (paper 4, loop 2)."""
+        if self.frame_stride is not None:
+            return self.frame_stride
+        return 4 if self.mode == "paper" else 2
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as stored beside a dataset, with the stride resolved."""
+        return {**asdict(self), "frame_stride": self.stride}
 
     def lighting_config(self) -> LightingConfig:
         if self.lighting == "random":
@@ -163,7 +172,7 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
     if cfg.mode == "paper" and np.any(p0 > 0):  # start settled at the path's first command
         sim.settle_at(p0, SETTLE_S)
     for f in range(n_frames):
-        for _ in range(cfg.frame_stride):
+        for _ in range(cfg.stride):
             sim.set_pressure_command(np.clip(path(sim.time_s), 0.0, sim.max_pressure_kpa))
             if push is not None:
                 on = push["start_s"] <= sim.time_s < push["start_s"] + push["duration_s"]
@@ -212,7 +221,7 @@ def simulate(cfg: CollectConfig | None = None, finger: FingerConfig | None = Non
 
 def frames_per_sequence(cfg: CollectConfig, frame_rate_hz: float = 30.0) -> int:
     seconds = 2 * cfg.ramp_s if cfg.mode == "paper" else cfg.sequence_s
-    return max(1, int(round(seconds * frame_rate_hz / cfg.frame_stride)))
+    return max(1, int(round(seconds * frame_rate_hz / cfg.stride)))
 
 
 def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: FingerConfig | None = None, progress: bool = True) -> Path:
@@ -220,7 +229,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: Finge
     cfg = cfg or CollectConfig()
     finger = (finger or FingerConfig()).replace(lighting=cfg.lighting_config())
     root = Path(out_dir)
-    meta = {"collect_config": asdict(cfg), "finger_config": finger.to_dict()}
+    meta = {"collect_config": cfg.to_dict(), "finger_config": finger.to_dict()}
     if (root / "dataset.json").exists():
         existing = load_dataset(root)
         if existing.info.get("collect_config") != meta["collect_config"] or existing.info.get("finger_config") != meta["finger_config"]:

@@ -22,7 +22,7 @@ from perception.labels import MARKER_SCALE_MM
 from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from ..sim.finger import SETTLE_S, FingerSim, GroundTruth
+from ..sim.finger import FingerSim, GroundTruth
 from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
 from ..sim.randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
@@ -256,8 +256,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `render_mode` | None | `"rgb_array"`: outside view with target (orange) and true (cyan) curves, embedded inset; `"human"`: MuJoCo viewer (needs a display) |
     | `render_size` | (480, 480) | width, height of the rgb_array frame |
     | `perception_model` | `"default-B"` | `"perception"` mode's CNN: a shipped name, a model.pt or a training run folder |
-    | `perception_threads` | 1 | torch threads for that CNN's forward pass (0: torch's default) |
-    | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale`, `push` and `lighting`; drawn values in `info["randomization"]` |
+    | `perception_threads` | 0 | torch threads for that CNN's forward pass; 0 leaves torch's setting (a positive value is set for each forward and restored after it) |
+    | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
     """
 
     # "human" is offered only where the viewer can open, so checkers exercise what works here.
@@ -280,7 +280,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-        perception_threads: int = 1,
+        perception_threads: int = 0,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:
@@ -351,7 +351,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     def _start_at(self, pressure_kpa: np.ndarray) -> None:
         """Start the episode settled at `pressure_kpa` instead of at rest (for tasks'
         `_reset_target`); the control cost then counts from that command."""
-        self.sim.settle_at(pressure_kpa, SETTLE_S)
+        self.sim.settle_to_rest(pressure_kpa)
         self._prev_action = pressure_to_action(pressure_kpa, self.max_kpa, dtype=np.float64)
 
     # ------------------------------------------------------------------ gymnasium API

@@ -22,28 +22,33 @@ from typing import Any, Iterator
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium import spaces
-from gymnasium.vector import VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from perception.directions import DIRECTIONS
-from perception.inference import BendingPerception, resolve_weights
 from perception.labels import MARKER_SCALE_MM
+
+# torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
+# state and image environments (and their worker processes) never load them.
 
 DEFAULT_PERCEPTION_MODEL = "default-B"
 PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm")
 
 
 @functools.lru_cache(maxsize=8)
-def _load(path: str) -> BendingPerception:
+def _load(path: str) -> Any:
     # One copy per process however many environments use it: inference has no state.
+    from perception.inference import BendingPerception
+
     return BendingPerception.load(path)
 
 
 @contextlib.contextmanager
 def _torch_threads(n: int) -> Iterator[None]:
     """Run with `n` torch threads (0: leave torch's setting), restoring it afterwards."""
+    import torch
+
     before = torch.get_num_threads()
     if n and n != before:
         torch.set_num_threads(n)
@@ -67,7 +72,9 @@ class Perceiver:
     "default-B"), a model.pt or a training run folder; `num_threads` torch threads
     for its forward pass (0: torch's default)."""
 
-    def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 1) -> None:
+    def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0) -> None:
+        from perception.inference import resolve_weights
+
         if not (isinstance(num_threads, (int, np.integer)) and num_threads >= 0):
             raise ValueError(f"perception_threads must be an integer >= 0 (0: torch's default), got {num_threads!r}")
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
@@ -76,7 +83,8 @@ class Perceiver:
         self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
 
     @property
-    def model(self) -> BendingPerception:
+    def model(self) -> Any:
+        """The `BendingPerception` (loaded once per process)."""
         return _load(self.path)
 
     def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -117,6 +125,12 @@ class PerceivedVectorEnv(VectorWrapper):
     def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0) -> None:
         super().__init__(env)
+        mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        if mode != AutoresetMode.NEXT_STEP:
+            raise ValueError(
+                f"PerceivedVectorEnv supports Gymnasium's default autoreset mode NEXT_STEP, got {mode!r}: "
+                "build the vector env without autoreset_mode"
+            )
         single = env.single_observation_space
         if not (isinstance(single, spaces.Dict) and "image" in single.spaces):
             raise ValueError(

@@ -210,3 +210,21 @@ def test_a_moving_target_settles_even_a_small_first_command():
     rest = MovingTarget(FingerSim(), lambda t: np.zeros(4)).current.markers_mm
     assert np.abs(moving.current.markers_mm - rest).max() > 0.2
     shadow.close()
+
+
+def test_step_commands_switch_at_their_times_cover_the_square_and_hold_the_last_one():
+    path = StepPath(np.random.default_rng(8), P_MAX, duration_s=20.0)
+    assert path.switch_s[-1] >= 20.0 and np.all(np.diff(path.switch_s) > 0)
+    np.testing.assert_array_equal(path(0.0), path.commands[0])
+    np.testing.assert_array_equal(path(path.switch_s[0]), path.commands[1])  # the new command from its switch on
+    np.testing.assert_array_equal(path(1e4), path.commands[-1])
+    many = [StepPath(np.random.default_rng(s), P_MAX, duration_s=30.0) for s in range(20)]
+    cmds = np.concatenate([m.commands for m in many])
+    nets = np.array([_net(c) for c in cmds])
+    corner = (np.abs(nets) == 1.0).any(axis=1) & np.all(np.isin(nets, (-1.0, 0.0, 1.0)), axis=1)
+    assert 0.25 < corner.mean() < 0.35
+    assert np.all(np.abs(nets[corner]).max(axis=1) == 1.0)  # never the zero command
+    for axis in (0, 1):  # both signs, about as often
+        plus, minus = (nets[corner, axis] == 1.0).mean(), (nets[corner, axis] == -1.0).mean()
+        assert abs(plus - minus) < 0.1 and plus > 0.2
+    assert cmds[~corner].min() < 1.0 and cmds[~corner].max() > 99.0

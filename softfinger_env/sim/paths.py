@@ -127,23 +127,22 @@ class StepPath:
     transients a controller makes. A step is, with probability `corner_p`, a corner or
     edge of the command square at full pressure (each axis -1, 0 or +1, not both 0);
     otherwise the four chambers independently uniform in [0, P_max], which co-activates
-    opposing chambers as no net command does."""
+    opposing chambers as no net command does. After `duration_s` the last command holds."""
 
     def __init__(self, rng: np.random.Generator, max_kpa: float, hold_s: tuple[float, float] = (0.15, 0.6),
                  corner_p: float = 0.3, duration_s: float = 60.0) -> None:
-        self.max_kpa = max_kpa
-        times, commands, t = [0.0], [], 0.0
+        switches, commands, t = [], [], 0.0
         while t < duration_s:
             if rng.random() < corner_p:
-                net = np.zeros(2)
+                net = rng.integers(-1, 2, 2)
                 while not net.any():
-                    net = rng.integers(-1, 2, 2).astype(float)
+                    net = rng.integers(-1, 2, 2)
                 commands.append(net_to_chambers(net, max_kpa))
             else:
                 commands.append(rng.uniform(0.0, max_kpa, 4))
             t += float(rng.uniform(*hold_s))
-            times.append(t)
-        self.switch_s = np.array(times[1:])
+            switches.append(t)
+        self.switch_s = np.array(switches)  # command k holds until switch_s[k]
         self.commands = np.array(commands)
 
     def __call__(self, t: float) -> np.ndarray:

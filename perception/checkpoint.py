@@ -29,6 +29,9 @@ class CheckpointError(ValueError):
 def save_weights(net: BendingNet, metadata: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write `path` (state_dict) and `path` with .json (metadata), each atomically."""
     path = Path(path)
+    bad = [k for k, v in net.state_dict().items() if not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"refusing to save {path}: {bad} hold NaN or infinite weights (training diverged)")
     buf = io.BytesIO()
     torch.save({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -78,5 +81,7 @@ def load_weights(path: str | os.PathLike[str]) -> tuple[BendingNet, dict[str, An
     for k, v in state.items():
         if tuple(v.shape) != tuple(expected[k].shape):
             raise CheckpointError(f"{path}: {k} has shape {tuple(v.shape)}, the network expects {tuple(expected[k].shape)}")
+        if not bool(torch.isfinite(v).all()):
+            raise CheckpointError(f"{path}: {k} holds NaN or infinite weights (a diverged training run); retrain it")
     net.load_state_dict(state)
     return net.eval(), meta

@@ -32,6 +32,10 @@ from .model import BendingNet, LossWeights, NetConfig, multitask_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
 
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite: the run stops and saves nothing further."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """A training run. Defaults follow the paper where it says something (§4.2)."""
@@ -189,7 +193,10 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     start_epoch = 0
     last = out / "last.pt"
     if last.exists():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(last, map_location="cpu", weights_only=True)
+        except Exception as exc:  # truncated or not a checkpoint
+            raise ValueError(f"{last} is damaged and cannot resume the run ({exc.__class__.__name__}); delete it to start over") from exc
         if state.get("run_key") != json.loads(json.dumps(run_key)):
             raise ValueError(f"{last} belongs to another run (config or dataset differ); use a new output folder")
         net.load_state_dict(state["model"])
@@ -200,6 +207,10 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         log_rows = state["log"]
         start_epoch = state["epoch"]
 
+    if start_epoch >= cfg.epochs and (out / "model.pt").exists():
+        if progress:
+            print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
+        return out / "model.pt"
     bar = None
     if progress:
         from tqdm import tqdm
@@ -216,6 +227,12 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
             loss, terms = multitask_loss(
                 logits, pred, torch.from_numpy(y_dir[b]), torch.from_numpy(y_mk[b]).float(), cfg.loss
             )
+            if not bool(torch.isfinite(loss)):
+                raise TrainingDiverged(
+                    f"the loss became {float(loss.detach())} at epoch {epoch + 1}, step {s // cfg.batch_size + 1} "
+                    f"(learning rate {cfg.learning_rate}); nothing was saved for this epoch. Lower --lr and "
+                    f"train into a new --out (or delete {last})"
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -176,3 +176,40 @@ def test_loop_collection_records_the_states_controllers_visit(tmp_path):
     assert CollectConfig().stride == 4 and CollectConfig().mode == "paper"
     with pytest.raises(ValueError, match="mode"):
         CollectConfig(mode="robot")
+
+
+def test_collecting_a_finished_dataset_again_says_so_and_changes_nothing(tmp_path, capsys):
+    cfg = CollectConfig(n_samples=8, seed=1)
+    root = collect(tmp_path / "d", cfg, progress=False)
+    before = (root / "dataset.json").read_bytes(), (root / "labels.csv").read_bytes()
+    assert collect(tmp_path / "d", cfg, progress=True) == root
+    assert "already complete" in capsys.readouterr().out
+    assert ((root / "dataset.json").read_bytes(), (root / "labels.csv").read_bytes()) == before
+    with pytest.raises(DatasetError, match="another config"):
+        collect(tmp_path / "d", replace(cfg, seed=2), progress=False)
+
+
+@pytest.mark.slow
+def test_a_diverging_run_stops_saves_no_nan_model_and_a_damaged_checkpoint_is_named(tmp_path, small_dataset):
+    from perception.checkpoint import CheckpointError, load_weights, save_weights
+    from perception.model import BendingNet
+    from perception.train import TrainingDiverged
+
+    with pytest.raises(TrainingDiverged, match="loss became"):
+        train(small_dataset, tmp_path / "lr", TrainConfig(method="B", epochs=2, learning_rate=1e6), progress=False)
+    assert not (tmp_path / "lr" / "model.pt").exists()
+    net = BendingNet()
+    with torch.no_grad():
+        net.direction_head.weight[0, 0] = float("nan")
+    with pytest.raises(CheckpointError, match="NaN"):
+        save_weights(net, {}, tmp_path / "nan.pt")
+    good = train(small_dataset, tmp_path / "ok", TrainConfig(method="B", epochs=1), progress=False)
+    state = torch.load(good, weights_only=True)
+    state["direction_head.bias"][0] = float("inf")
+    torch.save(state, good)
+    with pytest.raises(CheckpointError, match="NaN or infinite"):
+        load_weights(good)
+    last = tmp_path / "ok" / "last.pt"
+    last.write_bytes(last.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="damaged"):
+        train(small_dataset, tmp_path / "ok", TrainConfig(method="B", epochs=2), progress=False)

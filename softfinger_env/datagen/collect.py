@@ -229,17 +229,20 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: Finge
     cfg = cfg or CollectConfig()
     finger = (finger or FingerConfig()).replace(lighting=cfg.lighting_config())
     root = Path(out_dir)
-    meta = {"collect_config": cfg.to_dict(), "finger_config": finger.to_dict()}
+    # As stored in JSON (tuples become lists), so that a stored config compares equal.
+    meta = json.loads(json.dumps({"collect_config": cfg.to_dict(), "finger_config": finger.to_dict()}))
     if (root / "dataset.json").exists():
         existing = load_dataset(root)
         if existing.info.get("collect_config") != meta["collect_config"] or existing.info.get("finger_config") != meta["finger_config"]:
             raise DatasetError(f"{root} already holds a complete dataset made with another config; choose another --out")
+        if progress:
+            print(f"{root}: the dataset is already complete ({len(existing)} samples); nothing to do")
         return root
     partial = root / ".partial"
     partial.mkdir(parents=True, exist_ok=True)
     cfg_path = partial / "config.json"
     if cfg_path.exists():
-        if json.loads(cfg_path.read_text()) != json.loads(json.dumps(meta)):
+        if json.loads(cfg_path.read_text()) != meta:
             raise DatasetError(
                 f"{root} holds a partial dataset collected with another config; resume with the same options or use a new --out"
             )

@@ -3,7 +3,7 @@
     from perception.inference import BendingPerception
     model = BendingPerception.load("default-B")        # or "default-A", or a path to model.pt
     out = model.predict(frame)                          # one 640x480 RGB uint8 frame, or (N, 480, 640, 3)
-    out.direction, out.probabilities, out.markers_mm, out.curve_mm
+    out.direction, out.probabilities, out.markers_mm, out.curve_mm, out.plausible
 
 Markers are in millimetres in the finger's base frame (x right, y down, z along the
 finger: the embedded camera's optical frame), relative to the fixed reference dot --
@@ -39,6 +39,26 @@ class PerceptionOutput:
     probabilities: np.ndarray  # (N, 4) or (4,), softmax over up/down/left/right (Eq. 2)
     markers_mm: np.ndarray  # (N, 3, 3) or (3, 3): markers at 40, 70, 100 mm, base frame
     curve_mm: np.ndarray  # (N, n, 3) or (n, 3): Bezier curve (Eq. 6) from the reference dot to the tip
+    # False where the output cannot describe the finger: non-finite values, or a marker
+    # farther from the previous one (the base first) than the finger between them.
+    plausible: bool | np.ndarray = True
+
+
+# Arc lengths between the reference dot and the markers (paper Fig. 2(d)), mm: no marker
+# can be farther from its predecessor than this (plus a margin for the estimate's error).
+SEGMENT_ARC_MM = np.array([40.0, 30.0, 30.0])
+PLAUSIBILITY_MARGIN_MM = 5.0
+
+
+def plausible(markers_mm: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
+    """(N,) True where the markers could be the finger's: finite, and each within its arc
+    length (+ PLAUSIBILITY_MARGIN_MM) of the previous marker."""
+    m = np.asarray(markers_mm, dtype=np.float64)
+    pts = np.concatenate([np.zeros((len(m), 1, 3)), m], axis=1)
+    gaps = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
+    finite = np.isfinite(m).all(axis=(1, 2)) & np.isfinite(probabilities).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        return finite & np.all(gaps <= SEGMENT_ARC_MM + PLAUSIBILITY_MARGIN_MM, axis=1)
 
 
 def resolve_weights(name_or_path: str | os.PathLike[str]) -> Path:
@@ -84,8 +104,12 @@ class BendingPerception:
         logits, markers = self.net(x)
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm
 
-    def predict(self, images: np.ndarray, curve_points: int = 50) -> PerceptionOutput:
-        """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3)."""
+    def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False) -> PerceptionOutput:
+        """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3): 640x480 endoscope
+        frames or the 224x115 CNN view. Frames of another size are refused unless `resize`
+        scales them to 640x480 first (on purpose: a camera of another size or aspect is
+        not the one the model was trained on). `plausible` flags outputs that cannot be
+        the finger's."""
         arr = np.asarray(images)
         single = arr.ndim == 3
         if single:
@@ -94,13 +118,21 @@ class BendingPerception:
             raise ValueError(
                 f"expected an RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3), got {arr.dtype} {arr.shape}"
             )
+        if len(arr) == 0:
+            raise ValueError("expected at least one frame, got an empty batch of shape " + str(arr.shape))
+        if resize:
+            import cv2
+
+            full = self.preprocessor.crop.full_px
+            arr = np.stack([cv2.resize(im, tuple(full), interpolation=cv2.INTER_AREA) for im in arr])
         probs, markers = self.forward(self.preprocess(arr))
         points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
         curve = bezier_curve(points, curve_points)
         names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]
+        ok = plausible(markers, probs)
         if single:
-            return PerceptionOutput(names[0], probs[0], markers[0], curve[0])
-        return PerceptionOutput(names, probs, markers, curve)
+            return PerceptionOutput(names[0], probs[0], markers[0], curve[0], bool(ok[0]))
+        return PerceptionOutput(names, probs, markers, curve, ok)
 
     def export_onnx(self, path: str | os.PathLike[str]) -> Path:
         """Write the CNN (preprocessed input -> direction logits, markers in units of

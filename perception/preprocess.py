@@ -30,10 +30,15 @@ DEFAULT_CROP: tuple[int, int] = (640, 329)
 
 @dataclass(frozen=True)
 class CropScale:
-    """The centred crop of a full frame and its scaling to the CNN input size."""
+    """The centred crop of a full frame and its scaling to the CNN input size.
+
+    Takes a full frame of exactly `full_px` (the endoscope's 640x480) or a frame that is
+    already the CNN view (`output_px`); any other size is refused rather than cropped
+    silently somewhere else (resize it to `full_px` on purpose first)."""
 
     crop_px: tuple[int, int] = DEFAULT_CROP
     output_px: tuple[int, int] = CNN_INPUT_SIZE
+    full_px: tuple[int, int] = FULL_SIZE
 
     def __call__(self, image_rgb: np.ndarray) -> np.ndarray:
         img = as_rgb_image(image_rgb)
@@ -42,10 +47,11 @@ class CropScale:
             return img  # already the CNN view
         cw, ch = self.crop_px
         h, w = img.shape[:2]
-        if cw > w or ch > h:
+        if (w, h) != tuple(self.full_px):
             raise ValueError(
-                f"image of {w}x{h} is smaller than the crop {cw}x{ch}; expected a full {FULL_SIZE[0]}x{FULL_SIZE[1]} "
-                f"frame or an already cropped {ow}x{oh} one"
+                f"image of {w}x{h}: expected a full {self.full_px[0]}x{self.full_px[1]} endoscope frame or the "
+                f"{ow}x{oh} CNN view; resize other frames to {self.full_px[0]}x{self.full_px[1]} first "
+                f"(BendingPerception.predict(..., resize=True) does)"
             )
         y0, x0 = (h - ch) // 2, (w - cw) // 2
         return cv2.resize(img[y0 : y0 + ch, x0 : x0 + cw], (ow, oh), interpolation=cv2.INTER_AREA)

@@ -211,3 +211,26 @@ def test_loss_weights_take_zero_but_refuse_negative_or_missing_weights():
     for beta, lam in (((1.0, 1.0), 1.0), ((1.0, -0.1, 1.0), 1.0), ((1.0, 1.0, 1.0), -1.0), ((1.0, 1.0, 1.0, 1.0), 1.0)):
         with pytest.raises(ValueError, match="three beta >= 0 and lambda >= 0"):
             LossWeights(beta=beta, lam=lam)
+
+
+def test_frames_of_another_size_are_refused_unless_resized_and_implausible_outputs_are_flagged(sim):
+    model = BendingPerception.load("default-A")
+    settle(sim, [60, 0, 0, 0])
+    frame = sim.render_embedded()
+    good = model.predict(frame)
+    assert good.plausible is True
+    with pytest.raises(ValueError, match="1280x720.*resize"):
+        model.predict(np.zeros((720, 1280, 3), np.uint8))
+    big = cv2.resize(frame, (1280, 960), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_allclose(model.predict(big, resize=True).markers_mm, good.markers_mm, atol=1.0)
+    with pytest.raises(ValueError, match="empty batch"):
+        model.predict(np.zeros((0, 480, 640, 3), np.uint8))
+    # A BGR frame or noise is read as a tip far beyond the finger's length: flagged.
+    noise = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    flags = model.predict(np.stack([frame, frame[..., ::-1].copy(), noise])).plausible
+    assert flags.tolist() == [True, False, False]
+    from perception.inference import plausible
+
+    assert plausible(np.full((1, 3, 3), np.nan), np.full((1, 4), 0.25)).tolist() == [False]
+    assert plausible(np.array([[[0, 0, 40.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [True]
+    assert plausible(np.array([[[0, 0, 46.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [False]

@@ -232,6 +232,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `markers_pred_mm` | (3, 3) the CNN's markers, as `markers_true_mm` (`"perception"` only) |
     | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
+    | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) (`"perception"` only) |
     | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 
     `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in

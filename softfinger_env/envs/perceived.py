@@ -33,7 +33,7 @@ from perception.labels import MARKER_SCALE_MM
 # state and image environments (and their worker processes) never load them.
 
 DEFAULT_PERCEPTION_MODEL = "default-B"
-PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm")
+PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible")
 
 
 @functools.lru_cache(maxsize=8)
@@ -107,10 +107,13 @@ class Perceiver:
     @staticmethod
     def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray) -> dict[str, Any]:
         """Info entries of one prediction, measured against the true markers (3, 3) mm."""
+        from perception.inference import plausible
+
         return {
             "markers_pred_mm": np.array(markers_mm, dtype=np.float64),
             "direction_pred": DIRECTIONS[int(np.argmax(probs))],
             "perception_error_mm": float(np.linalg.norm(markers_mm - markers_true_mm, axis=-1).mean()),
+            "perception_plausible": bool(plausible(markers_mm[None], np.asarray(probs)[None])[0]),
         }
 
 
@@ -154,6 +157,9 @@ class PerceivedVectorEnv(VectorWrapper):
         info["direction_pred"] = np.array([DIRECTIONS[i] for i in probs.argmax(axis=1)], dtype=object)
         if true is not None:
             info["perception_error_mm"] = np.linalg.norm(markers - np.asarray(true, dtype=np.float64), axis=-1).mean(axis=1)
+        from perception.inference import plausible
+
+        info["perception_plausible"] = plausible(markers, probs)
         for key in PERCEPTION_INFO_KEYS:
             if key in info:
                 info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)

@@ -153,13 +153,44 @@ def test_unknown_trajectory_and_bad_keywords_are_rejected():
         gym.make("SoftFingerReach-v0", push=(1.0,))
 
 
-def test_bad_actions_are_rejected_with_the_value():
+def test_bad_actions_are_rejected_with_their_shape_and_dtype():
     env = gym.make("SoftFingerReach-v0")
     env.reset(seed=0)
-    for bad in ([0, 0, 0], [0, np.nan, 0, 0]):
-        with pytest.raises(ValueError, match="action must be 4 finite"):
-            env.step(np.array(bad, np.float32))
+    bads = [np.zeros(3, np.float32), np.array([0, np.nan, 0, 0], np.float32), np.zeros((4, 1), np.float32),
+            np.zeros((2, 2), np.float32), np.zeros(4, bool), np.zeros(4, complex), "up"]
+    for bad in bads:
+        with pytest.raises(ValueError, match=r"shape \(4,\) of finite real numbers.*clipped"):
+            env.step(bad)
+    _, _, _, _, info = env.step(np.array([3.0, -7.0, 0, 0]))  # out of range: clipped, as documented
+    assert info["pressure_kpa"][0] > 0 and info["pressure_kpa"][1] == 0
+    env.step(np.array([1, 0, 0, -1]))  # integers are numbers too
     env.close()
+
+
+def test_settings_the_model_cannot_hold_are_refused_when_the_env_is_made():
+    for kw, match in (({"stiffness_scale": 10.0}, "stiffness scale must be in"), ({"stiffness_scale": 1e-3}, "stiffness scale"),
+                      ({"tip_payload_g": 1e5}, "tip payload must be in"), ({"control_hz": 2000.0}, "control_hz"),
+                      ({"control_hz": 700.0}, "nearest rate"), ({"render_size": (2000, 100)}, "render_size"),
+                      ({"render_size": "big"}, "render_size")):
+        with pytest.raises(ValueError, match=match):
+            gym.make("SoftFingerReach-v0", **kw)
+    from softfinger_env import Push
+
+    with pytest.raises(ValueError, match="duration_s > 0"):
+        Push(force_n=(0.0, 0.1), start_s=0.0, duration_s=-1.0)
+    with pytest.raises(ValueError, match="finite"):
+        Push((np.inf, 0.0), 0.0, 1.0)
+
+
+def test_a_closed_env_refuses_to_step_reset_or_render():
+    env = gym.make("SoftFingerReach-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.close()
+    env.close()
+    for call in (lambda: env.unwrapped.step(np.zeros(4, np.float32)), lambda: env.unwrapped.reset(seed=0),
+                 env.unwrapped.render, env.unwrapped.render_embedded):
+        with pytest.raises(RuntimeError, match="closed environment"):
+            call()
 
 
 def test_payload_stiffness_push_lighting_and_noise_change_what_happens():

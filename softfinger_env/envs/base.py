@@ -117,20 +117,29 @@ class Push:
     start_s: float
     duration_s: float
 
+    def __post_init__(self) -> None:
+        try:
+            fx, fy = (float(v) for v in self.force_n)
+            start, duration = float(self.start_s), float(self.duration_s)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"push needs force_n=(fx, fy) in N and numbers start_s, duration_s in s, got {self!r}") from exc
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(start) and start >= 0
+                and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"push needs finite force and start_s >= 0, duration_s > 0, got {self!r}")
+        object.__setattr__(self, "force_n", (fx, fy))
+        object.__setattr__(self, "start_s", start)
+        object.__setattr__(self, "duration_s", duration)
+
     @classmethod
     def parse(cls, value: Push | Mapping[str, Any] | tuple | None) -> Push | None:
         if value is None or isinstance(value, Push):
             return value
         try:
-            push = cls(**value) if isinstance(value, Mapping) else cls(*value)
+            return cls(**value) if isinstance(value, Mapping) else cls(*value)
         except TypeError as exc:
             raise ValueError(
                 f"push must be Push(force_n=(fx, fy), start_s, duration_s), a dict or a tuple of those, got {value!r}"
             ) from exc
-        fx, fy = (float(v) for v in push.force_n)
-        if not (math.isfinite(fx) and math.isfinite(fy) and push.start_s >= 0 and push.duration_s > 0):
-            raise ValueError(f"push needs finite force and start_s >= 0, duration_s > 0, got {value!r}")
-        return cls((fx, fy), float(push.start_s), float(push.duration_s))
 
 
 def _lighting(lighting: str | LightingConfig, noise_std: float) -> LightingConfig:
@@ -304,7 +313,10 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.finger_config = base.replace(lighting=_lighting(lighting, float(camera_noise_std)))
         self.obs_mode = obs_mode
         self.render_mode = render_mode
-        self.render_size = tuple(int(v) for v in render_size)
+        try:
+            self.render_size = tuple(int(v) for v in render_size)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"render_size must be (width, height) in pixels, got {render_size!r}") from exc
         self.reward_scale_mm = float(reward_scale_mm)
         self.ctrl_cost_weight = float(ctrl_cost_weight)
         self.success_threshold_mm = float(success_threshold_mm)
@@ -322,6 +334,15 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             s.set_stiffness_scale(self.stiffness_scale)
         self.frame_skip = max(1, int(round(1.0 / (control_hz * self.sim.timestep_s))))
         self.control_dt_s = self.frame_skip * self.sim.timestep_s
+        if abs(1.0 / self.control_dt_s - control_hz) > 0.05 * control_hz:
+            raise ValueError(
+                f"control_hz={control_hz!r} is not a whole number of {self.sim.timestep_s * 1e3:g} ms physics steps "
+                f"(within 5 %); the nearest rate is {1.0 / self.control_dt_s:.4g} Hz, the highest "
+                f"{1.0 / self.sim.timestep_s:.4g} Hz"
+            )
+        max_w, max_h = int(self.sim.model.vis.global_.offwidth), int(self.sim.model.vis.global_.offheight)
+        if not (len(self.render_size) == 2 and 1 <= self.render_size[0] <= max_w and 1 <= self.render_size[1] <= max_h):
+            raise ValueError(f"render_size must be (width, height) within the off-screen buffer {max_w}x{max_h}, got {render_size!r}")
         # Frames come once per control step (as MuJoCo's Gymnasium envs: 1 / dt).
         self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
@@ -357,6 +378,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._check_open("reset")
         super().reset(seed=seed)
         self.sim.reset(seed=int(self.np_random.integers(2**31)))
         self.sim.apply_tip_force([0.0, 0.0, 0.0])
@@ -369,12 +391,16 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         return obs, self._info(gt, self._errors(gt), {})
 
     def step(self, action: np.ndarray):
+        self._check_open("step")
         if self.target is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (4,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be 4 finite numbers in [-1, 1] (up, down, left, right), got {action!r}")
-        a = np.clip(a, -1.0, 1.0)
+        raw = np.asarray(action)
+        if raw.shape != (4,) or raw.dtype.kind not in "iuf" or not np.all(np.isfinite(raw)):
+            raise ValueError(
+                "action must be an array of shape (4,) of finite real numbers (up, down, left, right; "
+                f"values outside [-1, 1] are clipped), got {raw.dtype} array of shape {raw.shape}: {action!r}"
+            )
+        a = np.clip(raw.astype(np.float64), -1.0, 1.0)
         self.sim.set_pressure_command(action_to_pressure(a, self.max_kpa))
         self._apply_push()
         self.sim.step(self.frame_skip)
@@ -459,9 +485,11 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     # ------------------------------------------------------------------ rendering
     def render_embedded(self) -> np.ndarray:
         """The current 640x480 embedded-camera image (uint8 RGB), in every observation mode."""
+        self._check_open("render_embedded")
         return self.sim.render_embedded()
 
     def render(self) -> np.ndarray | None:
+        self._check_open("render")
         if self.render_mode == "rgb_array":
             return self._composite_frame()
         if self.render_mode == "human":
@@ -499,6 +527,11 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
             self._viewer = None
         self.sim.close()
         self.shadow.close()
+        self._closed = True
+
+    def _check_open(self, what: str) -> None:
+        if getattr(self, "_closed", False):
+            raise RuntimeError(f"{what}() on a closed environment; make a new one")
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

@@ -40,6 +40,14 @@ REST_WINDOW_S = 0.25
 MAX_SETTLE_S = 60.0
 
 
+# Where the model stays stable (measured: full-pressure steps and settling to rest).
+# A stiffness scale of 10 diverges within 60 steps of 33 ms; 0.05-5 stays stable.
+STIFFNESS_SCALE_RANGE = (0.1, 5.0)
+# 200 g on a finger of half the stiffness never comes to rest within 60 s (it hangs
+# nearly neutrally); 100 g does at 0.5-1.0.
+MAX_TIP_PAYLOAD_G = 100.0
+
+
 class SettleError(RuntimeError):
     """The finger diverged or never came to rest under a held pressure."""
 
@@ -233,8 +241,10 @@ class FingerSim:
     # ------------------------------------------------------------------ disturbances
     def set_tip_payload(self, grams: float) -> None:
         """Hang a point mass of `grams` at the tip (0 removes it)."""
-        if not (math.isfinite(grams) and grams >= 0):
-            raise ValueError(f"tip payload must be finite and >= 0 grams, got {grams!r}")
+        if not (isinstance(grams, (int, float, np.integer, np.floating)) and math.isfinite(grams) and 0 <= grams <= MAX_TIP_PAYLOAD_G):
+            raise ValueError(
+                f"tip payload must be in [0, {MAX_TIP_PAYLOAD_G}] grams (beyond it the model has no steady state), got {grams!r}"
+            )
         m, b = self.model, self._seg_ids[-1]
         m0, mp = self._tip_mass0, grams * 1e-3
         tip = np.array([0.0, 0.0, self._seg_len_mm * 1e-3])
@@ -255,8 +265,9 @@ class FingerSim:
 
     def set_stiffness_scale(self, scale: float) -> None:
         """Scale the bending stiffness (and, Kelvin-Voigt, the damping) of the whole finger."""
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"stiffness scale must be finite and > 0, got {scale!r}")
+        lo, hi = STIFFNESS_SCALE_RANGE
+        if not (isinstance(scale, (int, float, np.integer, np.floating)) and math.isfinite(scale) and lo <= scale <= hi):
+            raise ValueError(f"stiffness scale must be in [{lo}, {hi}] (outside it the simulation is unstable), got {scale!r}")
         self.model.jnt_stiffness[:] = self._k0 * scale
         self.model.dof_damping[:] = self._c0 * scale
         self._stiffness_scale = float(scale)
@@ -449,4 +460,4 @@ class FingerSim:
         return self.renderer.draw(width, height)
 
 
-__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS", "SETTLE_S", "SettleError"]
+__all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS", "MAX_TIP_PAYLOAD_G", "SETTLE_S", "STIFFNESS_SCALE_RANGE", "SettleError"]

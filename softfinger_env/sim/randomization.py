@@ -18,6 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
+from .finger import MAX_TIP_PAYLOAD_G, STIFFNESS_SCALE_RANGE
 
 
 def _check_range(name: str, r: tuple[float, float], low: float, high: float = math.inf) -> None:
@@ -45,8 +46,8 @@ class Randomization:
     lighting: LightingRandomization = field(default_factory=LightingRandomization)
 
     def __post_init__(self) -> None:
-        _check_range("tip_payload_g", self.tip_payload_g, 0.0, 200.0)
-        _check_range("stiffness_scale", self.stiffness_scale, 0.3, 3.0)
+        _check_range("tip_payload_g", self.tip_payload_g, 0.0, MAX_TIP_PAYLOAD_G)
+        _check_range("stiffness_scale", self.stiffness_scale, *STIFFNESS_SCALE_RANGE)
         _check_range("push_force_n", self.push_force_n, 0.0, 0.5)
         _check_range("push_start_s", self.push_start_s, 0.0)
         _check_range("push_duration_s", self.push_duration_s, 0.0)

@@ -221,3 +221,26 @@ def test_rendering_works_when_mujoco_was_imported_before_softfinger_env():
     code = "import mujoco, softfinger_env; s = softfinger_env.FingerSim(); print(s.render_embedded_cnn().mean() > 10)"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip().endswith("True")
+
+
+@pytest.mark.slow
+def test_forking_after_rendering_works_or_fails_fast_with_what_to_do():
+    import subprocess
+    import sys
+
+    code = (
+        "import softfinger_env, gymnasium as gym, numpy as np\n"
+        "e = gym.make('SoftFingerReach-v0', obs_mode='image'); e.reset(seed=0)\n"
+        "v = gym.make_vec('SoftFingerReach-v0', num_envs=2, vectorization_mode='async', obs_mode='image')\n"
+        "try:\n    v.reset(seed=0); print('ok')\nexcept RuntimeError as ex:\n    print('error:', ex)\n"
+        "v.close(terminate=True)\n"
+    )
+    base = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    # MUJOCO_GL chosen by hand used to leave llvmpipe's threads on, and a forked worker hung.
+    out = subprocess.run([sys.executable, "-c", code], env={**base, "MUJOCO_GL": "egl"}, capture_output=True,
+                         text=True, timeout=120)
+    assert out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+    # With the threads on by the user's choice, the worker says what to do instead of hanging.
+    out = subprocess.run([sys.executable, "-c", code], env={**base, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "2"},
+                         capture_output=True, text=True, timeout=120)
+    assert "forkserver" in out.stdout, out.stdout + out.stderr[-2000:]

@@ -29,6 +29,10 @@ def configure_headless_gl() -> str:
     if "MUJOCO_GL" not in os.environ and not has_display and sys.platform.startswith("linux"):
         os.environ["MUJOCO_GL"] = "egl"
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
+        # llvmpipe's render threads make a process that has rendered unsafe to fork: a
+        # forked vector-env worker then hangs in EGL (measured: AsyncVectorEnv with
+        # MUJOCO_GL=egl set by hand never returned from reset). Without them it forks fine.
         os.environ.setdefault("LP_NUM_THREADS", "0")
     return os.environ.get("MUJOCO_GL", "default")
 

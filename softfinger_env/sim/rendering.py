@@ -9,6 +9,7 @@ arrays (callers may keep them).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import mujoco
@@ -100,10 +101,34 @@ EMBEDDED_GROUPS = (GROUP_INNER,)
 LABEL_GROUPS = (GROUP_OUTER, GROUP_MARKERS)
 
 
+_contexts_made = 0
+_forked_after_rendering = False
+
+
+def _after_fork_in_child() -> None:
+    global _forked_after_rendering
+    _forked_after_rendering = _contexts_made > 0
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+FORKED_HINT = (
+    "this process was forked from one that had already rendered, with llvmpipe's render threads on "
+    "(LP_NUM_THREADS={threads!r}); a GL context made here would hang. Start workers with 'forkserver' or "
+    "'spawn' (gymnasium AsyncVectorEnv(context='forkserver'), SB3 SubprocVecEnv(start_method='forkserver'); "
+    "softfinger's make_perceived_vec does), or set LP_NUM_THREADS=0 before the first render"
+)
+
+
 class OffscreenRenderer:
     """Renders any fixed camera of a model into RGB uint8 arrays."""
 
     def __init__(self, model: mujoco.MjModel, max_geom: int = 200) -> None:
+        global _contexts_made
+        threads = os.environ.get("LP_NUM_THREADS")
+        if _forked_after_rendering and threads != "0" and os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
+            raise RuntimeError(FORKED_HINT.format(threads=threads))
+        _contexts_made += 1
         self._model = model
         self._max_w = int(model.vis.global_.offwidth)
         self._max_h = int(model.vis.global_.offheight)

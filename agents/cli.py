@@ -106,6 +106,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="softfinger", description="The vision-sensed soft finger: simulate, perceive, control.")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("contact-sheet", help="embedded and label views of characteristic bends, as one PNG")
@@ -171,8 +172,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    """Run a command. A user error (missing folder, bad dataset, unknown model, a value
+    out of range) is one line on stderr and exit status 2; `--debug` shows the traceback."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print(f"softfinger {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    except (ValueError, RuntimeError, OSError, KeyError) as exc:
+        if args.debug:
+            raise
+        print(f"softfinger {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -338,3 +338,25 @@ def test_action_and_pressure_map_onto_each_other():
     assert a.dtype == np.float32
     np.testing.assert_allclose(a, [-1.0, 0.0, 0.5, 1.0])
     assert pressure_to_action(np.array([20.0, 0, 0, 0]), 80.0, dtype=np.float64).dtype == np.float64
+
+
+@pytest.mark.parametrize("mode", ["state", "image"])
+def test_diverging_physics_ends_the_episode_without_nan_and_reset_recovers(mode):
+    from softfinger_env import Push
+
+    env = gym.make("SoftFingerReach-v0", obs_mode=mode, push=Push(force_n=(1e7, 0.0), start_s=0.1, duration_s=1.0))
+    env.reset(seed=0)
+    for _ in range(30):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+        if terminated:
+            break
+    assert terminated and info["physics_diverged"]
+    assert all(np.all(np.isfinite(v)) for v in obs.values()) and np.isfinite(reward)
+    assert all(np.all(np.isfinite(v)) for v in info.values() if isinstance(v, (float, np.ndarray)))
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(4, np.float32))
+    env.unwrapped.push = None
+    obs, info = env.reset(seed=1)
+    obs, _, terminated, _, info = env.step(np.zeros(4, np.float32))
+    assert not terminated and not info["physics_diverged"] and all(np.all(np.isfinite(v)) for v in obs.values())
+    env.close()

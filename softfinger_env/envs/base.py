@@ -361,6 +361,9 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.target: Target | None = None
         self._prev_action = np.zeros(4)
         self._viewer: Any = None
+        self._diverged = False
+        self._last_gt: GroundTruth | None = None
+        self._last_obs: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ task hooks
     def _reset_target(self, options: Mapping[str, Any]) -> Target:
@@ -388,6 +391,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
         obs = self._observation(gt)
+        self._last_gt, self._last_obs, self._diverged = gt, obs, False
         return obs, self._info(gt, self._errors(gt), {})
 
     def step(self, action: np.ndarray):
@@ -400,19 +404,29 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
                 "action must be an array of shape (4,) of finite real numbers (up, down, left, right; "
                 f"values outside [-1, 1] are clipped), got {raw.dtype} array of shape {raw.shape}: {action!r}"
             )
+        if self._diverged:
+            raise RuntimeError("the physics diverged and ended the episode (info['physics_diverged']); call reset()")
         a = np.clip(raw.astype(np.float64), -1.0, 1.0)
         self.sim.set_pressure_command(action_to_pressure(a, self.max_kpa))
         self._apply_push()
         self.sim.step(self.frame_skip)
         self.target = self._advance_target()
-        gt = self.sim.ground_truth(BACKBONE_STATIONS)
+        diverged = self.sim.has_diverged()
+        if diverged:
+            # The state is no longer a finger (NaN or exploding): end the episode on the
+            # last valid state, so no observation, reward or info holds NaN.
+            self._diverged = True
+            gt = self._last_gt
+            obs = {k: v.copy() for k, v in self._last_obs.items()}
+        else:
+            gt = self.sim.ground_truth(BACKBONE_STATIONS)
+            obs = self._observation(gt)
+            self._last_gt, self._last_obs = gt, obs
         errors = self._errors(gt)
         terms = self._reward_terms(errors, a)
         self._prev_action = a
         reward = float(sum(terms.values()))
-        obs = self._observation(gt)
         info = self._info(gt, errors, terms)
-        diverged = self.sim.has_diverged()
         info["physics_diverged"] = diverged
         terminated = bool(diverged or (self.terminate_on_success and info["is_success"]))
         if self.render_mode == "human":

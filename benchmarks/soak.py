@@ -1,0 +1,78 @@
+"""Soak: many env steps in the perceived mode and many make/close cycles, with resident
+memory, open file descriptors and threads recorded, to show nothing leaks.
+
+    python benchmarks/soak.py                      # 100,000 steps, 200 make/close cycles
+    python benchmarks/soak.py --steps 5000 --cycles 20
+
+Prints JSON: the figures at the start (after a warm-up), every 10 % and at the end, and
+the growth. Linux only (reads /proc/self).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import threading
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import softfinger_env  # noqa: F401
+
+
+def snapshot() -> dict[str, float]:
+    with open("/proc/self/status") as f:
+        rss_kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return {"rss_mb": round(rss_kb / 1024, 1), "open_fds": len(os.listdir("/proc/self/fd")),
+            "threads": threading.active_count(), "os_threads": len(os.listdir("/proc/self/task"))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--cycles", type=int, default=200)
+    ap.add_argument("--obs-mode", default="perception")
+    args = ap.parse_args()
+
+    env = gym.make("SoftFingerTrack-v0", obs_mode=args.obs_mode, trajectory="random_walk", randomize=True)
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(500):  # warm-up: caches, allocator, the CNN's first passes
+        env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+    start = snapshot()
+    series = [{"step": 0, **start}]
+    t0 = time.perf_counter()
+    episode = 0
+    for i in range(1, args.steps + 1):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=episode)
+        if i % max(1, args.steps // 10) == 0:
+            series.append({"step": i, **snapshot()})
+    steps_per_s = args.steps / (time.perf_counter() - t0)
+    env.close()
+    after_steps = snapshot()
+
+    cycles = []
+    for c in range(args.cycles):
+        e = gym.make("SoftFingerReach-v0", obs_mode=args.obs_mode, render_mode="rgb_array")
+        e.reset(seed=c)
+        e.step(np.zeros(4, np.float32))
+        e.render()
+        e.close()
+        if c in (0, args.cycles // 2, args.cycles - 1):
+            cycles.append({"cycle": c + 1, **snapshot()})
+    end = snapshot()
+    print(json.dumps({
+        "obs_mode": args.obs_mode, "steps": args.steps, "episodes": episode, "steps_per_s": round(steps_per_s, 1),
+        "steps_series": series, "cycles": args.cycles, "cycle_series": cycles,
+        "growth_over_steps": {k: round(after_steps[k] - start[k], 1) for k in start},
+        "growth_over_cycles": {k: round(end[k] - cycles[0][k], 1) for k in start},
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()

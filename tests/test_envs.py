@@ -341,8 +341,10 @@ def test_action_and_pressure_map_onto_each_other():
 
 
 @pytest.mark.parametrize("mode", ["state", "image"])
-def test_diverging_physics_ends_the_episode_without_nan_and_reset_recovers(mode):
+def test_diverging_physics_ends_the_episode_without_nan_and_reset_recovers(mode, tmp_path, monkeypatch):
     from softfinger_env import Push
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
 
     env = gym.make("SoftFingerReach-v0", obs_mode=mode, push=Push(force_n=(1e7, 0.0), start_s=0.1, duration_s=1.0))
     env.reset(seed=0)

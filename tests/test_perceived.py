@@ -190,3 +190,20 @@ def test_importing_softfinger_env_loads_no_torch_and_same_step_autoreset_is_refu
     with pytest.raises(ValueError, match="NEXT_STEP"):
         make_perceived_vec("SoftFingerReach-v0", num_envs=1, vectorization_mode="sync",
                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+
+
+@pytest.mark.slow
+def test_a_dead_worker_is_named_and_closing_does_not_hang():
+    import os
+    import signal
+    import time
+
+    venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2)
+    venv.reset(seed=0)
+    os.kill(venv.env.unwrapped.processes[1].pid, signal.SIGKILL)
+    time.sleep(0.5)
+    with pytest.raises(RuntimeError, match=r"worker 1 \(exit code -9, killed by signal 9\)"):
+        venv.step(np.zeros((2, 4), np.float32))
+    t0 = time.perf_counter()
+    venv.close()
+    assert time.perf_counter() - t0 < 30

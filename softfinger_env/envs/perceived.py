@@ -165,14 +165,33 @@ class PerceivedVectorEnv(VectorWrapper):
                 info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
         return out, info
 
+    def _dead_workers(self) -> str:
+        procs = getattr(self.env.unwrapped, "processes", None) or []
+        dead = [(i, p.exitcode) for i, p in enumerate(procs) if p.exitcode is not None]
+        return ", ".join(f"worker {i} (exit code {code}{'' if code >= 0 else ', killed by signal ' + str(-code)})"
+                         for i, code in dead) or "a worker"
+
+    def _call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except (BrokenPipeError, EOFError, ConnectionResetError) as exc:
+            raise RuntimeError(f"{self._dead_workers()} of the vector env died; close it and make a new one") from exc
+
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
+        obs, info = self._call(self.env.reset, seed=seed, options=options)
         return self._perceive(obs, info)
 
     def step(self, actions: np.ndarray):
-        obs, reward, terminated, truncated, info = self.env.step(actions)
+        obs, reward, terminated, truncated, info = self._call(self.env.step, actions)
         obs, info = self._perceive(obs, info)
         return obs, reward, terminated, truncated, info
+
+    def close(self, **kwargs: Any) -> None:
+        """Close the workers; with a dead one, terminate the rest instead of waiting on them."""
+        try:
+            self.env.close(**kwargs)
+        except (BrokenPipeError, EOFError, ConnectionResetError):
+            self.env.close(terminate=True)
 
 
 def make_perceived_vec(

@@ -221,3 +221,88 @@ def test_calibration_round_trips_with_its_reference_and_refuses_short_frames():
     assert cal.reference_mm == (1.5, -2.0) and LabelCalibration.from_dict(cal.to_dict()) == cal
     with pytest.raises(MarkerExtractionError, match="outer frame of 640x200 is too small"):
         cal.split(np.zeros((200, 640, 3), np.uint8))
+
+
+def test_dot_detector_settings_take_their_whole_ranges_and_refuse_the_rest():
+    for ch in (0, 1, 2):
+        assert DotDetector(channel=ch).channel == ch
+    for m in (0, 255):
+        assert DotDetector(margin=m).margin == m
+    with pytest.raises(ValueError, match=r"channel must be 0 \(R\), 1 \(G\) or 2 \(B\), got 3"):
+        DotDetector(channel=3)
+    for m in (-1, 256):
+        with pytest.raises(ValueError, match=rf"margin must be in \[0, 255\], got {m}"):
+            DotDetector(margin=m)
+
+
+def test_binarisation_needs_the_channel_above_both_others_by_more_than_the_margin():
+    det = DotDetector(margin=25)
+    px = np.array([[
+        [100, 126, 100],  # G above both by 26: a dot pixel
+        [100, 125, 100],  # by exactly the margin: not
+        [100, 200, 190],  # above R by 100 but above B by 10 only: not
+        [190, 200, 100],  # above B but not R: not
+        [250, 30, 0],  # G below R: not (no uint8 wrap-around)
+        [0, 30, 250],  # G below B: not
+    ]], np.uint8)
+    assert det.binarise(px).tolist() == [[1, 0, 0, 0, 0, 0]]
+    assert DotDetector(channel=0).binarise(np.array([[[126, 100, 100]]], np.uint8)).tolist() == [[1]]
+
+
+def test_dots_are_components_within_the_area_limits_largest_first():
+    det = DotDetector(min_area_px=9, max_area_px=25)
+    img = np.full((40, 60, 3), 90, np.uint8)
+    green = (0, 220, 0)
+    img[2:5, 2:5] = green  # 9 px: at the lower limit, kept
+    img[10:15, 10:15] = green  # 25 px: at the upper limit, kept
+    img[20:22, 2:6] = green  # 8 px: too small
+    img[30:36, 30:36] = green  # 36 px: too large
+    for k in range(4):  # a diagonal line: one component with 8-connectivity (4 would split it)
+        img[2 + k, 40 + k] = green
+        img[2 + k, 41 + k] = green
+        img[3 + k, 40 + k] = green
+    pts, areas = det.find(img)
+    assert areas.tolist() == [25, 12, 9] and areas.dtype == np.int64 and pts.dtype == np.float64
+    np.testing.assert_allclose(pts[0], [12.5, 12.5])  # centroid of the 25 px square, pixel centres at +0.5
+
+
+def test_the_reference_dot_is_the_one_nearest_the_given_reference_and_extra_dots_are_dropped():
+    view = OrthographicView(320, 240, 0.5, ("+x", "+z"), (0.0, 50.0))
+    # Five dots along z at x = 0 mm; the smallest (radius 4) is dropped as a fifth dot.
+    centres = [(160, 20), (160, 80), (160, 140), (160, 200)]
+    img = _image_with_dots(centres)
+    cv2.circle(img, (40, 120), 4, (0, 220, 0), thickness=-1)
+    pts = dots_in_view(img, view, (0.0, 32.0))  # rows 20, 80, 140, 200 are z = 0, 30, 60, 90 mm
+    assert len(pts) == 4
+    np.testing.assert_allclose(pts[0], [0.25, 30.25], atol=0.05)  # the dot nearest z = 32 mm comes first
+    with pytest.raises(MarkerExtractionError, match="no marker dot found in the label image"):
+        dots_in_view(np.zeros((20, 20, 3), np.uint8), view, (0.0, 0.0))
+
+
+def _view_dict(**kw):
+    return {"name": "a", "x0_px": 0, "width_px": 10, "height_px": 10, "mm_per_px": 1.0, "axes": ["+y", "+z"],
+            "centre_mm": [0, 0], **kw}
+
+
+def test_calibration_validation_names_each_problem():
+    ok = LabelCalibration.from_dict({"views": [_view_dict(width_px=1, height_px=1, x0_px=0)]})
+    assert ok.views[0].width_px == 1
+    cases = [
+        ({"views": [_view_dict(name=n) for n in "abc"]}, "one or two views"),
+        ([_view_dict()], "'views' must list one or two views"),
+        ({"views": "side"}, "'views' must list"),
+        ({"views": [_view_dict(), _view_dict()]}, r"distinct names, got \['a', 'a'\]"),
+        ({"views": [_view_dict(axes=["y", "+z"])]}, "axes must be two of"),
+        ({"views": [_view_dict(axes=["+w", "+z"])]}, "axes must be two of"),
+        ({"views": [_view_dict(axes=["+y"])]}, "malformed"),
+        ({"views": [_view_dict(mm_per_px=0.0)]}, "positive"),
+        ({"views": [_view_dict(height_px=0)]}, "positive"),
+        ({"views": [_view_dict(x0_px=-1)]}, "positive"),
+        ({"views": [{k: v for k, v in _view_dict().items() if k != "x0_px"}]}, "view 'a' lacks 'x0_px'"),
+        ({"views": [{k: v for k, v in _view_dict().items() if k != "name"}]}, "view '\\?' lacks 'name'"),
+    ]
+    for bad, match in cases:
+        with pytest.raises(CalibrationError, match=match):
+            LabelCalibration.from_dict(bad)
+    with pytest.raises(CalibrationError, match="one or two views, got 3"):
+        LabelCalibration(tuple(OrthographicView(10, 10, 1.0, ("+y", "+z"), (0, 0), name=n) for n in "abc"))

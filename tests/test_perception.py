@@ -234,3 +234,29 @@ def test_frames_of_another_size_are_refused_unless_resized_and_implausible_outpu
     assert plausible(np.full((1, 3, 3), np.nan), np.full((1, 4), 0.25)).tolist() == [False]
     assert plausible(np.array([[[0, 0, 40.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [True]
     assert plausible(np.array([[[0, 0, 46.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [False]
+
+
+def test_method_b_boundaries_of_the_reference_frames_are_the_stored_ones():
+    # tests/data/boundary_reference.npz holds MethodB().boundary of the two stored
+    # embedded reference frames; regenerate it with them (see test_cameras) after an
+    # intended change to method B, and look at the boundaries first.
+    from pathlib import Path
+
+    data = Path(__file__).resolve().parent / "data"
+    ref = np.load(data / "boundary_reference.npz")
+    for name in ("embedded_rest", "embedded_up_right"):
+        img = cv2.cvtColor(cv2.imread(str(data / f"{name}.png")), cv2.COLOR_BGR2RGB)
+        b = MethodB().boundary(img)
+        np.testing.assert_array_equal(np.unpackbits(ref[name])[: b.size].reshape(b.shape), b, err_msg=name)
+
+
+def test_preprocessor_builds_each_method_with_the_given_crop():
+    from perception.preprocess import preprocessor
+
+    crop = CropScale(crop_px=(600, 308))
+    for m, cls in (("A", MethodA), ("B", MethodB)):
+        p = preprocessor(m, crop)
+        assert isinstance(p, cls) and p.crop == crop and p.name == m
+        assert preprocessor(m).crop == CropScale()
+    with pytest.raises(ValueError, match="method must be 'A' or 'B', got 'a'"):
+        preprocessor("a")

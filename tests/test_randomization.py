@@ -65,3 +65,17 @@ def test_a_randomised_target_is_reached_by_its_own_pressures():
 def test_bad_randomisation_is_refused_with_the_value(bad, match):
     with pytest.raises(ValueError, match=match):
         gym.make("SoftFingerReach-v0", randomize=bad)
+
+
+def test_a_drawn_push_is_the_one_applied_and_the_light_is_reported_in_full():
+    env = gym.make("SoftFingerReach-v0", randomize={"push_probability": 1.0, "push_force_n": (0.04, 0.05)})
+    _, info = env.reset(seed=4)
+    drawn = info["randomization"]["push"]
+    push = env.unwrapped.push
+    assert push is not None and push.force_n == pytest.approx(drawn["force_n"]) and push.start_s == drawn["start_s"]
+    assert set(info["randomization"]["lighting"]) == {"level", "led_scale", "ambient", "color_temperature_k", "noise_std"}
+    light = env.unwrapped.sim.lighting
+    assert info["randomization"]["lighting"]["led_scale"] == light.led_scale
+    assert info["randomization"]["lighting"]["ambient"] == light.ambient
+    assert info["randomization"]["lighting"]["color_temperature_k"] == light.color_temperature_k
+    env.close()

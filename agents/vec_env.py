@@ -17,11 +17,10 @@ import os
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
 
 
 class VecPerceived(VecEnvWrapper):
@@ -29,23 +28,11 @@ class VecPerceived(VecEnvWrapper):
 
     def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0) -> None:
-        single = venv.observation_space
-        if not (isinstance(single, spaces.Dict) and "image" in single.spaces):
-            raise ValueError(
-                "VecPerceived needs envs with obs_mode='image' (they render, the wrapper perceives); "
-                f"got an observation space with keys {list(getattr(single, 'spaces', {}))}"
-            )
         self.perceiver = Perceiver(perception_model, perception_threads)
-        if tuple(single["image"].shape[:2]) != self.perceiver.input_hw:
-            raise ValueError(f"the envs render {single['image'].shape[:2]} images, the model reads {self.perceiver.input_hw}")
-        keep = {k: v for k, v in single.spaces.items() if k != "image"}
-        super().__init__(venv, observation_space=spaces.Dict({**keep, **perception_spaces()}))
+        super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
 
     def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        markers, probs = self.perceiver(obs["image"])
-        out = {k: v for k, v in obs.items() if k != "image"}
-        out.update(Perceiver.observation(markers, probs))
-        return out, markers, probs
+        return self.perceiver.perceive_batch(obs)
 
     def reset(self) -> dict[str, np.ndarray]:
         obs, _, _ = self._perceive(self.venv.reset())

@@ -14,7 +14,7 @@ import softfinger_env  # noqa: F401  (registers the ids)
 from softfinger_env.envs import SoftFingerReachEnv, SoftFingerTrackEnv
 
 IDS = ("SoftFingerReach-v0", "SoftFingerTrack-v0")
-MODES = ("state", "image", "boundary")
+MODES = ("state", "image", "boundary", "perception")
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -3,8 +3,6 @@ Gymnasium and Stable-Baselines3 vector environments."""
 
 from __future__ import annotations
 
-import warnings
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -26,20 +24,6 @@ def _single_rollout(env_id: str, seed: int, n: int, **kw):
         out.append((obs, info))
     env.close()
     return out
-
-
-@pytest.mark.parametrize("env_id", ["SoftFingerReach-v0", "SoftFingerTrack-v0"])
-def test_perception_mode_passes_both_checkers_without_warnings(env_id):
-    from gymnasium.utils.env_checker import check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    env = gym.make(env_id, obs_mode="perception")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped)
-        sb3_check_env(env.unwrapped)
-    env.close()
-    assert [str(w.message) for w in caught] == []
 
 
 def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_modes_scaling():
@@ -79,21 +63,17 @@ def test_perception_mode_is_deterministic_and_a_bad_model_is_named():
         Perceiver("default-B", num_threads=-1)
 
 
-class _Counting:
-    def __init__(self, inner: Perceiver) -> None:
-        self.inner, self.calls, self.sizes = inner, 0, []
-
-    def __call__(self, images):
-        self.calls += 1
-        self.sizes.append(len(images))
-        return self.inner(images)
-
-
-def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_env():
+def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_env(monkeypatch):
     seeds = [11, 12, 13]
     venv = make_perceived_vec("SoftFingerTrack-v0", num_envs=3, vectorization_mode="sync", trajectory="circle")
-    counter = _Counting(venv.perceiver)
-    venv.perceiver = counter
+    sizes = []
+    forward = Perceiver.__call__
+
+    def counting(self, images):
+        sizes.append(len(images))
+        return forward(self, images)
+
+    monkeypatch.setattr(Perceiver, "__call__", counting)
     assert venv.single_observation_space == gym.make("SoftFingerTrack-v0", obs_mode="perception").observation_space
     obs, info = venv.reset(seed=seeds)
     batched = [(obs, info)]
@@ -101,7 +81,8 @@ def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_e
         obs, _, _, _, info = venv.step(np.stack([a] * 3))
         batched.append((obs, info))
     venv.close()
-    assert counter.calls == 6 and counter.sizes == [3] * 6
+    monkeypatch.undo()
+    assert sizes == [3] * 6  # one batched forward per reset and step
     for i, seed in enumerate(seeds):
         single = _single_rollout("SoftFingerTrack-v0", seed, 5, trajectory="circle")
         for (vo, vi), (so, si) in zip(batched, single):

@@ -95,6 +95,26 @@ class Perceiver:
             probs, markers = m.forward(m.preprocess(np.asarray(images)))
         return markers.astype(np.float64), probs.astype(np.float32)
 
+    def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
+        """The observation space of `rendered` (an `obs_mode="image"` space) once perceived:
+        `image` replaced by the perception entries. `who` names the caller in errors."""
+        if not (isinstance(rendered, spaces.Dict) and "image" in rendered.spaces):
+            raise ValueError(
+                f"{who} needs envs with obs_mode='image' (they render, the wrapper perceives); "
+                f"got an observation space with keys {list(getattr(rendered, 'spaces', {}))}"
+            )
+        if tuple(rendered["image"].shape[:2]) != self.input_hw:
+            raise ValueError(f"{who}: the envs render {rendered['image'].shape[:2]} images, the model reads {self.input_hw}")
+        keep = {k: v for k, v in rendered.spaces.items() if k != "image"}
+        return spaces.Dict({**keep, **perception_spaces()})
+
+    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm, probabilities (N, 4))."""
+        markers, probs = self(obs["image"])
+        out = {k: v for k, v in obs.items() if k != "image"}
+        out.update(Perceiver.observation(markers, probs))
+        return out, markers, probs
+
     @staticmethod
     def observation(markers_mm: np.ndarray, probs: np.ndarray) -> dict[str, np.ndarray]:
         """Observation entries of one prediction ((3, 3), (4,)) or a batch ((N, 3, 3), (N, 4))."""
@@ -134,23 +154,12 @@ class PerceivedVectorEnv(VectorWrapper):
                 f"PerceivedVectorEnv supports Gymnasium's default autoreset mode NEXT_STEP, got {mode!r}: "
                 "build the vector env without autoreset_mode"
             )
-        single = env.single_observation_space
-        if not (isinstance(single, spaces.Dict) and "image" in single.spaces):
-            raise ValueError(
-                "PerceivedVectorEnv needs sub-envs with obs_mode='image' (they render, the wrapper perceives); "
-                f"got an observation space with keys {list(getattr(single, 'spaces', {}))}"
-            )
         self.perceiver = Perceiver(perception_model, perception_threads)
-        if tuple(single["image"].shape[:2]) != self.perceiver.input_hw:
-            raise ValueError(f"the sub-envs render {single['image'].shape[:2]} images, the model reads {self.perceiver.input_hw}")
-        keep = {k: v for k, v in single.spaces.items() if k != "image"}
-        self.single_observation_space = spaces.Dict({**keep, **perception_spaces()})
+        self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        markers, probs = self.perceiver(obs["image"])
-        out = {k: v for k, v in obs.items() if k != "image"}
-        out.update(Perceiver.observation(markers, probs))
+        out, markers, probs = self.perceiver.perceive_batch(obs)
         info = dict(info)
         true = info.get("markers_true_mm")
         info["markers_pred_mm"] = markers

@@ -283,6 +283,10 @@ def test_human_rendering_without_a_display_fails_clearly(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match="needs a display"):
         SoftFingerReachEnv(render_mode="human")
+    # gym.make too: no pygame wrapper put in between, whose error would come only at render().
+    for env_id in IDS:
+        with pytest.raises(RuntimeError, match="needs a display"):
+            gym.make(env_id, render_mode="human")
 
 
 @pytest.mark.slow

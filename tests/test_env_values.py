@@ -306,3 +306,113 @@ def test_observation_spaces_are_the_documented_ones(mode, extra):
     a = env.action_space
     assert a.shape == (4,) and a.dtype == np.float32 and np.all(a.low == -1) and np.all(a.high == 1)
     env.close()
+
+
+def _documented_defaults(cls) -> dict[str, str]:
+    """keyword -> default as the class docstring's Keywords table writes it."""
+    import inspect
+
+    rows = {}
+    in_table = False
+    for line in inspect.getdoc(cls).splitlines():
+        if line.startswith("## Keywords"):
+            in_table = True
+        elif line.startswith("## "):
+            in_table = False
+        elif in_table and line.startswith("| `"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0].strip("`")] = cells[1].strip("`")
+    return rows
+
+
+@pytest.mark.parametrize("cls_name", ["SoftFingerEnv", "SoftFingerReachEnv", "SoftFingerTrackEnv"])
+def test_every_keyword_default_is_the_documented_one(cls_name):
+    import inspect
+
+    cls = getattr(softfinger_env, cls_name)
+    doc = _documented_defaults(softfinger_env.SoftFingerEnv)
+    doc.update(_documented_defaults(cls) if cls is not softfinger_env.SoftFingerEnv else {})
+    sig = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()
+           if k != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    written = {"FingerConfig()": None}  # written as what None stands for
+    assert len(sig) >= (17 if cls is softfinger_env.SoftFingerEnv else 1) and set(sig) <= set(doc), set(sig) - set(doc)
+    for name, default in sig.items():
+        text = doc[name]
+        expected = written.get(text, text)
+        shown = repr(default) if isinstance(default, str) else str(default)
+        assert (default is None and expected is None) or shown.replace("'", '"') == expected, (name, default, text)
+
+
+def test_lighting_keywords_combine_with_a_config_as_documented():
+    from softfinger_env.sim.config import LightingConfig, LightingRandomization
+
+    own = LightingConfig(level="dark", color_temperature_k=5000.0, noise_std=5.0)
+    keep = gym.make("SoftFingerReach-v0", lighting=own)  # camera_noise_std 0: the config's own noise stays
+    assert keep.unwrapped.finger_config.lighting == own
+    noisy = gym.make("SoftFingerReach-v0", lighting=own, camera_noise_std=2.0)
+    assert noisy.unwrapped.finger_config.lighting == LightingConfig(level="dark", color_temperature_k=5000.0, noise_std=2.0)
+    rand = LightingConfig(randomization=LightingRandomization(), color_temperature_k=4000.0)
+    drawn = gym.make("SoftFingerReach-v0", lighting=rand, camera_noise_std=1.0).unwrapped.finger_config.lighting
+    assert drawn == LightingConfig(randomization=LightingRandomization(), color_temperature_k=4000.0, noise_std=1.0)
+    random = gym.make("SoftFingerReach-v0", lighting="random", camera_noise_std=3.0).unwrapped.finger_config.lighting
+    assert random == LightingConfig(noise_std=3.0, randomization=LightingRandomization())
+    for env in (keep, noisy):
+        env.close()
+
+
+def test_push_normalises_its_values_and_takes_a_zero_start():
+    from softfinger_env import Push
+
+    p = Push(force_n=[1, 2], start_s=0, duration_s=1)
+    assert p.force_n == (1.0, 2.0) and type(p.start_s) is float and type(p.duration_s) is float
+    assert p == Push.parse(([1, 2], 0, 1)) == Push.parse({"force_n": (1, 2), "start_s": 0, "duration_s": 1})
+    with pytest.raises(ValueError, match=r"^push needs finite force and start_s >= 0, duration_s > 0, got Push"):
+        Push(force_n=(1, 2), start_s=0.0, duration_s=0.0)
+    with pytest.raises(ValueError, match=r"^push needs force_n=\(fx, fy\) in N and numbers start_s, duration_s in s, got Push"):
+        Push(force_n=(1, "x"), start_s=0.0, duration_s=1.0)
+
+
+def test_misuse_messages_say_what_to_do():
+    env = gym.make("SoftFingerReach-v0")
+    with pytest.raises(RuntimeError, match=r"^call reset\(\) before step\(\)$"):
+        env.unwrapped.step(np.zeros(4, np.float32))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action must be an array of shape \(4,\) of finite real numbers"):
+        env.unwrapped.step(np.zeros(4, np.complex64))
+    env.close()
+    with pytest.raises(RuntimeError, match=r"step\(\)"):
+        env.unwrapped.step(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match=r"^render_mode must be one of \['rgb_array'(, 'human')?\] or None, got 'movie'$"):
+        gym.make("SoftFingerReach-v0", render_mode="movie")
+    with pytest.raises(ValueError, match=r"control_hz"):
+        gym.make("SoftFingerReach-v0", control_hz=-1.0)
+
+
+def test_a_closed_env_names_the_call_it_refuses():
+    env = gym.make("SoftFingerReach-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.close()
+    for call, fn in (("step", lambda: env.unwrapped.step(np.zeros(4, np.float32))),
+                     ("render", env.unwrapped.render), ("render_embedded", env.unwrapped.render_embedded)):
+        with pytest.raises(RuntimeError, match=rf"^{call}\(\) on a closed environment; make a new one$"):
+            fn()
+
+
+def _tip_path(push, steps=30):
+    env = gym.make("SoftFingerReach-v0", push=push)
+    env.reset(seed=0)
+    a = np.array([1.0, -1.0, -1.0, -1.0], np.float32)
+    out = [env.step(a)[4]["markers_true_mm"][-1] for _ in range(steps)]
+    env.close()
+    return np.array(out)
+
+
+def test_a_push_acts_only_while_it_lasts_and_only_sideways():
+    free = _tip_path(None)
+    # No force: exactly no push (nothing is added while it is on, or along z).
+    np.testing.assert_array_equal(_tip_path(((0.0, 0.0), 0.0, 10.0)), free)
+    # A push from 0.5 s: the same path until then, another after it.
+    pushed = _tip_path(((0.05, 0.0), 0.5, 10.0))
+    first = int(np.ceil(0.5 / 0.033))  # the first step whose start is at or after 0.5 s
+    np.testing.assert_array_equal(pushed[:first - 1], free[:first - 1])
+    assert np.abs(pushed[first + 3:] - free[first + 3:]).max() > 1.0

@@ -306,3 +306,30 @@ def test_calibration_validation_names_each_problem():
             LabelCalibration.from_dict(bad)
     with pytest.raises(CalibrationError, match="one or two views, got 3"):
         LabelCalibration(tuple(OrthographicView(10, 10, 1.0, ("+y", "+z"), (0, 0), name=n) for n in "abc"))
+
+
+def test_calibration_messages_name_the_view_and_every_missing_key_and_the_reference_defaults_to_the_origin():
+    d = _view_dict()
+    del d["width_px"], d["height_px"]
+    with pytest.raises(CalibrationError, match=r"^view 'a' lacks 'width_px', 'height_px'$"):
+        LabelCalibration.from_dict({"views": [d]})
+    with pytest.raises(CalibrationError, match=r"^view 'a' has a malformed value: "):
+        LabelCalibration.from_dict({"views": [_view_dict(width_px="wide")]})
+    assert LabelCalibration.from_dict({"views": [_view_dict()]}).reference_mm == (0.0, 0.0)
+
+
+def test_extract_markers_passes_its_reference_dot_count_and_detector_to_each_view():
+    side = _two_view_calibration().views[0]  # sees (y, z); image axes (-y, +z), 0.5 mm/px
+    truth = np.array([[0, 0, 0], [0, -8, 39], [0, -20, 66], [0, -36, 86.0]])
+    img = _draw(side, truth)
+    # The reference dot at the far end: the chain starts there, Eq. 1 makes it the origin.
+    far = LabelCalibration((side,), reference_mm=(-36.0, 86.0))  # base-frame (y, z) of the tip dot
+    np.testing.assert_allclose(extract_markers({"side": img}, far), truth[::-1] - truth[-1], atol=0.5)
+    # Three dots asked for: the three largest of the four (all equal here: the first three found).
+    assert extract_markers({"side": img}, LabelCalibration((side,)), n_dots=3).shape == (3, 3)
+    # Red dots, found only by a detector of the red channel.
+    red = img[..., [1, 0, 2]].copy()
+    np.testing.assert_allclose(extract_markers({"side": red}, LabelCalibration((side,)), detector=DotDetector(channel=0)),
+                               truth, atol=0.5)
+    with pytest.raises(MarkerExtractionError, match="no marker dot"):
+        extract_markers({"side": red}, LabelCalibration((side,)))

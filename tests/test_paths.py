@@ -228,3 +228,10 @@ def test_step_commands_switch_at_their_times_cover_the_square_and_hold_the_last_
         plus, minus = (nets[corner, axis] == 1.0).mean(), (nets[corner, axis] == -1.0).mean()
         assert abs(plus - minus) < 0.1 and plus > 0.2
     assert cmds[~corner].min() < 1.0 and cmds[~corner].max() > 99.0
+
+
+def test_step_commands_switch_until_the_default_60_s_and_then_hold():
+    for seed in range(5):
+        path = StepPath(np.random.default_rng(seed), P_MAX)
+        assert path.switch_s[-2] < 60.0 <= path.switch_s[-1]
+        np.testing.assert_array_equal(path(path.switch_s[-1] + 5.0), path.commands[-1])

@@ -260,3 +260,17 @@ def test_preprocessor_builds_each_method_with_the_given_crop():
         assert preprocessor(m).crop == CropScale()
     with pytest.raises(ValueError, match="method must be 'A' or 'B', got 'a'"):
         preprocessor("a")
+
+
+def test_crop_scale_takes_the_centred_crop_and_averages_pixel_blocks():
+    rng = np.random.default_rng(0)
+    # Exactly 2x: each output pixel is the mean of a 2x2 block of the centred crop.
+    crop = CropScale(crop_px=(8, 6), output_px=(4, 3), full_px=(12, 10))
+    frame = rng.integers(0, 256, (10, 12, 3), dtype=np.uint8)
+    centred = frame[2:8, 2:10].astype(np.float64)
+    blocks = centred.reshape(3, 2, 4, 2, 3).mean(axis=(1, 3))
+    np.testing.assert_allclose(crop(frame), blocks, atol=0.51)  # rounded to uint8
+    # A frame of the output width but another height is not the CNN view.
+    with pytest.raises(ValueError, match=r"^image of 4x10: expected a full 12x10 endoscope frame or the 4x3 CNN view; "
+                                         r"resize other frames to 12x10 first"):
+        crop(frame[:, :4])

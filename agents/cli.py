@@ -7,7 +7,7 @@
     softfinger eval-perception --rollouts --randomize --out runs/eval   # the states the environments visit
     softfinger export-onnx --weights default-B --out default-B.onnx
     softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json --out data/real
-    softfinger reproduce-weights --out runs/reproduce-weights   # collect + train both shipped models
+    softfinger reproduce-weights --out runs/reproduce-weights   # collect + train the shipped models
 """
 
 from __future__ import annotations
@@ -92,15 +92,9 @@ def _import_recording(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from perception.train import TrainConfig, train
-    from softfinger_env.datagen.collect import CollectConfig, collect
+    from agents.recipes import reproduce
 
-    out = Path(args.out)
-    data = collect(out / "data_default", CollectConfig())
-    for method in ("A", "B"):
-        # TrainConfig(method=...) picks the method's own defaults (B trains for 200 epochs).
-        model = train(data, out / f"default-{method}", TrainConfig(method=method))
-        print(f"default-{method}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
+    reproduce(args.out, args.models)
     return 0
 
 
@@ -164,9 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_import_recording)
 
-    p = sub.add_parser("reproduce-weights", help="collect the default dataset and train the shipped weights for A and B (resumes)")
+    from agents.recipes import RECIPES
+
+    p = sub.add_parser("reproduce-weights", help="collect the datasets and train the shipped perception models (resumes)")
     p.add_argument("--out", default="runs/reproduce-weights",
-                   help="folder for the dataset and both runs; nothing is written into the installed package (default: %(default)s)")
+                   help="folder for the datasets and the runs; nothing is written into the installed package (default: %(default)s)")
+    p.add_argument("--models", nargs="+", choices=list(RECIPES), default=list(RECIPES),
+                   help="which shipped models to make (default: all; recipes in agents/recipes.py)")
     p.set_defaults(func=_reproduce)
     return parser
 

@@ -1,0 +1,59 @@
+"""How each shipped perception model is made: its dataset and its training, as data.
+
+    softfinger reproduce-weights --out runs/reproduce-weights                  # every shipped model
+    softfinger reproduce-weights --models default-B --out runs/reproduce-weights  # one
+
+`reproduce(out, names)` collects each dataset once under `out` and trains each model
+in its own folder there (both resume), never writing into the installed package.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A shipped model: the dataset folder (under `--out`) it is trained on, and how."""
+
+    dataset: str
+    train: dict[str, object]  # keyword arguments of perception.train.TrainConfig
+
+
+# Datasets by folder name: keyword arguments of softfinger_env.datagen.collect.CollectConfig.
+DATASETS: dict[str, dict[str, object]] = {
+    # The paper's bending processes: 2,200 frames, 10 % held out (seed 0).
+    "data_default": {},
+}
+
+RECIPES: dict[str, Recipe] = {
+    "default-A": Recipe("data_default", {"method": "A"}),  # 100 epochs (TrainConfig's default for A)
+    "default-B": Recipe("data_default", {"method": "B"}),  # 200 epochs (TrainConfig's default for B)
+}
+
+
+def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
+              say: Callable[[str], None] = print) -> dict[str, Path]:
+    """Collect and train the shipped models `names` (default: all) under `out`;
+    returns name -> the run folder (load it with `BendingPerception.load(folder)`)."""
+    from perception.train import TrainConfig, train
+    from softfinger_env.datagen.collect import CollectConfig, collect
+
+    names = list(RECIPES) if names is None else list(names)
+    unknown = [n for n in names if n not in RECIPES]
+    if unknown or not names:
+        raise ValueError(f"models must be among {list(RECIPES)}, got {names!r}")
+    root = Path(out)
+    data: dict[str, Path] = {}
+    runs: dict[str, Path] = {}
+    for name in names:
+        recipe = RECIPES[name]
+        if recipe.dataset not in data:
+            data[recipe.dataset] = collect(root / recipe.dataset, CollectConfig(**DATASETS[recipe.dataset]))  # type: ignore[arg-type]
+        model = train(data[recipe.dataset], root / name, TrainConfig(**recipe.train))  # type: ignore[arg-type]
+        runs[name] = model.parent
+        say(f"{name}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
+    return runs

@@ -1,0 +1,46 @@
+"""The recipes of the shipped models (agents/recipes.py) are what the shipped weights were made with."""
+
+from __future__ import annotations
+
+import json
+import pytest
+
+from agents.cli import main
+from agents.recipes import DATASETS, RECIPES, reproduce
+from perception.inference import SHIPPED, WEIGHTS_DIR
+from perception.train import TrainConfig
+from softfinger_env.datagen.collect import CollectConfig
+
+
+def _json(d):
+    return json.loads(json.dumps(d))  # tuples as lists, as stored
+
+
+def test_every_shipped_model_has_a_recipe_and_every_recipe_a_dataset():
+    assert set(RECIPES) == set(SHIPPED)
+    assert {r.dataset for r in RECIPES.values()} == set(DATASETS)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_weights_were_made_by_their_recipe(name):
+    meta = json.loads((WEIGHTS_DIR / f"{name}.json").read_text())
+    recipe = RECIPES[name]
+    train = _json(TrainConfig(**recipe.train).to_dict())
+    # Keys added after a model was made hold their defaults there (what the older code did).
+    stored = {**_json(TrainConfig(method=recipe.train["method"]).to_dict()), **meta["train_config"]}
+    train.pop("num_threads"), stored.pop("num_threads")  # threads change speed, not the result's recipe
+    assert stored == train
+    collect = CollectConfig(**DATASETS[recipe.dataset])
+    want = _json(collect.to_dict())
+    defaults = _json(CollectConfig().to_dict())
+    got = {**defaults, **meta["dataset_collect_config"]}
+    assert got == want
+
+
+def test_unknown_models_are_refused(tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B'\], got \['loop-C'\]"):
+        reproduce(tmp_path, ["loop-C"])
+    with pytest.raises(SystemExit):
+        main(["reproduce-weights", "--out", str(tmp_path), "--models", "loop-C"])
+    assert "invalid choice: 'loop-C'" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -416,3 +416,31 @@ def test_a_push_acts_only_while_it_lasts_and_only_sideways():
     first = int(np.ceil(0.5 / 0.033))  # the first step whose start is at or after 0.5 s
     np.testing.assert_array_equal(pushed[:first - 1], free[:first - 1])
     assert np.abs(pushed[first + 3:] - free[first + 3:]).max() > 1.0
+
+
+def test_a_default_env_behaves_as_its_documented_defaults():
+    # Read from what the env does, not from its signature (which a wrapper can hide).
+    env = gym.make("SoftFingerReach-v0")
+    u = env.unwrapped
+    assert (u.ctrl_cost_weight, u.success_threshold_mm, u.tip_payload_g, u.stiffness_scale, u.reward_scale_mm) == (
+        0.0, 2.0, 0.0, 1.0, 10.0)
+    assert (u.obs_mode, u.render_mode, u.render_size, u.push, u.frame_skip, u.metadata["render_fps"]) == (
+        "state", None, (480, 480), None, 33, 30)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.ones(4, np.float32))
+    assert info["reward_ctrl"] == 0.0 and not info["physics_diverged"]
+    env.close()
+    # A finger config given as a dict is that config, for the env and its reference finger.
+    custom = gym.make("SoftFingerReach-v0", finger_config={"chambers": {"max_pressure_kpa": 80.0}}).unwrapped
+    assert custom.finger_config.chambers.max_pressure_kpa == 80.0 == custom.shadow.config.chambers.max_pressure_kpa
+    custom.close()
+
+
+@pytest.mark.parametrize("name", ["control_hz", "reward_scale_mm", "success_threshold_mm", "stiffness_scale"])
+def test_positive_keywords_name_themselves_when_refused(name):
+    for bad in (0.0, -1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match=rf"^{name} must be a finite number > 0, got {bad!r}$".replace("(", r"\(").replace(")", r"\)")):
+            gym.make("SoftFingerReach-v0", **{name: bad})
+    for name2 in ("ctrl_cost_weight", "tip_payload_g"):
+        with pytest.raises(ValueError, match=rf"^{name2} must be finite and >= 0, got -1.0$"):
+            gym.make("SoftFingerReach-v0", **{name2: -1.0})

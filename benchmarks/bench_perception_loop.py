@@ -1,0 +1,142 @@
+"""Speed of the sensor in the loop, printed as JSON.
+
+    python benchmarks/bench_perception_loop.py [--model default-B] [--steps 300] [--repeats 5]
+
+- `cnn_ms_per_frame`: preprocessing + CNN forward of one 224x115 CNN view (the frame
+  `obs_mode="perception"` renders) on one torch thread, median over frames, and as a
+  ratio to a fixed workload (a 256x256 float32 matmul, timed in the same loop) so that
+  runs on noisy machines compare. Target <= 2 ms.
+- `single_env_steps_per_s`: SoftFingerReach-v0 in `obs_mode="image"` and
+  `obs_mode="perception"` (one CNN thread), interleaved in one run on one pinned core.
+  Target: perception >= 0.5 x image.
+- `batched_steps_per_s`: env steps/s summed over `make_perceived_vec(num_envs=8)`
+  (async workers render and step, the main process runs one batched forward per
+  step), against the single perceived env on the same machine. Target >= 1.6 x.
+Medians over repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import softfinger_env  # noqa: F401  (first: headless GL before mujoco loads; registers the ids)
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from softfinger_env.envs.perceived import Perceiver, make_perceived_vec  # noqa: E402
+
+
+def _frames(n: int, seed: int) -> np.ndarray:
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        out.append(obs["image"])
+    env.close()
+    return np.stack(out)
+
+
+def cnn_latency(model: str, frames: np.ndarray) -> dict[str, float]:
+    perceiver = Perceiver(model, num_threads=1)
+    a = torch.randn(256, 256)
+    perceiver(frames[:1])  # warm-up
+    t_cnn, t_ref = [], []
+    for f in frames:
+        t0 = time.perf_counter()
+        perceiver(f[None])
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            for _ in range(10):
+                a @ a
+        t2 = time.perf_counter()
+        t_cnn.append(t1 - t0)
+        t_ref.append(t2 - t1)
+    cnn, ref = statistics.median(t_cnn), statistics.median(t_ref)
+    return {"cnn_ms_per_frame": round(cnn * 1e3, 3), "reference_workload_ms": round(ref * 1e3, 3),
+            "cnn_over_reference": round(cnn / ref, 3), "frames": len(frames)}
+
+
+def single_env_rate(mode: str, model: str, steps: int, seed: int) -> float:
+    kw = {"perception_model": model, "perception_threads": 1} if mode == "perception" else {}
+    env = gym.make("SoftFingerReach-v0", obs_mode=mode, **kw)
+    env.reset(seed=seed)
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 4)).astype(np.float32)
+    env.step(actions[0])  # warm-up
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:
+    venv = make_perceived_vec("softfinger_env:SoftFingerReach-v0", num_envs=num_envs, perception_model=model)
+    venv.reset(seed=seed)
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
+    venv.step(actions[0])  # warm-up
+    t0 = time.perf_counter()
+    for a in actions:
+        venv.step(a)  # NEXT_STEP autoreset: finished sub-envs reset inside the next step
+    rate = steps * num_envs / (time.perf_counter() - t0)
+    venv.close()
+    return rate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="default-B")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--num-envs", type=int, default=8)
+    args = ap.parse_args()
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    frames = _frames(200, seed=0)
+
+    # One pinned core for the single-env figures, as an RL loop of one env would use.
+    if cores:
+        os.sched_setaffinity(0, {cores[0]})
+    latency = cnn_latency(args.model, frames)
+    single: dict[str, list[float]] = {"image": [], "perception": []}
+    for r in range(args.repeats):
+        for mode in single:
+            single[mode].append(single_env_rate(mode, args.model, args.steps, seed=r))
+    if cores:
+        os.sched_setaffinity(0, set(cores))
+    # The batched path uses the whole machine: workers render in parallel.
+    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r) for r in range(args.repeats)]
+    # The single perceived env again, unpinned, as the batched path's baseline.
+    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r) for r in range(args.repeats)]
+
+    med = {k: statistics.median(v) for k, v in single.items()}
+    b, s = statistics.median(batched), statistics.median(single_unpinned)
+    print(json.dumps({
+        "model": args.model,
+        "cores": len(cores) if cores else os.cpu_count(),
+        **latency,
+        "target_cnn_ms_per_frame": 2.0,
+        "single_env_steps_per_s": {m: round(v, 1) for m, v in med.items()},
+        "perception_over_image": round(med["perception"] / med["image"], 3),
+        "target_perception_over_image": 0.5,
+        "batched_steps_per_s": round(b, 1),
+        "single_perceived_env_unpinned_steps_per_s": round(s, 1),
+        "batched_over_single": round(b / s, 3),
+        "target_batched_over_single": 1.6,
+        "num_envs": args.num_envs,
+        "steps_per_repeat": args.steps,
+        "repeats": args.repeats,
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()

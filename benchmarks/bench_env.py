@@ -26,8 +26,9 @@ from softfinger_env.sim.mjcf import compile_scene  # noqa: E402
 from softfinger_env.sim.rendering import EMBEDDED_GROUPS, OffscreenRenderer, scene_option  # noqa: E402
 
 
-def env_steps_per_s(mode: str, steps: int, seed: int) -> float:
-    env = gym.make("SoftFingerReach-v0", obs_mode=mode)
+def env_steps_per_s(mode: str, steps: int, seed: int, **env_kw) -> float:
+    """Steps/s of one SoftFingerReach-v0 in `mode` under random actions, resets counted."""
+    env = gym.make("SoftFingerReach-v0", obs_mode=mode, **env_kw)
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)

@@ -31,6 +31,8 @@ import torch  # noqa: E402
 
 from softfinger_env.envs.perceived import Perceiver, make_perceived_vec  # noqa: E402
 
+from bench_env import env_steps_per_s  # noqa: E402  (benchmarks/ is the script's folder)
+
 
 def _frames(n: int, seed: int) -> np.ndarray:
     env = gym.make("SoftFingerReach-v0", obs_mode="image")
@@ -66,18 +68,7 @@ def cnn_latency(model: str, frames: np.ndarray) -> dict[str, float]:
 
 def single_env_rate(mode: str, model: str, steps: int, seed: int) -> float:
     kw = {"perception_model": model, "perception_threads": 1} if mode == "perception" else {}
-    env = gym.make("SoftFingerReach-v0", obs_mode=mode, **kw)
-    env.reset(seed=seed)
-    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 4)).astype(np.float32)
-    env.step(actions[0])  # warm-up
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            env.reset()
-    rate = steps / (time.perf_counter() - t0)
-    env.close()
-    return rate
+    return env_steps_per_s(mode, steps, seed, **kw)
 
 
 def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:

@@ -444,3 +444,24 @@ def test_positive_keywords_name_themselves_when_refused(name):
     for name2 in ("ctrl_cost_weight", "tip_payload_g"):
         with pytest.raises(ValueError, match=rf"^{name2} must be finite and >= 0, got -1.0$"):
             gym.make("SoftFingerReach-v0", **{name2: -1.0})
+
+
+def test_control_rates_frame_rates_and_frame_sizes_at_their_limits():
+    fast = gym.make("SoftFingerReach-v0", control_hz=1000.0).unwrapped  # one physics step a control step
+    assert (fast.frame_skip, fast.metadata["render_fps"]) == (1, 1000)
+    slow = gym.make("SoftFingerReach-v0", control_hz=0.6).unwrapped  # below 1 frame/s: render_fps floors at 1
+    assert slow.metadata["render_fps"] == 1
+    with pytest.raises(ValueError, match=r"^control_hz=700.0 is not a whole number of 1 ms physics steps \(within 5 %\); "
+                                         r"the nearest rate is 1000 Hz, the highest 1000 Hz$"):
+        gym.make("SoftFingerReach-v0", control_hz=700.0)
+    tiny = gym.make("SoftFingerReach-v0", render_mode="rgb_array", render_size=(1, 1))
+    tiny.reset(seed=0)
+    assert tiny.render().shape == (1, 1, 3)
+    for env in (fast, slow, tiny):
+        env.close()
+
+
+def test_the_perception_mode_leaves_torchs_threads_alone_by_default():
+    env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
+    assert env._perceiver.num_threads == 0
+    env.close()

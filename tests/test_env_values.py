@@ -465,3 +465,6 @@ def test_the_perception_mode_leaves_torchs_threads_alone_by_default():
     env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
     assert env._perceiver.num_threads == 0
     env.close()
+    two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
+    assert two._perceiver.num_threads == 2
+    two.close()

@@ -287,6 +287,13 @@ def test_human_rendering_without_a_display_fails_clearly(monkeypatch):
     for env_id in IDS:
         with pytest.raises(RuntimeError, match="needs a display"):
             gym.make(env_id, render_mode="human")
+    # ... while the modes Gymnasium emulates still work through make.
+    env = gym.make("SoftFingerReach-v0", render_mode="rgb_array_list")
+    env.reset(seed=0)
+    env.step(np.zeros(4, np.float32))
+    frames = env.render()
+    assert isinstance(frames, list) and len(frames) == 2 and frames[0].shape == (480, 480, 3)
+    env.close()
 
 
 @pytest.mark.slow

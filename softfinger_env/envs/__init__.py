@@ -13,11 +13,16 @@ REACH_STEPS = 91  # 3.0 s
 TRACK_STEPS = 303  # 10.0 s
 
 
-# The ids are made through these functions, not the classes: `gym.make` reads a class's
-# render modes and, when "human" is missing (headless, see `SoftFingerEnv.metadata`),
-# silently wraps the env in pygame's HumanRendering, which then fails with pygame's error
-# at the first render. Through a function, `render_mode="human"` reaches the env, which
-# opens the MuJoCo viewer or says that it needs a display.
+# The ids are made through these functions, not the classes. `gym.make` reads the entry
+# point's `metadata["render_modes"]` to decide which modes it emulates with a wrapper; the
+# classes leave "human" out where there is no display (so checkers test what works here),
+# and `gym.make` would then put pygame's HumanRendering in between, failing with pygame's
+# error at the first render. The functions declare the modes the constructor accepts:
+# "human" reaches the env (MuJoCo viewer, or the project's "needs a display" error), and
+# "rgb_array_list" is still emulated from "rgb_array" by Gymnasium's RenderCollection.
+_CONSTRUCTOR_RENDER_MODES = ["rgb_array", "human"]
+
+
 def make_reach(**kwargs) -> SoftFingerReachEnv:
     """`SoftFingerReachEnv(**kwargs)`: the entry point of SoftFingerReach-v0."""
     return SoftFingerReachEnv(**kwargs)
@@ -26,6 +31,10 @@ def make_reach(**kwargs) -> SoftFingerReachEnv:
 def make_track(**kwargs) -> SoftFingerTrackEnv:
     """`SoftFingerTrackEnv(**kwargs)`: the entry point of SoftFingerTrack-v0."""
     return SoftFingerTrackEnv(**kwargs)
+
+
+for _make, _cls in ((make_reach, SoftFingerReachEnv), (make_track, SoftFingerTrackEnv)):
+    _make.metadata = {**_cls.metadata, "render_modes": _CONSTRUCTOR_RENDER_MODES}  # type: ignore[attr-defined]
 
 
 def register_envs() -> None:

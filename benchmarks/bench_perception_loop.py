@@ -4,14 +4,15 @@
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward of one 224x115 CNN view (the frame
   `obs_mode="perception"` renders) on one torch thread, median over frames, and as a
-  ratio to a fixed workload (a 256x256 float32 matmul, timed in the same loop) so that
+  ratio to a fixed workload (ten 256x256 float32 matmuls on one thread, timed in the same loop) so that
   runs on noisy machines compare. Target <= 2 ms.
 - `single_env_steps_per_s`: SoftFingerReach-v0 in `obs_mode="image"` and
   `obs_mode="perception"` (one CNN thread), interleaved in one run on one pinned core.
   Target: perception >= 0.5 x image.
 - `batched_steps_per_s`: env steps/s summed over `make_perceived_vec(num_envs=8)`
   (async workers render and step, the main process runs one batched forward per
-  step), against the single perceived env on the same machine. Target >= 1.6 x.
+  step), against one perceived env on the same machine, both with torch's default
+  CNN threads. Target >= 1.6 x.
 Medians over repeats.
 """
 
@@ -47,27 +48,34 @@ def _frames(n: int, seed: int) -> np.ndarray:
 
 
 def cnn_latency(model: str, frames: np.ndarray) -> dict[str, float]:
-    perceiver = Perceiver(model, num_threads=1)
+    """Both the CNN and the reference workload on one torch thread."""
+    perceiver = Perceiver(model)
     a = torch.randn(256, 256)
-    perceiver(frames[:1])  # warm-up
-    t_cnn, t_ref = [], []
-    for f in frames:
-        t0 = time.perf_counter()
-        perceiver(f[None])
-        t1 = time.perf_counter()
-        with torch.inference_mode():
-            for _ in range(10):
-                a @ a
-        t2 = time.perf_counter()
-        t_cnn.append(t1 - t0)
-        t_ref.append(t2 - t1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        perceiver(frames[:1])  # warm-up
+        t_cnn, t_ref = [], []
+        for f in frames:
+            t0 = time.perf_counter()
+            perceiver(f[None])
+            t1 = time.perf_counter()
+            with torch.inference_mode():
+                for _ in range(10):
+                    a @ a
+            t2 = time.perf_counter()
+            t_cnn.append(t1 - t0)
+            t_ref.append(t2 - t1)
+    finally:
+        torch.set_num_threads(before)
     cnn, ref = statistics.median(t_cnn), statistics.median(t_ref)
     return {"cnn_ms_per_frame": round(cnn * 1e3, 3), "reference_workload_ms": round(ref * 1e3, 3),
             "cnn_over_reference": round(cnn / ref, 3), "frames": len(frames)}
 
 
-def single_env_rate(mode: str, model: str, steps: int, seed: int) -> float:
-    kw = {"perception_model": model, "perception_threads": 1} if mode == "perception" else {}
+def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int = 1) -> float:
+    """`threads`: the CNN's torch threads in perception mode (0: torch's default)."""
+    kw = {"perception_model": model, "perception_threads": threads} if mode == "perception" else {}
     return env_steps_per_s(mode, steps, seed, **kw)
 
 
@@ -106,8 +114,10 @@ def main() -> None:
         os.sched_setaffinity(0, set(cores))
     # The batched path uses the whole machine: workers render in parallel.
     batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r) for r in range(args.repeats)]
-    # The single perceived env again, unpinned, as the batched path's baseline.
-    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r) for r in range(args.repeats)]
+    # The single perceived env again, unpinned and with torch's default threads as the
+    # batched path has, as its baseline.
+    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0)
+                       for r in range(args.repeats)]
 
     med = {k: statistics.median(v) for k, v in single.items()}
     b, s = statistics.median(batched), statistics.median(single_unpinned)

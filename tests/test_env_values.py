@@ -334,13 +334,11 @@ def test_every_keyword_default_is_the_documented_one(cls_name):
     doc.update(_documented_defaults(cls) if cls is not softfinger_env.SoftFingerEnv else {})
     sig = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()
            if k != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-    written = {"FingerConfig()": None}  # written as what None stands for
     assert len(sig) >= (17 if cls is softfinger_env.SoftFingerEnv else 1) and set(sig) <= set(doc), set(sig) - set(doc)
     for name, default in sig.items():
-        text = doc[name]
-        expected = written.get(text, text)
-        shown = repr(default) if isinstance(default, str) else str(default)
-        assert (default is None and expected is None) or shown.replace("'", '"') == expected, (name, default, text)
+        expected = "None" if doc[name] == "FingerConfig()" else doc[name]  # the table writes what None stands for
+        shown = repr(default).replace("'", '"') if isinstance(default, str) else str(default)
+        assert shown == expected, (name, default, doc[name])
 
 
 def test_lighting_keywords_combine_with_a_config_as_documented():
@@ -352,11 +350,12 @@ def test_lighting_keywords_combine_with_a_config_as_documented():
     noisy = gym.make("SoftFingerReach-v0", lighting=own, camera_noise_std=2.0)
     assert noisy.unwrapped.finger_config.lighting == LightingConfig(level="dark", color_temperature_k=5000.0, noise_std=2.0)
     rand = LightingConfig(randomization=LightingRandomization(), color_temperature_k=4000.0)
-    drawn = gym.make("SoftFingerReach-v0", lighting=rand, camera_noise_std=1.0).unwrapped.finger_config.lighting
-    assert drawn == LightingConfig(randomization=LightingRandomization(), color_temperature_k=4000.0, noise_std=1.0)
-    random = gym.make("SoftFingerReach-v0", lighting="random", camera_noise_std=3.0).unwrapped.finger_config.lighting
-    assert random == LightingConfig(noise_std=3.0, randomization=LightingRandomization())
-    for env in (keep, noisy):
+    drawn = gym.make("SoftFingerReach-v0", lighting=rand, camera_noise_std=1.0)
+    assert drawn.unwrapped.finger_config.lighting == LightingConfig(
+        randomization=LightingRandomization(), color_temperature_k=4000.0, noise_std=1.0)
+    random = gym.make("SoftFingerReach-v0", lighting="random", camera_noise_std=3.0)
+    assert random.unwrapped.finger_config.lighting == LightingConfig(noise_std=3.0, randomization=LightingRandomization())
+    for env in (keep, noisy, drawn, random):
         env.close()
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+
 import pytest
 
 from agents.cli import main
@@ -28,7 +29,9 @@ def test_shipped_weights_were_made_by_their_recipe(name):
     train = _json(TrainConfig(**recipe.train).to_dict())
     # Keys added after a model was made hold their defaults there (what the older code did).
     stored = {**_json(TrainConfig(method=recipe.train["method"]).to_dict()), **meta["train_config"]}
-    train.pop("num_threads"), stored.pop("num_threads")  # threads change speed, not the result's recipe
+    # Threads change the speed, not the recipe.
+    train.pop("num_threads")
+    stored.pop("num_threads")
     assert stored == train
     collect = CollectConfig(**DATASETS[recipe.dataset])
     want = _json(collect.to_dict())

@@ -381,8 +381,9 @@ def test_misuse_messages_say_what_to_do():
     env.close()
     with pytest.raises(RuntimeError, match=r"step\(\)"):
         env.unwrapped.step(np.zeros(4, np.float32))
-    with pytest.raises(ValueError, match=r"^render_mode must be one of \['rgb_array'(, 'human')?\] or None, got 'movie'$"):
-        gym.make("SoftFingerReach-v0", render_mode="movie")
+    with pytest.warns(UserWarning, match="not in the possible render_modes"), \
+            pytest.raises(ValueError, match=r"^render_mode must be one of \['rgb_array'(, 'human')?\] or None, got 'movie'$"):
+        gym.make("SoftFingerReach-v0", render_mode="movie")  # Gymnasium warns, the env refuses
     with pytest.raises(ValueError, match=r"control_hz"):
         gym.make("SoftFingerReach-v0", control_hz=-1.0)
 

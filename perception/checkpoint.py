@@ -63,7 +63,8 @@ def load_weights(path: str | os.PathLike[str]) -> tuple[BendingNet, dict[str, An
     try:
         net_cfg = meta["net_config"]
         net = BendingNet(NetConfig(in_channels=net_cfg["in_channels"], input_hw=tuple(net_cfg["input_hw"]),
-                                   channels=tuple(net_cfg["channels"]), hidden=net_cfg["hidden"]))
+                                   channels=tuple(net_cfg["channels"]), hidden=net_cfg["hidden"],
+                                   uncertainty=bool(net_cfg.get("uncertainty", False))))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{meta_path}: net_config {meta.get('net_config')!r} does not describe a BendingNet ({exc})") from exc
     try:

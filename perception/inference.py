@@ -1,9 +1,10 @@
 """Bending perception from embedded-camera frames: direction, markers and curve.
 
     from perception.inference import BendingPerception
-    model = BendingPerception.load("default-B")        # or "default-A", or a path to model.pt
+    model = BendingPerception.load("default-B")        # or "default-A", "loop-A", or a path to model.pt
     out = model.predict(frame)                          # one 640x480 RGB uint8 frame, or (N, 480, 640, 3)
     out.direction, out.probabilities, out.markers_mm, out.curve_mm, out.plausible
+    out.uncertainty_mm                                  # predicted error per marker (models with the head)
 
 Markers are in millimetres in the finger's base frame (x right, y down, z along the
 finger: the embedded camera's optical frame), relative to the fixed reference dot --
@@ -28,7 +29,7 @@ from .model import BendingNet
 from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED = ("default-A", "default-B")
+SHIPPED = ("default-A", "default-B", "loop-A")
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,13 @@ class PerceptionOutput:
     # False where the output cannot describe the finger: non-finite values, or a marker
     # farther from the previous one (the base first) than the finger between them.
     plausible: bool | np.ndarray = True
+    # (N, 3) or (3,): each marker's uncertainty, mm: the uncertainty head's predicted RMS
+    # error, raised on frames unlike the training data (`forward_full`); NaN for models
+    # trained without the head (the paper-scale models).
+    uncertainty_mm: np.ndarray | None = None
+    # (N,) or scalar: how far the frame's features lie from the training frames' (<= 1 for
+    # 99 % of those); NaN without the head.
+    novelty: np.ndarray | float | None = None
 
 
 # Arc lengths between the reference dot and the markers (paper Fig. 2(d)), mm: no marker
@@ -62,7 +70,7 @@ def plausible(markers_mm: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
 
 
 def resolve_weights(name_or_path: str | os.PathLike[str]) -> Path:
-    """The .pt of a shipped name ("default-A", "default-B") or of a path (file or run folder)."""
+    """The .pt of a shipped name (`SHIPPED`) or of a path (file or run folder)."""
     s = str(name_or_path)
     if s in SHIPPED:
         return WEIGHTS_DIR / f"{s}.pt"
@@ -98,11 +106,45 @@ class BendingPerception:
         return torch.from_numpy(method.to_input(np.stack([method.compact(im) for im in images])))
 
     # ------------------------------------------------------------------ inference
-    @torch.inference_mode()
+    @property
+    def has_uncertainty(self) -> bool:
+        """True when the model predicts its own error (trained with the uncertainty head)."""
+        return self.net.uncertainty_head is not None
+
     def forward(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Probabilities (N, 4) and markers (N, 3, 3) in mm from a preprocessed batch."""
-        logits, markers = self.net(x)
-        return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm
+        probs, markers, _ = self.forward_all(x)
+        return probs, markers
+
+    def forward_all(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Probabilities (N, 4), markers (N, 3, 3) mm and each marker's uncertainty
+        (N, 3) mm (NaN without an uncertainty head) from a preprocessed batch."""
+        probs, markers, unc, _ = self.forward_full(x)
+        return probs, markers, unc
+
+    @torch.inference_mode()
+    def forward_full(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`forward_all` plus each frame's novelty (N,) (NaN without the head).
+
+        The uncertainty is the head's predicted RMS error plus, where the novelty exceeds
+        1, (novelty - 1) times the marker's spread over the training frames (the error of
+        a guess that read nothing from the frame): the head learnt how wrong the markers
+        are on frames like the training frames and says nothing reliable about frames
+        unlike them, whose features lie outside the training features' distribution
+        (`BendingNet.novelty`). On 99 % of training frames it is the head's alone.
+        """
+        h = self.net.features(x)
+        logits, markers, log_var = self.net.heads(h)
+        n = len(markers)
+        if log_var is None:
+            unc, nov = np.full((n, 3), np.nan), np.full(n, np.nan)
+        else:
+            nov = self.net.novelty(h).numpy().astype(np.float64)
+            unc = torch.exp(0.5 * log_var).numpy().astype(np.float64) * self.marker_scale_mm
+            excess = np.where(np.isfinite(nov), np.maximum(nov - 1.0, 0.0), 0.0)  # NaN: never fitted
+            spread = self.net.marker_spread.numpy().astype(np.float64) * self.marker_scale_mm
+            unc = unc + excess[:, None] * spread[None, :]
+        return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov
 
     def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False) -> PerceptionOutput:
         """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3): 640x480 endoscope
@@ -125,27 +167,45 @@ class BendingPerception:
 
             full = self.preprocessor.crop.full_px
             arr = np.stack([cv2.resize(im, tuple(full), interpolation=cv2.INTER_AREA) for im in arr])
-        probs, markers = self.forward(self.preprocess(arr))
+        probs, markers, unc, nov = self.forward_full(self.preprocess(arr))
         points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
         curve = bezier_curve(points, curve_points)
         names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]
         ok = plausible(markers, probs)
         if single:
-            return PerceptionOutput(names[0], probs[0], markers[0], curve[0], bool(ok[0]))
-        return PerceptionOutput(names, probs, markers, curve, ok)
+            return PerceptionOutput(names[0], probs[0], markers[0], curve[0], bool(ok[0]), unc[0], float(nov[0]))
+        return PerceptionOutput(names, probs, markers, curve, ok, unc, nov)
 
     def export_onnx(self, path: str | os.PathLike[str]) -> Path:
         """Write the CNN (preprocessed input -> direction logits, markers in units of
-        `marker_scale_mm`) as ONNX with a dynamic batch axis."""
+        `marker_scale_mm`, and for a model with the uncertainty head each marker's
+        predicted log squared error in units of `marker_scale_mm`^2 and the frame's
+        novelty) as ONNX with a dynamic batch axis."""
         path = Path(path)
         c = int(self.metadata["input_channels"])
         h, w = (int(v) for v in self.metadata["input_hw"])
+        names = ["direction_logits", "markers"] + (["log_squared_error", "novelty"] if self.has_uncertainty else [])
+        module: torch.nn.Module = _AllHeads(self.net) if self.has_uncertainty else self.net
         with warnings.catch_warnings():
             # The TorchScript exporter needs no extra package; its deprecation notice is not for users.
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                self.net, (torch.zeros(1, c, h, w),), str(path), dynamo=False,
-                input_names=["image"], output_names=["direction_logits", "markers"],
-                dynamic_axes={"image": {0: "batch"}, "direction_logits": {0: "batch"}, "markers": {0: "batch"}},
+                module, (torch.zeros(1, c, h, w),), str(path), dynamo=False,
+                input_names=["image"], output_names=names,
+                dynamic_axes={"image": {0: "batch"}, **{n: {0: "batch"} for n in names}},
             )
         return path
+
+
+class _AllHeads(torch.nn.Module):
+    """The network with all three heads as outputs (for export)."""
+
+    def __init__(self, net: BendingNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = self.net.features(x)
+        logits, markers, log_var = self.net.heads(h)
+        assert log_var is not None
+        return logits, markers, log_var, self.net.novelty(h)

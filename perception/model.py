@@ -25,6 +25,11 @@ class NetConfig:
     input_hw: tuple[int, int] = (115, 224)  # paper §3.1 (4)
     channels: tuple[int, ...] = (16, 32, 64, 64, 96)
     hidden: int = 256
+    # A third head that predicts each marker's squared error (its log), read from the
+    # shared features with their gradient stopped: it learns how wrong the marker head
+    # is on a frame without changing what the marker head learns (Eq. 5 stays the loss
+    # of the trunk and both paper heads). Off for the paper-scale models.
+    uncertainty: bool = False
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -48,10 +53,75 @@ class BendingNet(nn.Module):
         self.shared = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, cfg.hidden), nn.ReLU(inplace=True))
         self.direction_head = nn.Linear(cfg.hidden, len(DIRECTIONS))
         self.marker_head = nn.Linear(cfg.hidden, N_MARKERS * 3)
+        self.uncertainty_head = nn.Linear(cfg.hidden, N_MARKERS) if cfg.uncertainty else None
+        if self.uncertainty_head is not None:
+            # Start at a predicted error of 1 mm (log of (1/100)^2 in units of l^2), not 100 mm.
+            nn.init.constant_(self.uncertainty_head.bias, -9.2)
+            # The training frames' shared features as a Gaussian (`fit_novelty`): a frame whose
+            # features lie far outside it is unlike the training data, whatever the head says
+            # (a learnt error predicts well only on frames like those it learnt from).
+            self.register_buffer("feature_mean", torch.zeros(cfg.hidden))
+            self.register_buffer("feature_precision", torch.zeros(cfg.hidden, cfg.hidden))
+            self.register_buffer("novelty_scale", torch.zeros(()))
+            # Each marker's RMS distance from its mean over the training frames (units of l):
+            # the error of a guess that read nothing from the frame.
+            self.register_buffer("marker_spread", torch.zeros(N_MARKERS))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.shared(self.trunk(x))
-        return self.direction_head(h), self.marker_head(h).view(-1, N_MARKERS, 3)
+        logits, markers, _ = self.forward_all(x)
+        return logits, markers
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The shared features (N, hidden) that all heads read."""
+        return self.shared(self.trunk(x))
+
+    def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Direction logits, markers and, with the uncertainty head, the predicted log
+        squared error of each marker (N, 3) in units of l^2 (None without the head)."""
+        return self.heads(self.features(x))
+
+    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`forward_all` from the shared features `h`."""
+        log_var = None if self.uncertainty_head is None else self.uncertainty_head(h.detach())
+        return self.direction_head(h), self.marker_head(h).view(-1, N_MARKERS, 3), log_var
+
+    def novelty(self, h: torch.Tensor) -> torch.Tensor:
+        """(N,) Mahalanobis distance of features `h` from the training frames', in units
+        of its 99th percentile over them: <= 1 for 99 % of training frames, far above 1 for
+        frames unlike any. NaN until `fit_novelty` has run (or without the head)."""
+        if self.uncertainty_head is None or not float(self.novelty_scale) > 0:
+            return torch.full((len(h),), float("nan"))
+        d = h - self.feature_mean
+        return torch.sqrt(((d @ self.feature_precision) * d).sum(dim=1).clamp_min(0.0)) / self.novelty_scale
+
+    @torch.no_grad()
+    def fit_novelty(self, features: torch.Tensor, markers: torch.Tensor, shrinkage: float = 1e-3) -> None:
+        """Fit the training features' mean and (shrunk) covariance and the 99th percentile
+        of their own distances, from `features` (N, hidden) of training frames, and the
+        spread of their `markers` (N, 3, 3) (units of l)."""
+        if self.uncertainty_head is None:
+            raise ValueError("fit_novelty needs the uncertainty head (NetConfig(uncertainty=True))")
+        f = features.double()
+        mean = f.mean(dim=0)
+        cov = torch.cov((f - mean).T)
+        # Ridge on the diagonal: dead ReLU units have zero variance.
+        cov = cov + (shrinkage * torch.trace(cov) / len(cov) + 1e-12) * torch.eye(len(cov), dtype=cov.dtype)
+        prec = torch.linalg.inv(cov)
+        d = f - mean
+        dist = torch.sqrt(((d @ prec) * d).sum(dim=1).clamp_min(0.0))
+        self.feature_mean.copy_(mean.float())
+        self.feature_precision.copy_(prec.float())
+        self.novelty_scale.copy_(torch.quantile(dist, 0.99).float())
+        m = markers.double()
+        self.marker_spread.copy_(((m - m.mean(dim=0)) ** 2).sum(dim=-1).mean(dim=0).sqrt().float())
+
+
+def uncertainty_loss(log_var: torch.Tensor, markers: torch.Tensor, marker_target: torch.Tensor) -> torch.Tensor:
+    """Gaussian negative log-likelihood of each marker's squared error under the
+    predicted variance, batch mean: log s2 + e2 / s2 (e2 with its gradient stopped, so
+    only the uncertainty head learns from it). Minimised by s2 = E[e2 | frame]."""
+    e2 = ((markers.detach() - marker_target) ** 2).sum(dim=-1)
+    return (log_var + e2 / torch.exp(log_var).clamp_min(1e-12)).mean()
 
 
 @dataclass(frozen=True)

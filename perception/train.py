@@ -28,7 +28,7 @@ from .checkpoint import save_weights
 from .dataset import Dataset, load_dataset
 from .files import atomic_write_bytes, atomic_write_text
 from .directions import DIRECTIONS
-from .model import BendingNet, LossWeights, NetConfig, multitask_loss
+from .model import BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
 
@@ -55,6 +55,12 @@ class TrainConfig:
     # Train on the first `train_subset` training samples only (None: all): for measuring
     # error against dataset size on one dataset.
     train_subset: int | None = None
+    # Also train the uncertainty head (NetConfig.uncertainty): a predicted error with each
+    # prediction, learnt beside Eq. 5 without changing it.
+    uncertainty: bool = False
+    # Method A only: each training batch's light varied per frame (Augmentation), so that the
+    # network sees every pose under many lights, not only the one its sequence was lit by.
+    augment: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -71,9 +77,11 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be > 0 and weight_decay >= 0, got {self.learning_rate!r}, {self.weight_decay!r}")
         if self.train_subset is not None and not (isinstance(self.train_subset, int) and self.train_subset > 0):
             raise ValueError(f"train_subset must be a positive integer or None, got {self.train_subset!r}")
+        if self.augment and self.method != "A":
+            raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
-        if self.net.in_channels != want:
-            object.__setattr__(self, "net", NetConfig(**{**asdict(self.net), "in_channels": want}))
+        if self.net.in_channels != want or self.net.uncertainty != self.uncertainty:
+            object.__setattr__(self, "net", NetConfig(**{**asdict(self.net), "in_channels": want, "uncertainty": self.uncertainty}))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -90,6 +98,27 @@ def preprocess_all(ds: Dataset, method: Method, progress: bool = False) -> np.nd
     return np.stack([method.compact(ds.load_image(i)) for i in it])
 
 
+@dataclass(frozen=True)
+class Augmentation:
+    """Photometric variation of method-A training inputs, drawn per frame: a gain per
+    colour channel (the LED's brightness and colour temperature), an offset (ambient
+    light) and Gaussian sensor noise, clipped to [0, 1]. The ranges cover the
+    environments' `LightingRandomization` around each lighting level."""
+
+    channel_gain: tuple[float, float] = (0.7, 1.3)
+    offset: tuple[float, float] = (0.0, 0.03)
+    noise_std: tuple[float, float] = (0.0, 6.0 / 255.0)
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(N, 3, H, W) float32 in [0, 1] -> the same, varied."""
+        n = len(x)
+        gain = rng.uniform(*self.channel_gain, size=(n, 3, 1, 1)).astype(np.float32)
+        offset = rng.uniform(*self.offset, size=(n, 1, 1, 1)).astype(np.float32)
+        std = rng.uniform(*self.noise_std, size=(n, 1, 1, 1)).astype(np.float32)
+        noise = rng.standard_normal(x.shape, dtype=np.float32) * std
+        return np.clip(x * gain + offset + noise, 0.0, 1.0)
+
+
 def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
     """The CNN's input for a batch of compact arrays (paper §3.2 normalisation)."""
     return torch.from_numpy(method.to_input(batch))
@@ -97,12 +126,14 @@ def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
 
 def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: Method, weights: LossWeights) -> dict[str, float]:
     net.eval()
-    logits_all, markers_all = [], []
+    logits_all, markers_all, log_var_all = [], [], []
     with torch.inference_mode():
         for s in range(0, len(x), 128):
-            lg, mk = net(to_tensor(x[s : s + 128], method))
+            lg, mk, lv = net.forward_all(to_tensor(x[s : s + 128], method))
             logits_all.append(lg)
             markers_all.append(mk)
+            if lv is not None:
+                log_var_all.append(lv)
     logits = torch.cat(logits_all)
     pred = torch.cat(markers_all)
     target = torch.from_numpy(markers_mm / MARKER_SCALE_MM).float()
@@ -118,7 +149,19 @@ def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm:
         val_marker_error_p95_mm=float(np.percentile(err, 95)),
         **{f"val_marker{i + 1}_error_mm": float(err[:, i].mean()) for i in range(3)},
     )
+    if log_var_all:
+        log_var = torch.cat(log_var_all)
+        out["val_loss_uncertainty"] = float(uncertainty_loss(log_var, pred, target))
+        # How well the predicted error ranks the actual one (Spearman, over all markers).
+        predicted = torch.exp(0.5 * log_var).numpy().ravel()
+        out["val_uncertainty_rank_corr"] = rank_correlation(predicted, err.ravel())
     return out
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation of two equally long arrays (NaN for fewer than two values)."""
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1]) if len(a) > 1 else float("nan")
 
 
 def _plot(log_rows: list[dict[str, float]], path: Path) -> None:
@@ -179,6 +222,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     y_dir = ds.direction_index
     y_mk = markers / MARKER_SCALE_MM
 
+    augment = Augmentation() if cfg.augment else None
     net = BendingNet(cfg.net)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
@@ -223,10 +267,16 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         sums: dict[str, float] = {}
         for s in range(0, len(order), cfg.batch_size):
             b = order[s : s + cfg.batch_size]
-            logits, pred = net(to_tensor(x[b], method))
-            loss, terms = multitask_loss(
-                logits, pred, torch.from_numpy(y_dir[b]), torch.from_numpy(y_mk[b]).float(), cfg.loss
-            )
+            xb = method.to_input(x[b])
+            if augment is not None:
+                xb = augment(xb, rng)
+            logits, pred, log_var = net.forward_all(torch.from_numpy(xb))
+            target = torch.from_numpy(y_mk[b]).float()
+            loss, terms = multitask_loss(logits, pred, torch.from_numpy(y_dir[b]), target, cfg.loss)
+            if log_var is not None:  # its gradient reaches the uncertainty head only
+                u = uncertainty_loss(log_var, pred, target)
+                loss = loss + u
+                terms["loss_uncertainty"] = float(u.detach())
             if not bool(torch.isfinite(loss)):
                 raise TrainingDiverged(
                     f"the loss became {float(loss.detach())} at epoch {epoch + 1}, step {s // cfg.batch_size + 1} "
@@ -262,6 +312,9 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
             bar.update(1)
     if bar is not None:
         bar.close()
+    novelty = {}
+    if net.uncertainty_head is not None:
+        novelty = _fit_novelty(net, x[train_idx], y_mk[train_idx], x[val_idx], method)
     _plot(log_rows, out / "loss_curves.png")
     final = log_rows[-1]
     metadata = {
@@ -279,10 +332,28 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "dataset_sha256": ds.sha256,
         "dataset_collect_config": ds.info.get("collect_config"),
         "validation_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
+        **({"novelty": novelty} if novelty else {}),
         "train_seconds_this_session": round(time.perf_counter() - t0, 1),
         "torch_version": torch.__version__,
     }
     return save_weights(net, metadata, out / "model.pt")
+
+
+def _features(net: BendingNet, x: np.ndarray, method: Method) -> torch.Tensor:
+    net.eval()
+    with torch.inference_mode():
+        return torch.cat([net.features(to_tensor(x[s : s + 256], method)) for s in range(0, len(x), 256)])
+
+
+def _fit_novelty(net: BendingNet, x_train: np.ndarray, markers_train: np.ndarray, x_val: np.ndarray,
+                 method: Method) -> dict[str, float]:
+    """Fit the novelty model on the training frames' features and markers (units of l);
+    how it reads the validation frames."""
+    net.fit_novelty(_features(net, x_train, method), torch.from_numpy(np.asarray(markers_train)))
+    with torch.inference_mode():
+        val = net.novelty(_features(net, x_val, method)).numpy()
+    return {"fitted_on_train_samples": int(len(x_train)), "val_median": float(np.median(val)),
+            "val_fraction_above_1": float((val > 1).mean())}
 
 
 def _write_log(path: Path, rows: list[dict[str, float]]) -> None:

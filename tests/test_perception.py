@@ -127,6 +127,7 @@ def test_defaults_are_the_papers_and_the_readmes():
 
 
 def _tiny_model(tmp_path, method="A"):
+    torch.manual_seed(0)  # an untrained net, the same whatever ran before
     net = BendingNet(NetConfig(in_channels=3 if method == "A" else 1))
     meta = {"method": method, "input_channels": 3 if method == "A" else 1, "input_hw": [115, 224],
             "marker_scale_mm": 100.0, "class_names": ["up", "down", "left", "right"], "net_config": net.config.as_dict()}
@@ -274,3 +275,22 @@ def test_crop_scale_takes_the_centred_crop_and_averages_pixel_blocks():
     with pytest.raises(ValueError, match=r"^image of 4x10: expected a full 12x10 endoscope frame or the 4x3 CNN view; "
                                          r"resize other frames to 12x10 first"):
         crop(frame[:, :4])
+
+
+def test_training_augmentation_varies_light_per_frame_within_its_ranges_and_by_seed():
+    from perception.train import Augmentation, TrainConfig
+
+    aug = Augmentation(channel_gain=(0.5, 1.5), offset=(0.0, 0.0), noise_std=(0.0, 0.0))
+    x = np.full((64, 3, 4, 5), 0.4, np.float32)
+    y = aug(x, np.random.default_rng(1))
+    gains = y[:, :, 0, 0] / 0.4
+    assert gains.min() >= 0.5 - 1e-6 and gains.max() <= 1.5 + 1e-6 and gains.std() > 0.2
+    assert np.all(y == y[:, :, :1, :1])  # one gain per frame and channel, the same over the image
+    np.testing.assert_array_equal(y, aug(x, np.random.default_rng(1)))  # the seed decides
+    assert not np.array_equal(y, aug(x, np.random.default_rng(2)))
+    noisy = Augmentation(channel_gain=(1.0, 1.0), offset=(0.1, 0.1), noise_std=(0.05, 0.05))(np.full((2, 3, 60, 60), 0.95, np.float32), np.random.default_rng(0))
+    assert noisy.max() == 1.0 and noisy.min() >= 0.0  # clipped to the input's range
+    low = Augmentation(channel_gain=(1.0, 1.0), offset=(0.1, 0.1), noise_std=(0.05, 0.05))(np.full((2, 3, 60, 60), 0.3, np.float32), np.random.default_rng(0))
+    assert low.mean() == pytest.approx(0.4, abs=0.005) and low.std() == pytest.approx(0.05, rel=0.05)
+    with pytest.raises(ValueError, match="method A only"):
+        TrainConfig(method="B", augment=True)

@@ -27,11 +27,21 @@ class Recipe:
 DATASETS: dict[str, dict[str, object]] = {
     # The paper's bending processes: 2,200 frames, 10 % held out (seed 0).
     "data_default": {},
+    # What controllers make the finger do (`--mode loop`): steps, walks and reaches over the
+    # whole command square under drawn payload, stiffness, pushes and light. 24,000 frames
+    # (533 sequences): trained the same way on 8,000, the model's rollout error was 1.62 mm
+    # (randomised) and 1.82 mm (nominal) against 1.20 and 1.19 mm (benchmarks/loop_dataset_size.py).
+    "data_loop": {"mode": "loop", "n_samples": 24000},
 }
 
 RECIPES: dict[str, Recipe] = {
     "default-A": Recipe("data_default", {"method": "A"}),  # 100 epochs (TrainConfig's default for A)
     "default-B": Recipe("data_default", {"method": "B"}),  # 200 epochs (TrainConfig's default for B)
+    # The environments' default perception: method A (the raw view keeps the shading that
+    # the boundary image drops, and it needs no preprocessing at the CNN view's size), with
+    # the light varied per training frame and the uncertainty head. 40 epochs (~47 min on
+    # 2 cores): the same 860k samples seen as 120 epochs of the 8,000-frame dataset.
+    "loop-A": Recipe("data_loop", {"method": "A", "epochs": 40, "uncertainty": True, "augment": True}),
 }
 
 

@@ -9,6 +9,7 @@ truth), so that a one-line change to the environment's arithmetic fails one of t
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -292,7 +293,8 @@ def test_pickling_drops_an_open_viewer():
     ("state", {"markers": ((9,), np.float32, -1.2, 1.2)}),
     ("image", {"image": ((115, 224, 3), np.uint8, 0, 255)}),
     ("boundary", {"boundary": ((115, 224, 1), np.uint8, 0, 255)}),
-    ("perception", {"markers": ((9,), np.float32, -1.2, 1.2), "direction_probs": ((4,), np.float32, 0.0, 1.0)}),
+    ("perception", {"markers": ((9,), np.float32, -1.2, 1.2), "direction_probs": ((4,), np.float32, 0.0, 1.0),
+                    "uncertainty": ((3,), np.float32, 0.0, 1.0)}),
 ])
 def test_observation_spaces_are_the_documented_ones(mode, extra):
     env = gym.make("SoftFingerReach-v0", obs_mode=mode)
@@ -425,7 +427,8 @@ def test_a_default_env_behaves_as_its_documented_defaults():
     assert (u.ctrl_cost_weight, u.success_threshold_mm, u.tip_payload_g, u.stiffness_scale, u.reward_scale_mm) == (
         0.0, 2.0, 0.0, 1.0, 10.0)
     assert (u.obs_mode, u.render_mode, u.render_size, u.push, u.frame_skip, u.metadata["render_fps"]) == (
-        "state", None, (480, 480), None, 33, 30)
+        "perception", None, (480, 480), None, 33, 30)
+    assert Path(u._perceiver.path).name == "loop-A.pt" and u._perceiver.num_threads == 1
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.ones(4, np.float32))
     assert info["reward_ctrl"] == 0.0 and not info["physics_diverged"]
@@ -461,10 +464,29 @@ def test_control_rates_frame_rates_and_frame_sizes_at_their_limits():
         env.close()
 
 
-def test_the_perception_mode_leaves_torchs_threads_alone_by_default():
+def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_torchs_setting():
+    import torch
+
+    before = torch.get_num_threads()
     env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
-    assert env._perceiver.num_threads == 0
+    assert env._perceiver.num_threads == 1
+    seen = []
+    forward = env._perceiver.model.net.features
+
+    def spy(x):
+        seen.append(torch.get_num_threads())
+        return forward(x)
+
+    env._perceiver.model.net.features = spy
+    try:
+        env.reset(seed=0)
+    finally:
+        del env._perceiver.model.net.features
+    assert seen == [1] and torch.get_num_threads() == before
     env.close()
     two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
     assert two._perceiver.num_threads == 2
     two.close()
+    keep = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=0).unwrapped
+    assert keep._perceiver.num_threads == 0
+    keep.close()

@@ -26,10 +26,11 @@ def _single_rollout(env_id: str, seed: int, n: int, **kw):
     return out
 
 
-def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_modes_scaling():
-    env = gym.make("SoftFingerReach-v0", obs_mode="perception")
+@pytest.mark.parametrize("name", ["loop-A", "default-B"])
+def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_modes_scaling(name):
+    env = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_model=name)
     env.reset(seed=1)
-    model = BendingPerception.load("default-B")
+    model = BendingPerception.load(name)
     for a in ACTIONS[:6]:
         obs, _, _, _, info = env.step(a)
         pred = model.predict(env.unwrapped.sim.render_embedded_cnn())
@@ -46,7 +47,7 @@ def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_mode
     s_obs, _ = state.reset(seed=2)
     np.testing.assert_allclose(p_obs["markers"], s_obs["markers"], atol=0.005)  # 0.5 mm
     np.testing.assert_array_equal(p_obs["target"], s_obs["target"])
-    assert set(obs) == {"target", "pressure", "markers", "direction_probs"}
+    assert set(obs) == {"target", "pressure", "markers", "direction_probs"} | ({"uncertainty"} if model.has_uncertainty else set())
     env.close()
     state.close()
 
@@ -129,7 +130,7 @@ def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_
         assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     assert steps == 91 and trunc
     last = infos[0]["terminal_observation"]
-    assert set(last) == {"target", "pressure", "markers", "direction_probs"}
+    assert set(last) == {"target", "pressure", "markers", "direction_probs", "uncertainty"}  # loop-A, the default
     np.testing.assert_allclose(last["markers"], s_obs["markers"], atol=1e-5)
     assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     venv.close()

@@ -28,7 +28,10 @@ def test_shipped_weights_were_made_by_their_recipe(name):
     recipe = RECIPES[name]
     train = _json(TrainConfig(**recipe.train).to_dict())
     # Keys added after a model was made hold their defaults there (what the older code did).
-    stored = {**_json(TrainConfig(method=recipe.train["method"]).to_dict()), **meta["train_config"]}
+    defaults = _json(TrainConfig(method=recipe.train["method"]).to_dict())
+    stored = {**defaults, **meta["train_config"]}
+    for nested in ("net", "loss"):
+        stored[nested] = {**defaults[nested], **meta["train_config"][nested]}
     # Threads change the speed, not the recipe.
     train.pop("num_threads")
     stored.pop("num_threads")
@@ -41,7 +44,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
 
 
 def test_unknown_models_are_refused(tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B'\], got \['loop-C'\]"):
+    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A'\], got \['loop-C'\]"):
         reproduce(tmp_path, ["loop-C"])
     with pytest.raises(SystemExit):
         main(["reproduce-weights", "--out", str(tmp_path), "--models", "loop-C"])

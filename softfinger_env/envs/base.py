@@ -23,7 +23,7 @@ from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import FingerSim, GroundTruth
-from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver, perception_spaces
+from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
 from ..sim.randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
 
@@ -85,19 +85,22 @@ def _boundary_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
 
 
 def _perception_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
-    return perception_spaces()
+    assert env._perceiver is not None
+    return env._perceiver.spaces()
 
 
 def _perception_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
-    assert env._perceiver is not None
-    markers, probs = env._perceiver(env.sim.render_embedded_cnn()[None])
-    env._perceived = (markers[0], probs[0])
-    return Perceiver.observation(markers[0], probs[0])
+    p = env._perceiver
+    assert p is not None
+    markers, probs, unc = p(env.sim.render_embedded_cnn()[None])
+    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None)
+    return p.observation(markers[0], probs[0], unc[0])
 
 
 def _perception_info(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, Any]:
     assert env._perceived is not None
-    return Perceiver.info(*env._perceived, gt.markers_mm[1:] - gt.markers_mm[0])
+    markers, probs, unc = env._perceived
+    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc)
 
 
 # Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
@@ -203,11 +206,12 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     |------------|---------------|-------------------------------------|-------------------------------------------------|-----------|
     | `target`   | all           | Box(-1.2, 1.2, (9,), float32)       | target markers                                  | 100 mm    |
     | `pressure` | all           | Box(0, 1, (4,), float32)            | measured chamber pressures / P_max              | P_max     |
+    | `markers`  | `"perception"` (default) | Box(-1.2, 1.2, (9,), float32) | the CNN's markers from the `"image"` view (`perception_model`), same key, scale and frame as `"state"`: a policy trained on ground truth runs on them unchanged | 100 mm |
+    | `direction_probs` | `"perception"` | Box(0, 1, (4,), float32)    | the CNN's softmax over up, down, left, right (paper Eq. 2) | - |
+    | `uncertainty` | `"perception"`, models with an uncertainty head (`"loop-A"`) | Box(0, 1, (3,), float32) | the CNN's predicted RMS error of each marker (clipped at 1; 1 also for a non-finite output) | 100 mm |
     | `markers`  | `"state"`     | Box(-1.2, 1.2, (9,), float32)       | true markers (privileged ground truth)          | 100 mm    |
     | `image`    | `"image"`     | Box(0, 255, (115, 224, 3), uint8)   | embedded camera, the paper's CNN input (crop of the 640x480 frame scaled to 224x115, rendered directly at that size) | RGB |
     | `boundary` | `"boundary"`  | Box(0, 255, (115, 224, 1), uint8)   | method-B boundary image of that view: 255 on colour-region boundaries, 0 elsewhere | - |
-    | `markers`  | `"perception"` | Box(-1.2, 1.2, (9,), float32)      | the CNN's markers from that view (`perception_model`), same key, scale and frame as `"state"` | 100 mm |
-    | `direction_probs` | `"perception"` | Box(0, 1, (4,), float32)    | the CNN's softmax over up, down, left, right (paper Eq. 2) | - |
 
     ## Reward
 
@@ -242,6 +246,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
     | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) (`"perception"` only) |
+    | `perception_uncertainty_mm` | (3,) the CNN's predicted RMS error of each marker (`"perception"` with a model that has an uncertainty head) |
     | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 
     `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in
@@ -251,7 +256,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
 
     | keyword | default | meaning |
     |---------|---------|---------|
-    | `obs_mode` | `"state"` | a key of `OBS_MODES`: `"state"`, `"image"`, `"boundary"` or `"perception"` (see above) |
+    | `obs_mode` | `"perception"` | a key of `OBS_MODES`: `"perception"` (the sensor in the loop), `"state"` (privileged ground truth), `"image"` or `"boundary"` (see above) |
     | `control_hz` | 30.0 | control (and camera) rate |
     | `finger_config` | `FingerConfig()` | the simulated finger (dict or FingerConfig) |
     | `reward_scale_mm` | 10.0 | marker error giving a reward of -1 |
@@ -265,8 +270,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `camera_noise_std` | 0.0 | Gaussian sensor noise, 8-bit grey levels |
     | `render_mode` | None | `"rgb_array"`: outside view with target (orange) and true (cyan) curves, embedded inset; `"human"`: MuJoCo viewer (needs a display) |
     | `render_size` | (480, 480) | width, height of the rgb_array frame |
-    | `perception_model` | `"default-B"` | `"perception"` mode's CNN: a shipped name, a model.pt or a training run folder |
-    | `perception_threads` | 0 | torch threads for that CNN's forward pass; 0 leaves torch's setting (a positive value is set for each forward and restored after it) |
+    | `perception_model` | `"loop-A"` | `"perception"` mode's CNN: a shipped name (`"loop-A"`, trained on the states the environments visit; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
+    | `perception_threads` | 1 | torch threads for that CNN's forward pass, set for each forward and restored after it; 0 leaves torch's setting. One thread because environments usually run several to a machine (vector envs, one per worker): torch's default of a thread per core in every worker oversubscribes the cores, and its spinning threads then slow each forward many times over; a single frame gains little from a second thread |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
     """
 
@@ -275,7 +280,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
 
     def __init__(
         self,
-        obs_mode: str = "state",
+        obs_mode: str = "perception",
         control_hz: float = 30.0,
         finger_config: FingerConfig | Mapping[str, Any] | None = None,
         reward_scale_mm: float = 10.0,
@@ -290,7 +295,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         render_mode: str | None = None,
         render_size: tuple[int, int] = (480, 480),
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-        perception_threads: int = 0,
+        perception_threads: int = 1,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:
@@ -349,7 +354,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._boundary = MethodB()
         # The CNN is loaded only where it is used.
         self._perceiver = Perceiver(perception_model, perception_threads) if obs_mode == "perception" else None
-        self._perceived: tuple[np.ndarray, np.ndarray] | None = None
+        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({

@@ -32,8 +32,12 @@ from perception.labels import MARKER_SCALE_MM
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
-DEFAULT_PERCEPTION_MODEL = "default-B"
-PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible")
+DEFAULT_PERCEPTION_MODEL = "loop-A"
+PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible",
+                        "perception_uncertainty_mm")
+# A predicted error of l (100 mm) or more says only "do not trust this frame": the
+# observation's uncertainty entry is clipped there, so its space is bounded.
+MAX_UNCERTAINTY = 1.0
 
 
 @functools.lru_cache(maxsize=8)
@@ -59,17 +63,21 @@ def _torch_threads(n: int) -> Iterator[None]:
             torch.set_num_threads(before)
 
 
-def perception_spaces() -> dict[str, spaces.Space]:
-    """The entries the perceived observation adds to `target` and `pressure`."""
-    return {
+def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
+    """The entries the perceived observation adds to `target` and `pressure`
+    (`uncertainty` for a model that predicts its own error)."""
+    out: dict[str, spaces.Space] = {
         "markers": spaces.Box(-1.2, 1.2, shape=(9,), dtype=np.float32),
         "direction_probs": spaces.Box(0.0, 1.0, shape=(len(DIRECTIONS),), dtype=np.float32),
     }
+    if uncertainty:
+        out["uncertainty"] = spaces.Box(0.0, MAX_UNCERTAINTY, shape=(3,), dtype=np.float32)
+    return out
 
 
 class Perceiver:
-    """The trained CNN as an observation: `model` is a shipped name ("default-A",
-    "default-B"), a model.pt or a training run folder; `num_threads` torch threads
+    """The trained CNN as an observation: `model` is a shipped name ("loop-A",
+    "default-A", "default-B"), a model.pt or a training run folder; `num_threads` torch threads
     for its forward pass (0: torch's default)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0) -> None:
@@ -81,19 +89,25 @@ class Perceiver:
         self.num_threads = int(num_threads)
         meta = self.model.metadata
         self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
+        self.has_uncertainty = bool(self.model.has_uncertainty)
+
+    def spaces(self) -> dict[str, spaces.Space]:
+        """The observation entries this model gives (`perception_spaces` for its heads)."""
+        return perception_spaces(self.has_uncertainty)
 
     @property
     def model(self) -> Any:
         """The `BendingPerception` (loaded once per process)."""
         return _load(self.path)
 
-    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Markers (N, 3, 3) mm and direction probabilities (N, 4) of a batch of CNN views
-        (N, 115, 224, 3) uint8 (or full 640x480 frames)."""
+    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Markers (N, 3, 3) mm, direction probabilities (N, 4) and each marker's predicted
+        RMS error (N, 3) mm (NaN for a model without an uncertainty head) of a batch of
+        CNN views (N, 115, 224, 3) uint8 (or full 640x480 frames)."""
         m = self.model
         with _torch_threads(self.num_threads):
-            probs, markers = m.forward(m.preprocess(np.asarray(images)))
-        return markers.astype(np.float64), probs.astype(np.float32)
+            probs, markers, unc = m.forward_all(m.preprocess(np.asarray(images)))
+        return markers.astype(np.float64), probs.astype(np.float32), unc
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
         """The observation space of `rendered` (an `obs_mode="image"` space) once perceived:
@@ -106,35 +120,44 @@ class Perceiver:
         if tuple(rendered["image"].shape[:2]) != self.input_hw:
             raise ValueError(f"{who}: the envs render {rendered['image'].shape[:2]} images, the model reads {self.input_hw}")
         keep = {k: v for k, v in rendered.spaces.items() if k != "image"}
-        return spaces.Dict({**keep, **perception_spaces()})
+        return spaces.Dict({**keep, **self.spaces()})
 
-    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm, probabilities (N, 4))."""
-        markers, probs = self(obs["image"])
+    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm,
+        probabilities (N, 4), predicted errors (N, 3) mm)."""
+        markers, probs, unc = self(obs["image"])
         out = {k: v for k, v in obs.items() if k != "image"}
-        out.update(Perceiver.observation(markers, probs))
-        return out, markers, probs
+        out.update(self.observation(markers, probs, unc))
+        return out, markers, probs, unc
 
-    @staticmethod
-    def observation(markers_mm: np.ndarray, probs: np.ndarray) -> dict[str, np.ndarray]:
-        """Observation entries of one prediction ((3, 3), (4,)) or a batch ((N, 3, 3), (N, 4))."""
+    def observation(self, markers_mm: np.ndarray, probs: np.ndarray, uncertainty_mm: np.ndarray) -> dict[str, np.ndarray]:
+        """Observation entries of one prediction ((3, 3), (4,), (3,)) or a batch ((N, 3, 3), (N, 4), (N, 3))."""
         lead = markers_mm.shape[:-2]
-        return {
+        out = {
             "markers": (markers_mm.reshape(*lead, 9) / MARKER_SCALE_MM).astype(np.float32),
             "direction_probs": np.asarray(probs, dtype=np.float32).copy(),
         }
+        if self.has_uncertainty:
+            # NaN (a non-finite output) reads as the largest uncertainty, never as certainty.
+            u = np.nan_to_num(np.asarray(uncertainty_mm, dtype=np.float64) / MARKER_SCALE_MM, nan=MAX_UNCERTAINTY)
+            out["uncertainty"] = np.clip(u, 0.0, MAX_UNCERTAINTY).astype(np.float32)
+        return out
 
     @staticmethod
-    def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray) -> dict[str, Any]:
+    def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray,
+             uncertainty_mm: np.ndarray | None = None) -> dict[str, Any]:
         """Info entries of one prediction, measured against the true markers (3, 3) mm."""
         from perception.inference import plausible
 
-        return {
+        out = {
             "markers_pred_mm": np.array(markers_mm, dtype=np.float64),
             "direction_pred": DIRECTIONS[int(np.argmax(probs))],
             "perception_error_mm": float(np.linalg.norm(markers_mm - markers_true_mm, axis=-1).mean()),
             "perception_plausible": bool(plausible(markers_mm[None], np.asarray(probs)[None])[0]),
         }
+        if uncertainty_mm is not None and np.isfinite(uncertainty_mm).all():
+            out["perception_uncertainty_mm"] = np.array(uncertainty_mm, dtype=np.float64)
+        return out
 
 
 class PerceivedVectorEnv(VectorWrapper):
@@ -159,8 +182,10 @@ class PerceivedVectorEnv(VectorWrapper):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        out, markers, probs = self.perceiver.perceive_batch(obs)
+        out, markers, probs, unc = self.perceiver.perceive_batch(obs)
         info = dict(info)
+        if self.perceiver.has_uncertainty:
+            info["perception_uncertainty_mm"] = unc
         true = info.get("markers_true_mm")
         info["markers_pred_mm"] = markers
         info["direction_pred"] = np.array([DIRECTIONS[i] for i in probs.argmax(axis=1)], dtype=object)

@@ -39,14 +39,16 @@ def _train(args: argparse.Namespace) -> int:
     from perception.train import TrainConfig, train
 
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
-                      learning_rate=args.lr, seed=args.seed)
+                      learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
+                      augment=args.augment)
     print(f"weights: {train(args.data, args.out, cfg)}")
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
     import softfinger_env  # noqa: F401
-    from agents.perception_eval import evaluate, evaluate_rollouts, latency, plot_heatmap, rollout_frames, simulate_test_frames
+    from agents.perception_eval import (evaluate, evaluate_rollouts, latency, plot_heatmap, rollout_frames, simulate_test_frames,
+                                        uncertainty_on_unfamiliar_frames)
     from perception.files import atomic_write_json
     from perception.inference import BendingPerception
 
@@ -55,7 +57,10 @@ def _eval(args: argparse.Namespace) -> int:
         # The distribution controllers make: env rollouts, nominal or randomised.
         frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True)
         for w in args.weights:
-            out[w] = evaluate_rollouts(BendingPerception.load(w), frames)
+            model = BendingPerception.load(w)
+            out[w] = evaluate_rollouts(model, frames)
+            if model.has_uncertainty:
+                out[w]["uncertainty_on_unfamiliar_frames"] = uncertainty_on_unfamiliar_frames(model, frames, seed=args.seed)
             out[w]["rollouts"] = {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
                                   "lighting": args.lighting, "frames": int(len(frames.images))}
             if args.out:
@@ -129,10 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=0.003)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--uncertainty", action="store_true",
+                   help="also learn a predicted error with each prediction (a head that leaves Eq. 5's training unchanged)")
+    p.add_argument("--augment", action="store_true",
+                   help="method A: vary each training frame's light (channel gains, ambient offset, sensor noise)")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("eval-perception", help="accuracy and latency on freshly simulated frames (JSON)")
-    p.add_argument("--weights", nargs="+", default=["default-A", "default-B"])
+    p.add_argument("--weights", nargs="+", default=["loop-A", "default-A", "default-B"])
     p.add_argument("--n", type=int, default=600)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])

@@ -10,7 +10,8 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
-from perception.inference import BendingPerception
+from perception.inference import BendingPerception, plausible
+from perception.train import rank_correlation
 from perception.dataset import row_markers
 from perception.directions import DIRECTIONS
 from softfinger_env.datagen.collect import CollectConfig, simulate
@@ -233,10 +234,16 @@ def _stats(err: np.ndarray) -> dict[str, Any]:
 def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64) -> dict[str, Any]:
     """Marker errors on rollout frames: overall, per policy, per lighting level, and the
     tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
-    pred = []
+    pred, unc, nov, ok = [], [], [], []
     for s in range(0, len(frames.images), batch_size):
-        pred.append(model.forward(model.preprocess(frames.images[s : s + batch_size]))[1])
+        probs, markers, u, n = model.forward_full(model.preprocess(frames.images[s : s + batch_size]))
+        pred.append(markers)
+        unc.append(u)
+        nov.append(n)
+        ok.append(plausible(markers, probs))
     err = np.linalg.norm(np.concatenate(pred) - frames.markers_mm, axis=-1)
+    predicted = np.concatenate(unc)
+    flagged = ~np.concatenate(ok)
     edges = np.linspace(-1.0, 1.0, HEATMAP_BINS + 1)
     ix = np.clip(np.digitize(frames.net_command[:, 0], edges) - 1, 0, HEATMAP_BINS - 1)
     iy = np.clip(np.digitize(frames.net_command[:, 1], edges) - 1, 0, HEATMAP_BINS - 1)
@@ -261,7 +268,81 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
             "frames": count.tolist(),
             "worst_cell_mm": float(np.nanmax(grid)) if np.isfinite(grid).any() else None,
         },
+        "implausible_frames": int(flagged.sum()),
+        **({"uncertainty": {**uncertainty_vs_error(predicted, err), **_novelty_stats(np.concatenate(nov))}}
+           if model.has_uncertainty else {}),
     }
+
+
+UNCERTAIN_MM = 2.0  # a predicted (or actual) tip error above this: the frame is not to be trusted for Reach's 2 mm
+
+
+def uncertainty_vs_error(predicted_mm: np.ndarray, err_mm: np.ndarray) -> dict[str, Any]:
+    """How the predicted error (N, 3) follows the actual one (N, 3): rank correlation,
+    the actual error per quintile of the prediction, and how well "predicted tip error
+    > UNCERTAIN_MM" finds the frames whose actual tip error is above it."""
+    p, e = predicted_mm[:, 2], err_mm[:, 2]
+    q = np.quantile(p, np.linspace(0, 1, 6))
+    bins = np.clip(np.searchsorted(q, p, side="right") - 1, 0, 4)
+    bad, warn = e > UNCERTAIN_MM, p > UNCERTAIN_MM
+    return {
+        "rank_corr_all_markers": rank_correlation(predicted_mm.ravel(), err_mm.ravel()),
+        "rank_corr_tip": rank_correlation(p, e),
+        "tip_by_predicted_quintile": [
+            {"predicted_mm": [float(q[i]), float(q[i + 1])], "actual_mean_mm": float(e[bins == i].mean()),
+             "actual_p95_mm": float(np.percentile(e[bins == i], 95))} for i in range(5) if (bins == i).any()
+        ],
+        "threshold_mm": UNCERTAIN_MM,
+        "frames_warned": int(warn.sum()),
+        "frames_over_threshold": int(bad.sum()),
+        "recall": float((warn & bad).sum() / bad.sum()) if bad.any() else None,
+        "precision": float((warn & bad).sum() / warn.sum()) if warn.any() else None,
+        "tip_mean_mm_when_not_warned": float(e[~warn].mean()) if (~warn).any() else None,
+    }
+
+
+# The view flipped upside down is the finger mirrored in y (the camera's y points down).
+_MIRROR_Y = np.array([1.0, -1.0, 1.0])
+
+
+def _novelty_stats(novelty: np.ndarray) -> dict[str, float]:
+    return {"novelty_median": float(np.median(novelty)), "novelty_p99": float(np.percentile(novelty, 99)),
+            "frames_novel": int((novelty > 1).sum())}
+
+
+def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFrames, n: int = 200, seed: int = 0,
+                                     batch_size: int = 64) -> dict[str, Any]:
+    """Uncertainty of the tip and novelty (medians over `n` rollout frames) on the frames
+    as they are and made unlike anything in training: heavy sensor noise, colour channels
+    swapped, uniform noise, all white; and, as controls that are still frames of this
+    finger, the view flipped upside down (an up-bend seen as a down-bend) and ten times
+    darker (about the darkest lighting level)."""
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(frames.images), size=min(n, len(frames.images)), replace=False)
+    base = frames.images[pick]
+    variants = {
+        "as_rendered": base,
+        "noise_std_40": np.clip(base + rng.normal(0, 40, base.shape), 0, 255).astype(np.uint8),
+        "channels_swapped": base[..., ::-1].copy(),
+        "uniform_noise": rng.integers(0, 256, base.shape, dtype=np.uint8),
+        "all_white": np.full_like(base, 255),
+        "control_flipped_vertically": base[:, ::-1].copy(),
+        "control_ten_times_darker": (base // 10).astype(np.uint8),
+    }
+    out: dict[str, Any] = {}
+    for name, imgs in variants.items():
+        u, m, nv = [], [], []
+        for s in range(0, len(imgs), batch_size):
+            _, markers, unc, nov = model.forward_full(model.preprocess(imgs[s : s + batch_size]))
+            u.append(unc[:, 2])
+            m.append(markers)
+            nv.append(nov)
+        truth = frames.markers_mm[pick] * (_MIRROR_Y if name == "control_flipped_vertically" else 1.0)
+        err = np.linalg.norm(np.concatenate(m) - truth, axis=-1)[:, 2]
+        out[name] = {"uncertainty_tip_mm_median": float(np.median(np.concatenate(u))),
+                     "novelty_median": float(np.median(np.concatenate(nv))),
+                     "actual_tip_error_mm_median": float(np.median(err))}
+    return out
 
 
 def plot_heatmap(result: dict[str, Any], path: Any, title: str = "") -> None:

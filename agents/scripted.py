@@ -102,16 +102,32 @@ class LookupController:
 class LookupIntegralController(LookupController):
     """Feedforward from the table plus an integral term on the observed marker error,
     mapped to the command through the table's local Jacobian (least squares):
-    u += gain * J(u)^+ (target - markers) every step."""
+    u += gain * w * J(u)^+ (target - markers) every step.
 
-    def __init__(self, table: SteadyStateTable, gain: float = 0.15) -> None:
+    `trust_mm` (None: off) weighs each step by the sensor's own predicted error, where
+    the observation has one (`obs["uncertainty"]`, perception models with an
+    uncertainty head): w = trust^2 / (trust^2 + s^2), s the predicted RMS error of the
+    tip marker in mm. A frame the CNN says it cannot read moves the command little,
+    so the loop holds what feedforward and the integral have reached; w = 1 without it."""
+
+    def __init__(self, table: SteadyStateTable, gain: float = 0.15, trust_mm: float | None = None) -> None:
         super().__init__(table)
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
+        if trust_mm is not None and not (np.isfinite(trust_mm) and trust_mm > 0):
+            raise ValueError(f"trust_mm must be a finite number > 0 or None, got {trust_mm!r}")
         self.gain = gain
+        self.trust_mm = trust_mm
+
+    def weight(self, obs: dict[str, np.ndarray]) -> float:
+        """The weight w of this step's correction (1 without `trust_mm` or an uncertainty entry)."""
+        if self.trust_mm is None or "uncertainty" not in obs:
+            return 1.0
+        s = float(np.asarray(obs["uncertainty"])[-1]) * MARKER_SCALE_MM
+        return self.trust_mm**2 / (self.trust_mm**2 + s**2)
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         error = np.asarray(obs["target"], float) - np.asarray(obs["markers"], float)
         du = np.linalg.lstsq(self.table.jacobian(self.u), error, rcond=None)[0]
-        self.u = np.clip(self.u + self.gain * du, -1.0, 1.0)
+        self.u = np.clip(self.u + self.gain * self.weight(obs) * du, -1.0, 1.0)
         return super().act(obs)

@@ -1,6 +1,6 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model default-B] [--steps 300] [--repeats 5]
+    python benchmarks/bench_perception_loop.py [--model loop-A] [--steps 300] [--repeats 5]
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward of one 224x115 CNN view (the frame
   `obs_mode="perception"` renders) on one torch thread, median over frames, and as a
@@ -94,7 +94,7 @@ def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="default-B")
+    ap.add_argument("--model", default="loop-A")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)

@@ -1,11 +1,12 @@
 """Closed loop through the sensor: Reach success of scripted controllers on ground-truth
 and on perceived markers, nominal and with a softer finger.
 
-    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, default-B
-    python benchmarks/closed_loop.py --models default-B runs/loop-B --episodes 100
+    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-A and default-B
+    python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
 
 Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
-feedback) and the table plus an integral term on the observed markers. Observations:
+feedback), the table plus an integral term on the observed markers, and for models that
+predict their own error the integral weighted by it (`--trust-mm`). Observations:
 `obs_mode="state"` (true markers) and `obs_mode="perception"` (the CNN's). Success is
 `info["is_success"]` (mean marker error <= 2 mm) at the episode's last step. Prints
 JSON: success rate, final error median and max, the perception error along the
@@ -25,6 +26,7 @@ import numpy as np
 
 import softfinger_env  # noqa: F401
 from agents.scripted import LookupController, LookupIntegralController, SteadyStateTable
+from softfinger_env.envs.perceived import Perceiver
 
 SEEDS_FROM = 100_000  # held out: no other benchmark or test uses these Reach seeds
 
@@ -57,9 +59,11 @@ def run(env_kw: dict, ctrl, episodes: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=["default-B"], help="perception weights to put in the loop")
+    ap.add_argument("--models", nargs="+", default=["loop-A", "default-B"], help="perception weights to put in the loop")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--stiffness", type=float, nargs="+", default=[1.0, 0.8])
+    ap.add_argument("--trust-mm", type=float, default=1.0,
+                    help="also run the integral weighted by the model's predicted error (0: off; models with an uncertainty head)")
     ap.add_argument("--table", default=None, help="cache file for the steady-state table (built if missing)")
     args = ap.parse_args()
     if args.table and Path(args.table).exists():
@@ -77,8 +81,11 @@ def main() -> None:
                                                    LookupIntegralController(table), args.episodes),
         }
         for m in args.models:
-            results[cond][f"lookup + integral, perceived ({m})"] = run(
-                {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}, LookupIntegralController(table), args.episodes)
+            kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}
+            results[cond][f"lookup + integral, perceived ({m})"] = run(kw, LookupIntegralController(table), args.episodes)
+            if args.trust_mm and Perceiver(m).has_uncertainty:
+                results[cond][f"lookup + uncertainty-weighted integral (trust {args.trust_mm} mm), perceived ({m})"] = run(
+                    kw, LookupIntegralController(table, trust_mm=args.trust_mm), args.episodes)
         print(json.dumps({cond: results[cond]}), flush=True)
     print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
 

@@ -43,3 +43,22 @@ def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(tabl
     assert max(results["lookup"]) > 2.0, results  # a 20 % softer finger bends elsewhere
     with pytest.raises(ValueError, match="gain"):
         LookupIntegralController(table, gain=0.0)
+
+
+def test_the_uncertainty_weight_follows_the_predicted_tip_error(table):
+    ctrl = LookupIntegralController(table, trust_mm=1.0)
+    obs = {"target": table(np.array([0.3, -0.2])), "markers": table(np.zeros(2))}
+    assert ctrl.weight(obs) == 1.0  # no uncertainty entry: a plain integral
+    assert ctrl.weight({**obs, "uncertainty": np.array([0.5, 0.5, 0.01])}) == pytest.approx(0.5)  # tip 1 mm
+    assert ctrl.weight({**obs, "uncertainty": np.array([0.0, 0.0, 0.03])}) == pytest.approx(0.1)  # tip 3 mm
+    assert LookupIntegralController(table).weight({**obs, "uncertainty": np.array([0, 0, 0.03])}) == 1.0
+    # One step moves the command by gain * w * J^+ error: a tenth as far at w = 0.1.
+    full, damped = LookupIntegralController(table), LookupIntegralController(table, trust_mm=1.0)
+    for c in (full, damped):
+        c.reset({"target": table(np.zeros(2))})
+        c.act({**obs, "uncertainty": np.array([0.0, 0.0, 0.03], np.float32)})
+    np.testing.assert_allclose(damped.u, 0.1 * full.u, rtol=1e-5, atol=1e-12)
+    assert np.linalg.norm(full.u) > 0.01
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="trust_mm"):
+            LookupIntegralController(table, trust_mm=bad)

@@ -155,7 +155,7 @@ class Perceiver:
             "perception_error_mm": float(np.linalg.norm(markers_mm - markers_true_mm, axis=-1).mean()),
             "perception_plausible": bool(plausible(markers_mm[None], np.asarray(probs)[None])[0]),
         }
-        if uncertainty_mm is not None and np.isfinite(uncertainty_mm).all():
+        if uncertainty_mm is not None:  # a model with the uncertainty head: always present
             out["perception_uncertainty_mm"] = np.array(uncertainty_mm, dtype=np.float64)
         return out
 

@@ -128,6 +128,8 @@ class LookupIntegralController(LookupController):
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         error = np.asarray(obs["target"], float) - np.asarray(obs["markers"], float)
-        du = np.linalg.lstsq(self.table.jacobian(self.u), error, rcond=None)[0]
-        self.u = np.clip(self.u + self.gain * self.weight(obs) * du, -1.0, 1.0)
+        w = self.weight(obs)
+        if np.all(np.isfinite(error)) and np.isfinite(w):  # a non-finite reading moves nothing
+            du = np.linalg.lstsq(self.table.jacobian(self.u), error, rcond=None)[0]
+            self.u = np.clip(self.u + self.gain * w * du, -1.0, 1.0)
         return super().act(obs)

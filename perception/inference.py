@@ -141,7 +141,7 @@ class BendingPerception:
         else:
             nov = self.net.novelty(h).numpy().astype(np.float64)
             unc = torch.exp(0.5 * log_var).numpy().astype(np.float64) * self.marker_scale_mm
-            excess = np.where(np.isfinite(nov), np.maximum(nov - 1.0, 0.0), 0.0)  # NaN: never fitted
+            excess = np.where(np.isnan(nov), 0.0, np.maximum(nov - 1.0, 0.0))  # NaN: never fitted
             spread = self.net.marker_spread.numpy().astype(np.float64) * self.marker_scale_mm
             unc = unc + excess[:, None] * spread[None, :]
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov

@@ -158,9 +158,18 @@ def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm:
     return out
 
 
+def _ranks(a: np.ndarray) -> np.ndarray:
+    """Ranks from 0, ties sharing their mean rank."""
+    a = np.asarray(a)
+    _, inverse, counts = np.unique(a, return_inverse=True, return_counts=True)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return (first + (counts - 1) / 2.0)[inverse.ravel()]
+
+
 def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman's rank correlation of two equally long arrays (NaN for fewer than two values)."""
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    """Spearman's rank correlation of two equally long arrays, ties at their mean rank
+    (NaN for fewer than two values)."""
+    ra, rb = _ranks(a), _ranks(b)
     return float(np.corrcoef(ra, rb)[0, 1]) if len(a) > 1 else float("nan")
 
 
@@ -188,6 +197,23 @@ def _plot(log_rows: list[dict[str, float]], path: Path) -> None:
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _with_defaults(run_key: Any) -> Any:
+    """A stored run key with the config keys added since it was written at their
+    defaults (what the older code did), so that an older interrupted run resumes."""
+    if not (isinstance(run_key, dict) and isinstance(run_key.get("train_config"), dict)):
+        return run_key
+    stored = run_key["train_config"]
+    try:
+        defaults = json.loads(json.dumps(TrainConfig(method=stored.get("method", "A")).to_dict()))
+    except ValueError:
+        return run_key
+    merged = {**defaults, **stored}
+    for nested in ("net", "loss"):
+        if isinstance(stored.get(nested), dict):
+            merged[nested] = {**defaults[nested], **stored[nested]}
+    return {**run_key, "train_config": merged}
 
 
 def _save_state(path: Path, state: dict[str, Any]) -> None:
@@ -241,7 +267,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
             state = torch.load(last, map_location="cpu", weights_only=True)
         except Exception as exc:  # truncated or not a checkpoint
             raise ValueError(f"{last} is damaged and cannot resume the run ({exc.__class__.__name__}); delete it to start over") from exc
-        if state.get("run_key") != json.loads(json.dumps(run_key)):
+        if _with_defaults(state.get("run_key")) != json.loads(json.dumps(run_key)):
             raise ValueError(f"{last} belongs to another run (config or dataset differ); use a new output folder")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])

@@ -213,3 +213,53 @@ def test_a_diverging_run_stops_saves_no_nan_model_and_a_damaged_checkpoint_is_na
     last.write_bytes(last.read_bytes()[:1000])
     with pytest.raises(ValueError, match="damaged"):
         train(small_dataset, tmp_path / "ok", TrainConfig(method="B", epochs=2), progress=False)
+
+
+@pytest.mark.slow
+def test_training_with_uncertainty_and_augmentation_resumes_to_the_same_model_and_fits_the_novelty(
+        tmp_path, small_dataset, monkeypatch):
+    import perception.train as train_mod
+    from perception.inference import BendingPerception
+
+    cfg = TrainConfig(method="A", epochs=2, batch_size=8, num_threads=1, uncertainty=True, augment=True)
+    straight = train(small_dataset, tmp_path / "straight", cfg, progress=False)
+    real_log = train_mod._write_log
+
+    def crash_after_first_epoch(path, rows):
+        real_log(path, rows)
+        raise KeyboardInterrupt("simulated crash after epoch 1")
+
+    monkeypatch.setattr(train_mod, "_write_log", crash_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    monkeypatch.setattr(train_mod, "_write_log", real_log)
+    resumed = train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    a, b = torch.load(straight, weights_only=True), torch.load(resumed, weights_only=True)
+    assert set(a) >= {"uncertainty_head.weight", "feature_mean", "feature_precision", "novelty_scale", "marker_spread"}
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    model = BendingPerception.load(straight)
+    assert model.has_uncertainty and float(model.net.novelty_scale) > 0
+    meta = json.loads(straight.with_suffix(".json").read_text())
+    n_train = int((load_dataset(small_dataset).split == "train").sum())
+    assert meta["novelty"]["fitted_on_train_samples"] == n_train
+    assert "val_uncertainty_rank_corr" in meta["validation_metrics"]
+    # The same config without augmentation learns other weights: the augmentation acts.
+    plain = train(small_dataset, tmp_path / "plain", TrainConfig(method="A", epochs=2, batch_size=8, num_threads=1,
+                                                              uncertainty=True), progress=False)
+    assert not torch.equal(torch.load(plain, weights_only=True)["marker_head.weight"], a["marker_head.weight"])
+
+
+def test_an_older_run_key_resumes_when_the_new_keys_hold_their_defaults():
+    from perception.train import _with_defaults
+
+    new = json.loads(json.dumps({"train_config": TrainConfig(method="B", epochs=3).to_dict(), "dataset_sha256": "x"}))
+    old = json.loads(json.dumps(new))
+    for key in ("uncertainty", "augment"):
+        old["train_config"].pop(key)
+    old["train_config"]["net"].pop("uncertainty")
+    assert old != new and _with_defaults(old) == new
+    other = json.loads(json.dumps(old))
+    other["train_config"]["epochs"] = 4
+    assert _with_defaults(other) != new
+    assert _with_defaults(None) is None

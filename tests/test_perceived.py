@@ -189,3 +189,16 @@ def test_a_dead_worker_is_named_and_closing_does_not_hang():
     t0 = time.perf_counter()
     venv.close()
     assert time.perf_counter() - t0 < 30
+
+
+def test_a_non_finite_cnn_output_stays_inside_the_observation_space_and_is_flagged():
+    p = Perceiver("loop-A")
+    markers = np.array([[np.nan, 0.0, 40.0], [0.0, np.inf, 70.0], [0.0, 0.0, -np.inf]])
+    probs = np.array([np.nan, 0.5, 0.5, 0.0], np.float32)
+    obs = p.observation(markers, probs, np.array([np.nan, 1.0, 1.0]))
+    space = gym.make("SoftFingerReach-v0").observation_space
+    for key, value in obs.items():
+        assert space[key].contains(value), key
+    np.testing.assert_array_equal(obs["markers"], np.array([0, 0, 0.4, 0, 1.2, 0.7, 0, 0, -1.2], np.float32))
+    info = Perceiver.info(markers, probs, np.zeros((3, 3)), np.array([np.nan, 1.0, 1.0]))
+    assert info["perception_plausible"] is False and np.isnan(info["markers_pred_mm"][0, 0])

@@ -133,9 +133,13 @@ class Perceiver:
     def observation(self, markers_mm: np.ndarray, probs: np.ndarray, uncertainty_mm: np.ndarray) -> dict[str, np.ndarray]:
         """Observation entries of one prediction ((3, 3), (4,), (3,)) or a batch ((N, 3, 3), (N, 4), (N, 3))."""
         lead = markers_mm.shape[:-2]
+        # Inside the spaces whatever the CNN gives: a non-finite output becomes 0 (the
+        # base) and the frame is flagged in info (`perception_plausible`, which keeps the
+        # raw values in `markers_pred_mm`), so a NaN never reaches a policy as an observation.
+        markers = np.nan_to_num(markers_mm.reshape(*lead, 9) / MARKER_SCALE_MM, nan=0.0, posinf=1.2, neginf=-1.2)
         out = {
-            "markers": (markers_mm.reshape(*lead, 9) / MARKER_SCALE_MM).astype(np.float32),
-            "direction_probs": np.asarray(probs, dtype=np.float32).copy(),
+            "markers": np.clip(markers, -1.2, 1.2).astype(np.float32),
+            "direction_probs": np.nan_to_num(np.asarray(probs, dtype=np.float32), nan=0.0),
         }
         if self.has_uncertainty:
             # NaN (a non-finite output) reads as the largest uncertainty, never as certainty.

@@ -179,12 +179,13 @@ class BendingPerception:
     def export_onnx(self, path: str | os.PathLike[str]) -> Path:
         """Write the CNN (preprocessed input -> direction logits, markers in units of
         `marker_scale_mm`, and for a model with the uncertainty head each marker's
-        predicted log squared error in units of `marker_scale_mm`^2 and the frame's
-        novelty) as ONNX with a dynamic batch axis."""
+        predicted log squared error in units of `marker_scale_mm`^2, the frame's novelty
+        and the combined uncertainty of `forward_full` in units of `marker_scale_mm`) as
+        ONNX with a dynamic batch axis."""
         path = Path(path)
         c = int(self.metadata["input_channels"])
         h, w = (int(v) for v in self.metadata["input_hw"])
-        names = ["direction_logits", "markers"] + (["log_squared_error", "novelty"] if self.has_uncertainty else [])
+        names = ["direction_logits", "markers"] + (["log_squared_error", "novelty", "uncertainty"] if self.has_uncertainty else [])
         module: torch.nn.Module = _AllHeads(self.net) if self.has_uncertainty else self.net
         with warnings.catch_warnings():
             # The TorchScript exporter needs no extra package; its deprecation notice is not for users.
@@ -204,8 +205,11 @@ class _AllHeads(torch.nn.Module):
         super().__init__()
         self.net = net
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         h = self.net.features(x)
         logits, markers, log_var = self.net.heads(h)
         assert log_var is not None
-        return logits, markers, log_var, self.net.novelty(h)
+        novelty = self.net.novelty(h)
+        # BendingPerception.forward_full's uncertainty, in units of marker_scale_mm.
+        uncertainty = torch.exp(0.5 * log_var) + torch.relu(novelty - 1.0)[:, None] * self.net.marker_spread[None, :]
+        return logits, markers, log_var, novelty, uncertainty

@@ -151,9 +151,11 @@ def test_onnx_export_of_the_loop_model_carries_the_uncertainty_head(tmp_path):
     x = model.preprocess(frames)
     _, _, unc = model.forward_all(x)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [o.name for o in session.get_outputs()] == ["direction_logits", "markers", "log_squared_error", "novelty"]
+    assert [o.name for o in session.get_outputs()] == ["direction_logits", "markers", "log_squared_error", "novelty",
+                                                       "uncertainty"]
     _, _, _, novelty = model.forward_full(x)
-    log_var, nov = session.run(["log_squared_error", "novelty"], {"image": x.numpy()})
+    log_var, nov, combined = session.run(["log_squared_error", "novelty", "uncertainty"], {"image": x.numpy()})
+    np.testing.assert_allclose(combined * 100.0, unc, rtol=1e-4)  # the uncertainty without the metadata
     np.testing.assert_allclose(nov, novelty, rtol=1e-4)
     head = np.exp(0.5 * log_var) * 100.0
     np.testing.assert_allclose(head + np.maximum(nov - 1, 0)[:, None] * model.net.marker_spread.numpy() * 100.0, unc, rtol=1e-4)

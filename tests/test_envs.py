@@ -88,7 +88,7 @@ def test_observations_do_not_share_memory_and_are_not_constant():
 
 
 def test_targets_differ_between_episodes_and_initial_state_can_be_random():
-    env = gym.make("SoftFingerReach-v0")
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")  # the true markers show the random start
     targets = [env.reset(seed=s)[0]["target"] for s in range(4)]
     assert len({t.tobytes() for t in targets}) == 4
     obs, _ = env.reset(seed=0, options={"initial": "random"})
@@ -216,9 +216,13 @@ def test_payload_stiffness_push_lighting_and_noise_change_what_happens():
 
 
 def test_info_holds_the_documented_keys():
-    env = gym.make("SoftFingerReach-v0")
+    env = gym.make("SoftFingerReach-v0")  # the default: perceived, through loop-A
     _, info = env.reset(seed=0)
     _, _, _, _, info = env.step(env.action_space.sample())
+    for key, shape in (("markers_pred_mm", (3, 3)), ("perception_uncertainty_mm", (3,))):
+        assert info[key].shape == shape
+    assert isinstance(info["perception_error_mm"], float) and isinstance(info["perception_plausible"], bool)
+    assert info["direction_pred"] in ("up", "down", "left", "right")
     for key, shape in (("markers_true_mm", (3, 3)), ("target_markers_mm", (3, 3)), ("pressure_kpa", (4,))):
         assert info[key].shape == shape
     for key in ("tip_error_mm", "marker_error_mm", "shape_error_mm", "bend_angle_deg"):

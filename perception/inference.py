@@ -139,11 +139,8 @@ class BendingPerception:
         if log_var is None:
             unc, nov = np.full((n, 3), np.nan), np.full(n, np.nan)
         else:
-            nov = self.net.novelty(h).numpy().astype(np.float64)
-            unc = torch.exp(0.5 * log_var).numpy().astype(np.float64) * self.marker_scale_mm
-            excess = np.where(np.isnan(nov), 0.0, np.maximum(nov - 1.0, 0.0))  # NaN: never fitted
-            spread = self.net.marker_spread.numpy().astype(np.float64) * self.marker_scale_mm
-            unc = unc + excess[:, None] * spread[None, :]
+            u, v = self.net.uncertainty(h, log_var)
+            unc, nov = u.numpy().astype(np.float64) * self.marker_scale_mm, v.numpy().astype(np.float64)
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov
 
     def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False) -> PerceptionOutput:
@@ -209,7 +206,5 @@ class _AllHeads(torch.nn.Module):
         h = self.net.features(x)
         logits, markers, log_var = self.net.heads(h)
         assert log_var is not None
-        novelty = self.net.novelty(h)
-        # BendingPerception.forward_full's uncertainty, in units of marker_scale_mm.
-        uncertainty = torch.exp(0.5 * log_var) + torch.relu(novelty - 1.0)[:, None] * self.net.marker_spread[None, :]
+        uncertainty, novelty = self.net.uncertainty(h, log_var)  # units of marker_scale_mm
         return logits, markers, log_var, novelty, uncertainty

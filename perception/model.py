@@ -94,6 +94,15 @@ class BendingNet(nn.Module):
         d = h - self.feature_mean
         return torch.sqrt(((d @ self.feature_precision) * d).sum(dim=1).clamp_min(0.0)) / self.novelty_scale
 
+    def uncertainty(self, h: torch.Tensor, log_var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each marker's uncertainty (N, 3) in units of l and the novelty (N,) from the
+        features `h` and the head's `log_var`: the predicted RMS error plus, where the
+        novelty exceeds 1, (novelty - 1) times the marker's training spread (nothing is
+        added while the novelty model is unfitted, its novelty NaN)."""
+        novelty = self.novelty(h)
+        excess = torch.nan_to_num(novelty - 1.0, nan=0.0).clamp_min(0.0)
+        return torch.exp(0.5 * log_var) + excess[:, None] * self.marker_spread[None, :], novelty
+
     @torch.no_grad()
     def fit_novelty(self, features: torch.Tensor, markers: torch.Tensor, shrinkage: float = 1e-3) -> None:
         """Fit the training features' mean and (shrunk) covariance and the 99th percentile

@@ -92,12 +92,12 @@ def test_damaged_datasets_give_errors_naming_the_file(tmp_path, small_dataset):
         load_dataset(tmp_path)
 
 
-@pytest.mark.slow
-def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, small_dataset, monkeypatch):
+def _straight_and_interrupted(data, tmp_path, cfg, monkeypatch):
+    """model.pt of a run trained straight through, and of one killed after its first
+    epoch (no model.pt yet) and started again."""
     import perception.train as train_mod
 
-    cfg = TrainConfig(method="B", epochs=2, batch_size=8, num_threads=1)
-    straight = train(small_dataset, tmp_path / "straight", cfg, progress=False)
+    straight = train(data, tmp_path / "straight", cfg, progress=False)
     real_log = train_mod._write_log
 
     def crash_after_first_epoch(path, rows):
@@ -106,10 +106,16 @@ def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, s
 
     monkeypatch.setattr(train_mod, "_write_log", crash_after_first_epoch)
     with pytest.raises(KeyboardInterrupt):
-        train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+        train(data, tmp_path / "resumed", cfg, progress=False)
     monkeypatch.setattr(train_mod, "_write_log", real_log)
     assert not (tmp_path / "resumed" / "model.pt").exists()
-    resumed = train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    return straight, train(data, tmp_path / "resumed", cfg, progress=False)
+
+
+@pytest.mark.slow
+def test_training_writes_weights_logs_and_resumes_to_the_same_result(tmp_path, small_dataset, monkeypatch):
+    cfg = TrainConfig(method="B", epochs=2, batch_size=8, num_threads=1)
+    straight, resumed = _straight_and_interrupted(small_dataset, tmp_path, cfg, monkeypatch)
     a = torch.load(straight, weights_only=True)
     b = torch.load(resumed, weights_only=True)
     for k in a:
@@ -218,22 +224,10 @@ def test_a_diverging_run_stops_saves_no_nan_model_and_a_damaged_checkpoint_is_na
 @pytest.mark.slow
 def test_training_with_uncertainty_and_augmentation_resumes_to_the_same_model_and_fits_the_novelty(
         tmp_path, small_dataset, monkeypatch):
-    import perception.train as train_mod
     from perception.inference import BendingPerception
 
     cfg = TrainConfig(method="A", epochs=2, batch_size=8, num_threads=1, uncertainty=True, augment=True)
-    straight = train(small_dataset, tmp_path / "straight", cfg, progress=False)
-    real_log = train_mod._write_log
-
-    def crash_after_first_epoch(path, rows):
-        real_log(path, rows)
-        raise KeyboardInterrupt("simulated crash after epoch 1")
-
-    monkeypatch.setattr(train_mod, "_write_log", crash_after_first_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        train(small_dataset, tmp_path / "resumed", cfg, progress=False)
-    monkeypatch.setattr(train_mod, "_write_log", real_log)
-    resumed = train(small_dataset, tmp_path / "resumed", cfg, progress=False)
+    straight, resumed = _straight_and_interrupted(small_dataset, tmp_path, cfg, monkeypatch)
     a, b = torch.load(straight, weights_only=True), torch.load(resumed, weights_only=True)
     assert set(a) >= {"uncertainty_head.weight", "feature_mean", "feature_precision", "novelty_scale", "marker_spread"}
     for k in a:

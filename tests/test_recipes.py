@@ -9,7 +9,7 @@ import pytest
 from agents.cli import main
 from agents.recipes import DATASETS, RECIPES, reproduce
 from perception.inference import SHIPPED, WEIGHTS_DIR
-from perception.train import TrainConfig
+from perception.train import TrainConfig, _with_defaults
 from softfinger_env.datagen.collect import CollectConfig
 
 
@@ -28,10 +28,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
     recipe = RECIPES[name]
     train = _json(TrainConfig(**recipe.train).to_dict())
     # Keys added after a model was made hold their defaults there (what the older code did).
-    defaults = _json(TrainConfig(method=recipe.train["method"]).to_dict())
-    stored = {**defaults, **meta["train_config"]}
-    for nested in ("net", "loss"):
-        stored[nested] = {**defaults[nested], **meta["train_config"][nested]}
+    stored = _with_defaults({"train_config": meta["train_config"]})["train_config"]
     # Threads change the speed, not the recipe.
     train.pop("num_threads")
     stored.pop("num_threads")

@@ -8,6 +8,10 @@
     softfinger export-onnx --weights default-B --out default-B.onnx
     softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json --out data/real
     softfinger reproduce-weights --out runs/reproduce-weights   # collect + train the shipped models
+    softfinger train-agent --algo sac --env SoftFingerReach-v0 --out runs/sac [--obs-mode state] [--max-minutes 30]
+    softfinger eval-agent --agent sac-reach-perception --condition randomized --episodes 100
+    softfinger sweep --algo sac --grid 'gamma=[0.9, 0.99]' --seeds 0 1 --max-minutes 10 --out runs/sweep   # Ray Tune
+    softfinger benchmark --out runs/benchmark [--quick]        # controllers x conditions, Markdown + plots
 """
 
 from __future__ import annotations
@@ -103,6 +107,100 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _key_values(pairs: Sequence[str] | None, what: str) -> dict[str, object]:
+    """KEY=VALUE strings -> a dict, each value read as YAML (numbers, lists, true/false)."""
+    import yaml
+
+    out: dict[str, object] = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{what} must be KEY=VALUE, got {pair!r}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def _train_agent(args: argparse.Namespace) -> int:
+    from agents.training import train_agent
+
+    train_agent(args.out, args.algo, args.env, obs_mode=args.obs_mode, env_kwargs=_key_values(args.env_kwarg, "--env-kwarg"),
+                n_timesteps=args.n_timesteps, n_envs=args.n_envs, seed=args.seed,
+                overrides=_key_values(args.hyperparam, "--hyperparam"), conf_file=args.conf_file,
+                eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
+                max_wall_s=None if args.max_minutes is None else 60.0 * args.max_minutes,
+                progress_bar=not args.no_progress)
+    return 0
+
+
+SCRIPTED = ("open-loop", "closed-loop")
+
+
+def _eval_agent(args: argparse.Namespace) -> int:
+    from agents.evaluation import CONDITIONS, held_out_seeds, run_episodes, summarize
+    from perception.files import atomic_write_json
+
+    if args.condition not in CONDITIONS:
+        raise ValueError(f"--condition must be one of {list(CONDITIONS)}, got {args.condition!r}")
+    if args.agent in SCRIPTED:
+        from agents.scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
+
+        table = SteadyStateTable.cached(args.table)
+        look = 3.0 if args.env.startswith("SoftFingerTrack") else 0.0
+        policy = (OpenLoopController(table, look) if args.agent == "open-loop" else ClosedLoopController(table, lookahead_steps=look))
+        kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
+    else:
+        from agents.training import load_agent
+
+        policy = load_agent(args.agent)
+        kw = {k: v for k, v in policy.softfinger["env_kwargs"].items() if k != "randomize"}
+        if policy.softfinger["env_id"] != args.env:
+            print(f"note: {args.agent} was trained on {policy.softfinger['env_id']}, evaluated on {args.env}", file=sys.stderr)
+    kw.update(CONDITIONS[args.condition])
+    kw.update(_key_values(args.env_kwarg, "--env-kwarg"))
+    records = run_episodes(policy, args.env, kw, seeds=held_out_seeds(args.episodes, args.seed_from))
+    out = {"agent": args.agent, "env_id": args.env, "condition": args.condition, "env_kwargs": kw,
+           "seeds": [args.seed_from, args.seed_from + args.episodes], **summarize(records)}
+    print(json.dumps(out, indent=2, default=str))
+    if args.out:
+        print(f"wrote {atomic_write_json(Path(args.out) / 'eval_agent.json', json.loads(json.dumps(out, default=str)))}",
+              file=sys.stderr)
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from agents.sweep import plot_sweep, sweep
+
+    base: dict[str, object] = {"obs_mode": args.obs_mode, "n_timesteps": args.n_timesteps, "eval_freq": args.eval_freq,
+                               "eval_episodes": args.eval_episodes,
+                               "max_wall_s": None if args.max_minutes is None else 60.0 * args.max_minutes}
+    grid = _key_values(args.grid, "--grid")
+    results = sweep(args.out, args.algo, args.env, grid=grid, seeds=args.seeds,  # type: ignore[arg-type]
+                    base={k: v for k, v in base.items() if v is not None}, max_concurrent=args.max_concurrent,
+                    address=args.address)
+    png = plot_sweep(results, Path(args.out) / "success_vs_time.png", f"{args.algo.upper()} on {args.env}")
+    for r in results:
+        f = r["final_eval"]
+        print(f"{r['name']}: {f['success_rate']:.0%} success, median {f['marker_error_median_mm']:.2f} mm, "
+              f"{r['timesteps']} steps in {r['wall_s'] / 60:.1f} min")
+    print(f"wrote {png} and {Path(args.out) / 'sweep.json'}")
+    return 0
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    from agents.benchmark import default_controllers, run_benchmark
+
+    agents = _key_values(args.agent, "--agent")
+    controllers = default_controllers({k: str(v) for k, v in agents.items()})
+    if args.quick:
+        episodes, conditions, track = 2, args.conditions or ["nominal", "payload_20g"], 1
+    else:
+        episodes, conditions, track = args.episodes, args.conditions, None
+    run_benchmark(args.out, episodes=episodes, conditions=conditions, controllers=controllers, track_episodes=track,
+                  workers=args.workers)
+    print((Path(args.out) / "benchmark.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="softfinger", description="The vision-sensed soft finger: simulate, perceive, control.")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
@@ -175,6 +273,67 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", choices=list(RECIPES), default=list(RECIPES),
                    help="which shipped models to make (default: all; recipes in agents/recipes.py)")
     p.set_defaults(func=_reproduce)
+
+    from agents.training import ALGOS, OBS_MODES
+
+    envs = ["SoftFingerReach-v0", "SoftFingerTrack-v0"]
+    p = sub.add_parser("train-agent", help="train an SB3 agent (SAC, TD3, PPO) with the shipped rl-zoo3 hyperparameters (resumes)")
+    p.add_argument("--out", required=True, help="run folder (see agents/training.py)")
+    p.add_argument("--algo", choices=ALGOS, default="sac")
+    p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
+    p.add_argument("--obs-mode", choices=OBS_MODES, default=None, help="default: the YAML entry's env_kwargs (perception)")
+    p.add_argument("--n-timesteps", type=int, default=None, help="default: the YAML entry's")
+    p.add_argument("--n-envs", type=int, default=None, help="default: the YAML entry's (perceived: one batched CNN for all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--conf-file", default=None, help="an rl-zoo3 YAML instead of the shipped one")
+    p.add_argument("--hyperparam", nargs="*", metavar="KEY=VALUE", help="override the YAML entry (values read as YAML)")
+    p.add_argument("--env-kwarg", nargs="*", metavar="KEY=VALUE", help="environment keyword (values read as YAML)")
+    p.add_argument("--eval-freq", type=int, default=5000, help="held-out evaluation every this many steps")
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--checkpoint-freq", type=int, default=10_000)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop training after this much wall-clock time")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train_agent)
+
+    p = sub.add_parser("eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")
+    p.add_argument("--agent", required=True,
+                   help="a shipped policy (sac-reach-perception), a train-agent run folder or .zip, or open-loop / closed-loop")
+    p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
+    p.add_argument("--condition", default="nominal", help="one of agents.evaluation.CONDITIONS (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed-from", type=int, default=100_000, help="first held-out seed (default: %(default)s)")
+    p.add_argument("--obs-mode", choices=OBS_MODES, default=None, help="scripted controllers: what they observe")
+    p.add_argument("--env-kwarg", nargs="*", metavar="KEY=VALUE", help="extra environment keyword (values read as YAML)")
+    p.add_argument("--table", default=None, help="scripted: steady-state table cache (.npz, built if missing)")
+    p.add_argument("--out", default=None, help="folder for eval_agent.json")
+    p.set_defaults(func=_eval_agent)
+
+    p = sub.add_parser("sweep", help="seeds x hyperparameters x conditions through Ray Tune (pip install softfinger[cluster])")
+    p.add_argument("--out", required=True)
+    p.add_argument("--algo", choices=ALGOS, default="sac")
+    p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
+    p.add_argument("--grid", nargs="+", required=True, metavar="KEY=[V1, V2]",
+                   help="a YAML list per key: a hyperparameter, env_kwargs.<keyword> or obs_mode")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--obs-mode", choices=OBS_MODES, default=None)
+    p.add_argument("--n-timesteps", type=int, default=None)
+    p.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget of each trial")
+    p.add_argument("--eval-freq", type=int, default=5000)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--max-concurrent", type=int, default=None, help="default: one trial per core")
+    p.add_argument("--address", default=None, help="a Ray cluster (default: start one on this machine)")
+    p.set_defaults(func=_sweep)
+
+    from agents.evaluation import CONDITIONS
+
+    p = sub.add_parser("benchmark", help="controllers x conditions on held-out seeds: Markdown table and plots (resumes)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--quick", action="store_true", help="2 episodes a cell, two conditions: checks that it all runs")
+    p.add_argument("--episodes", type=int, default=100, help="Reach episodes a cell (Track: a tenth)")
+    p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), default=None, help="default: all")
+    p.add_argument("--agent", nargs="*", metavar="NAME=PATH", help="also benchmark these trained agents")
+    p.add_argument("--workers", type=int, default=1, help="cells run in this many processes")
+    p.set_defaults(func=_benchmark)
     return parser
 
 

@@ -1,12 +1,24 @@
-"""Scripted controllers for the softfinger environments: a steady-state lookup table
-(feedforward, no feedback) and the same table with an integral term on the observed
-markers (a closed loop: it acts on whatever `obs["markers"]` holds, ground truth in
-`obs_mode="state"`, the CNN's estimate in `obs_mode="perception"`).
+"""Scripted controllers for the softfinger environments, with Stable-Baselines3's
+`predict(obs, state, episode_start, deterministic)` interface, so benchmarks, demos and
+`evaluate_policy` drive them exactly as they drive a trained policy:
+
+- `OpenLoopController`: a calibrated map from target curve to pressures (the nominal
+  finger's steady states, inverted), never looking at the sensor;
+- `ClosedLoopController`: the same map plus an integral term on the observed markers
+  (whatever `obs["markers"]` holds: ground truth in `obs_mode="state"`, the CNN's
+  estimate in `obs_mode="perception"`), with look-ahead for moving targets.
 
     table = SteadyStateTable.build()                       # 21 x 21 steady states, ~10 s
-    ctrl = LookupIntegralController(table)
-    obs, info = env.reset(seed=0); ctrl.reset(obs)
-    obs, *_ = env.step(ctrl.act(obs))
+    ctrl = ClosedLoopController(table)
+    obs, info = env.reset(seed=0)
+    action, state = ctrl.predict(obs)                      # state: the controller's memory
+    obs, *_ = env.step(action)
+    action, state = ctrl.predict(obs, state)               # episode_start=[True] resets it
+
+`predict` takes one observation (a dict of 1-D arrays) or a batch (a vector env's dict
+of (n, ...) arrays) and returns actions of the same batch shape. The controllers hold
+no per-episode state themselves: it travels in `state` (an (n, 13) array), as an
+recurrent SB3 policy's does.
 
 The controllers command a net bend u in [-1, 1]^2 (x = (right - left) / P_max,
 y = (down - up) / P_max, split onto one chamber per axis), the same square the Reach
@@ -15,10 +27,13 @@ targets are drawn from.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from perception.files import atomic_write_bytes
 from perception.labels import MARKER_SCALE_MM
 from softfinger_env.envs import pressure_to_action
 from softfinger_env.sim.config import FingerConfig
@@ -50,6 +65,34 @@ class SteadyStateTable:
                     out[iy, ix] = ((m[1:] - m[0]) / MARKER_SCALE_MM).ravel()
         return cls(grid, out, max_kpa)
 
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the table as .npz (atomically)."""
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, grid=self.grid, markers=self.markers, max_kpa=np.float64(self.max_kpa))
+        return atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> SteadyStateTable:
+        with np.load(Path(path)) as z:
+            grid, markers, max_kpa = z["grid"], z["markers"], float(z["max_kpa"])
+        n = len(grid)
+        if grid.ndim != 1 or n < 2 or markers.shape != (n, n, 9):
+            raise ValueError(f"{path}: not a steady-state table (grid {grid.shape}, markers {markers.shape}; "
+                             "expected (n,) and (n, n, 9))")
+        return cls(grid, markers, max_kpa)
+
+    @classmethod
+    def cached(cls, path: str | os.PathLike[str] | None, finger: FingerConfig | None = None) -> SteadyStateTable:
+        """Load the table at `path`, or build it (nominal finger) and save it there."""
+        if path is not None and Path(path).exists():
+            return cls.load(path)
+        table = cls.build(finger)
+        if path is not None:
+            table.save(path)
+        return table
+
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of the markers at net command u."""
         g, n = self.grid, len(self.grid)
@@ -71,12 +114,16 @@ class SteadyStateTable:
             cols.append((self(hi) - self(lo)) / max(hi[k] - lo[k], 1e-9))
         return np.stack(cols, axis=1)
 
-    def invert(self, target: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """The net command whose steady state is nearest `target` (9,): the best grid
-        point, refined by Gauss-Newton on the interpolated table."""
-        d = np.linalg.norm(self.markers - target, axis=-1)
-        iy, ix = np.unravel_index(int(np.argmin(d)), d.shape)
-        u = np.array([self.grid[ix], self.grid[iy]])
+    def invert(self, target: np.ndarray, iterations: int = 20, u0: np.ndarray | None = None) -> np.ndarray:
+        """The net command whose steady state is nearest `target` (9,): Gauss-Newton on
+        the interpolated table from `u0` (a previous solution, for a target that moved
+        a little) or else from the best grid point."""
+        if u0 is not None and np.all(np.isfinite(u0)):
+            u = np.clip(np.asarray(u0, float), -1.0, 1.0)
+        else:
+            d = np.linalg.norm(self.markers - target, axis=-1)
+            iy, ix = np.unravel_index(int(np.argmin(d)), d.shape)
+            u = np.array([self.grid[ix], self.grid[iy]])
         for _ in range(iterations):
             step = np.linalg.lstsq(self.jacobian(u), target - self(u), rcond=None)[0]
             u = np.clip(u + step, -1.0, 1.0)
@@ -85,33 +132,100 @@ class SteadyStateTable:
         return u
 
 
-class LookupController:
-    """Feedforward only: command the table's inverse of the target and hold it."""
+# The controller's memory, one row per environment: the feedforward command (2; NaN
+# before the first step), the integral's offset to it (2), the previous target (9; NaN
+# before the first step).
+_U, _D, _PREV = slice(0, 2), slice(2, 4), slice(4, 13)
+STATE_SIZE = 13
 
-    def __init__(self, table: SteadyStateTable) -> None:
+
+def _batch(obs: dict[str, np.ndarray], key: str) -> np.ndarray:
+    return np.atleast_2d(np.asarray(obs[key], np.float64))
+
+
+class OpenLoopController:
+    """Feedforward only: the calibrated map's inverse of the target (or, with
+    `lookahead_steps` > 0, of where a moving target will be that many control steps
+    ahead, extrapolated from its last two observations), never looking at the sensor.
+
+    The map is the nominal finger's steady states (`SteadyStateTable`), so the open
+    loop is exact on the nominal finger at rest and wrong wherever the finger differs
+    from its model (payload, stiffness, pushes): the baseline the closed loops beat."""
+
+    uses_sensor = False
+
+    def __init__(self, table: SteadyStateTable, lookahead_steps: float = 0.0) -> None:
+        if not (np.isfinite(lookahead_steps) and lookahead_steps >= 0):
+            raise ValueError(f"lookahead_steps must be a finite number >= 0, got {lookahead_steps!r}")
         self.table, self.max_kpa = table, table.max_kpa
-        self.u = np.zeros(2)
+        self.lookahead_steps = float(lookahead_steps)
 
-    def reset(self, obs: dict[str, np.ndarray]) -> None:
-        self.u = self.table.invert(np.asarray(obs["target"], float))
+    def initial_state(self, n: int = 1) -> np.ndarray:
+        state = np.zeros((n, STATE_SIZE))
+        state[:, _U] = np.nan
+        state[:, _PREV] = np.nan
+        return state
+
+    def predict(self, obs: dict[str, np.ndarray], state: np.ndarray | None = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's interface: (actions, state). `state` None or `episode_start` True
+        starts a row afresh."""
+        single = np.asarray(obs["target"]).ndim == 1
+        target = _batch(obs, "target")
+        n = len(target)
+        state = self.initial_state(n) if state is None else np.array(state, np.float64, copy=True).reshape(n, STATE_SIZE)
+        if episode_start is not None:
+            state[np.asarray(episode_start, bool).reshape(n)] = self.initial_state(1)
+        actions = np.zeros((n, 4), np.float32)
+        for i in range(n):
+            prev = state[i, _PREV]
+            aim = target[i] + self.lookahead_steps * (target[i] - prev) if np.all(np.isfinite(prev)) else target[i]
+            state[i, _U] = self.table.invert(aim, u0=state[i, _U])
+            self._feedback(obs, i, state[i])
+            state[i, _PREV] = target[i]
+            u = np.clip(state[i, _U] + state[i, _D], -1.0, 1.0)
+            actions[i] = pressure_to_action(net_to_chambers(u, self.max_kpa), self.max_kpa)
+        return (actions[0] if single else actions), state
+
+    def _feedback(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray) -> None:
+        """The open loop has none."""
+
+    # One environment, no state to carry by hand.
+    def reset(self, obs: dict[str, np.ndarray] | None = None) -> None:
+        self._state: np.ndarray | None = None
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        return pressure_to_action(net_to_chambers(self.u, self.max_kpa), self.max_kpa)
+        action, self._state = self.predict(obs, getattr(self, "_state", None))
+        return action
+
+    @property
+    def u(self) -> np.ndarray:
+        """The net command of the last `act` (one environment)."""
+        s = getattr(self, "_state", None)
+        return np.zeros(2) if s is None else np.clip(s[0, _U] + s[0, _D], -1.0, 1.0)
 
 
-class LookupIntegralController(LookupController):
-    """Feedforward from the table plus an integral term on the observed marker error,
-    mapped to the command through the table's local Jacobian (least squares):
-    u += gain * w * J(u)^+ (target - markers) every step.
+class ClosedLoopController(OpenLoopController):
+    """The calibrated map plus an integral term on the observed marker error, mapped to
+    the command through the map's local Jacobian (least squares):
+    d += gain * w * J(u)^+ (target - markers) every step, command = map^-1(target) + d
+    (clipped to the command square, the integral with it: no wind-up).
+
+    `lookahead_steps` aims the feedforward at where a moving target will be (see
+    `OpenLoopController`); the integral then removes what the map gets wrong.
 
     `trust_mm` (None: off) weighs each step by the sensor's own predicted error, where
     the observation has one (`obs["uncertainty"]`, perception models with an
     uncertainty head): w = trust^2 / (trust^2 + s^2), s the predicted RMS error of the
     tip marker in mm. A frame the CNN says it cannot read moves the command little,
-    so the loop holds what feedforward and the integral have reached; w = 1 without it."""
+    so the loop holds what feedforward and the integral have reached; w = 1 without it.
+    A non-finite reading moves nothing."""
 
-    def __init__(self, table: SteadyStateTable, gain: float = 0.15, trust_mm: float | None = None) -> None:
-        super().__init__(table)
+    uses_sensor = True
+
+    def __init__(self, table: SteadyStateTable, gain: float = 0.15, trust_mm: float | None = None,
+                 lookahead_steps: float = 0.0) -> None:
+        super().__init__(table, lookahead_steps)
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
         if trust_mm is not None and not (np.isfinite(trust_mm) and trust_mm > 0):
@@ -119,17 +233,18 @@ class LookupIntegralController(LookupController):
         self.gain = gain
         self.trust_mm = trust_mm
 
-    def weight(self, obs: dict[str, np.ndarray]) -> float:
+    def weight(self, obs: dict[str, np.ndarray], i: int = 0) -> float:
         """The weight w of this step's correction (1 without `trust_mm` or an uncertainty entry)."""
         if self.trust_mm is None or "uncertainty" not in obs:
             return 1.0
-        s = float(np.asarray(obs["uncertainty"])[-1]) * MARKER_SCALE_MM
+        s = float(_batch(obs, "uncertainty")[i, -1]) * MARKER_SCALE_MM
         return self.trust_mm**2 / (self.trust_mm**2 + s**2)
 
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        error = np.asarray(obs["target"], float) - np.asarray(obs["markers"], float)
-        w = self.weight(obs)
-        if np.all(np.isfinite(error)) and np.isfinite(w):  # a non-finite reading moves nothing
-            du = np.linalg.lstsq(self.table.jacobian(self.u), error, rcond=None)[0]
-            self.u = np.clip(self.u + self.gain * w * du, -1.0, 1.0)
-        return super().act(obs)
+    def _feedback(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray) -> None:
+        error = _batch(obs, "target")[i] - _batch(obs, "markers")[i]
+        w = self.weight(obs, i)
+        if not (np.all(np.isfinite(error)) and np.isfinite(w)):
+            return
+        u = np.clip(row[_U] + row[_D], -1.0, 1.0)
+        du = np.linalg.lstsq(self.table.jacobian(u), error, rcond=None)[0]
+        row[_D] = np.clip(row[_U] + row[_D] + self.gain * w * du, -1.0, 1.0) - row[_U]

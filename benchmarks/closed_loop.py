@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 import softfinger_env  # noqa: F401
-from agents.scripted import LookupController, LookupIntegralController, SteadyStateTable
+from agents.scripted import OpenLoopController, ClosedLoopController, SteadyStateTable
 from softfinger_env.envs.perceived import Perceiver
 
 SEEDS_FROM = 100_000  # held out: no other benchmark or test uses these Reach seeds
@@ -76,16 +76,16 @@ def main() -> None:
     for k in args.stiffness:
         cond = f"stiffness_scale={k}"
         results[cond] = {
-            "lookup, true markers": run({"obs_mode": "state", "stiffness_scale": k}, LookupController(table), args.episodes),
+            "lookup, true markers": run({"obs_mode": "state", "stiffness_scale": k}, OpenLoopController(table), args.episodes),
             "lookup + integral, true markers": run({"obs_mode": "state", "stiffness_scale": k},
-                                                   LookupIntegralController(table), args.episodes),
+                                                   ClosedLoopController(table), args.episodes),
         }
         for m in args.models:
             kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}
-            results[cond][f"lookup + integral, perceived ({m})"] = run(kw, LookupIntegralController(table), args.episodes)
+            results[cond][f"lookup + integral, perceived ({m})"] = run(kw, ClosedLoopController(table), args.episodes)
             if args.trust_mm and Perceiver(m).has_uncertainty:
                 results[cond][f"lookup + uncertainty-weighted integral (trust {args.trust_mm} mm), perceived ({m})"] = run(
-                    kw, LookupIntegralController(table, trust_mm=args.trust_mm), args.episodes)
+                    kw, ClosedLoopController(table, trust_mm=args.trust_mm), args.episodes)
         print(json.dumps({cond: results[cond]}), flush=True)
     print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import softfinger_env  # noqa: F401
-from agents.scripted import LookupController, LookupIntegralController, SteadyStateTable
+from agents.scripted import OpenLoopController, ClosedLoopController, SteadyStateTable
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def test_the_table_holds_steady_states_and_inverts_them(table):
 
 def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(table):
     results = {}
-    for name, ctrl in (("lookup", LookupController(table)), ("integral", LookupIntegralController(table))):
+    for name, ctrl in (("lookup", OpenLoopController(table)), ("integral", ClosedLoopController(table))):
         env = gym.make("SoftFingerReach-v0", obs_mode="state", stiffness_scale=0.8)
         errs = []
         for seed in (0, 1, 2):
@@ -42,23 +42,64 @@ def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(tabl
     assert max(results["integral"]) < 0.1, results
     assert max(results["lookup"]) > 2.0, results  # a 20 % softer finger bends elsewhere
     with pytest.raises(ValueError, match="gain"):
-        LookupIntegralController(table, gain=0.0)
+        ClosedLoopController(table, gain=0.0)
 
 
 def test_the_uncertainty_weight_follows_the_predicted_tip_error(table):
-    ctrl = LookupIntegralController(table, trust_mm=1.0)
+    ctrl = ClosedLoopController(table, trust_mm=1.0)
     obs = {"target": table(np.array([0.3, -0.2])), "markers": table(np.zeros(2))}
     assert ctrl.weight(obs) == 1.0  # no uncertainty entry: a plain integral
     assert ctrl.weight({**obs, "uncertainty": np.array([0.5, 0.5, 0.01])}) == pytest.approx(0.5)  # tip 1 mm
     assert ctrl.weight({**obs, "uncertainty": np.array([0.0, 0.0, 0.03])}) == pytest.approx(0.1)  # tip 3 mm
-    assert LookupIntegralController(table).weight({**obs, "uncertainty": np.array([0, 0, 0.03])}) == 1.0
+    assert ClosedLoopController(table).weight({**obs, "uncertainty": np.array([0, 0, 0.03])}) == 1.0
     # One step moves the command by gain * w * J^+ error: a tenth as far at w = 0.1.
-    full, damped = LookupIntegralController(table), LookupIntegralController(table, trust_mm=1.0)
+    full, damped = ClosedLoopController(table), ClosedLoopController(table, trust_mm=1.0)
+    feedforward = table.invert(obs["target"])
     for c in (full, damped):
-        c.reset({"target": table(np.zeros(2))})
+        c.reset()
         c.act({**obs, "uncertainty": np.array([0.0, 0.0, 0.03], np.float32)})
-    np.testing.assert_allclose(damped.u, 0.1 * full.u, rtol=1e-5, atol=1e-12)
-    assert np.linalg.norm(full.u) > 0.01
+    np.testing.assert_allclose(damped.u - feedforward, 0.1 * (full.u - feedforward), rtol=1e-5, atol=1e-12)
+    assert np.linalg.norm(full.u - feedforward) > 0.01
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="trust_mm"):
-            LookupIntegralController(table, trust_mm=bad)
+            ClosedLoopController(table, trust_mm=bad)
+
+
+def test_predict_is_sb3s_interface_batched_and_reset_by_episode_start(table):
+    ctrl = ClosedLoopController(table, lookahead_steps=2.0)
+    rng = np.random.default_rng(0)
+    targets = [table(rng.uniform(-0.8, 0.8, 2)) for _ in range(3)]
+    markers = [table(rng.uniform(-0.8, 0.8, 2)) for _ in range(3)]
+    batch = {"target": np.stack(targets).astype(np.float32), "markers": np.stack(markers).astype(np.float32)}
+    actions, state = ctrl.predict(batch)
+    actions2, state2 = ctrl.predict(batch, state)
+    assert actions.shape == (3, 4) and state.shape == (3, 13)
+    for i in range(3):  # row i of the batch is what one env alone gets
+        one = {k: v[i] for k, v in batch.items()}
+        a, s = ctrl.predict(one)
+        a2, _ = ctrl.predict(one, s)
+        np.testing.assert_allclose(a, actions[i], atol=1e-6)
+        np.testing.assert_allclose(a2, actions2[i], atol=1e-6)
+    assert not np.allclose(actions2, actions)  # the integral moved
+    # episode_start wipes a row's memory: its action is the first step's again.
+    a3, _ = ctrl.predict(batch, state2, episode_start=np.array([True, False, False]))
+    np.testing.assert_allclose(a3[0], actions[0], atol=1e-6)
+    assert not np.allclose(a3[1], actions[0 + 1])
+    # The open loop never reads the markers.
+    ol = OpenLoopController(table)
+    a_ol, _ = ol.predict(batch)
+    a_ol2, _ = ol.predict({**batch, "markers": batch["markers"] + 0.1})
+    np.testing.assert_array_equal(a_ol, a_ol2)
+    with pytest.raises(ValueError, match="lookahead_steps"):
+        OpenLoopController(table, lookahead_steps=-1.0)
+
+
+def test_look_ahead_follows_a_moving_target_closer(table):
+    from agents.evaluation import run_episodes, summarize
+
+    rms = {}
+    for k in (0.0, 3.0):
+        s = summarize(run_episodes(ClosedLoopController(table, lookahead_steps=k), "SoftFingerTrack-v0",
+                                   {"obs_mode": "state", "trajectory": "circle"}, seeds=[0]))
+        rms[k] = s["tip_rms_mm"]
+    assert rms[3.0] < 0.5 * rms[0.0], rms

@@ -1,0 +1,256 @@
+"""The closed-loop benchmark: controllers x conditions on fixed held-out seeds.
+
+    softfinger benchmark --out runs/benchmark               # 100 episodes a cell
+    softfinger benchmark --out runs/benchmark --quick       # a few episodes: does it all run?
+
+Controllers (`CONTROLLERS`): the open loop (the calibrated map, never looking), the
+scripted closed loop on perceived markers, the same on true markers (a privileged
+reference), and trained SB3 policies: the shipped `sac-reach-perception` and any
+`--agent NAME=PATH` (a run folder or model .zip of `softfinger train-agent`, evaluated
+on the observation it was trained on). Conditions: `agents.evaluation.CONDITIONS`.
+
+Reach (`SoftFingerReach-v0`): success rate (mean marker error <= 2 mm at the end),
+mean / median final marker error, tip error, shape error. Track
+(`SoftFingerTrack-v0`, circle and sweep): RMS tip error over the episode, and plots of
+the tracked against the target tip path. Writes `benchmark.json`, `benchmark.md`
+(the tables), `success.png` and `track_<trajectory>.png` into `--out`; the cells run
+in `--workers` processes, each cell's result is kept (`cells/`), so an interrupted
+benchmark resumes and a finished one says so.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import io
+import json
+import multiprocessing as mp
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+from .evaluation import BENCHMARK_SEEDS_FROM, CONDITIONS, run_episodes, summarize
+
+TRACK_TRAJECTORIES = ("circle", "sweep")
+# Look-ahead of the scripted controllers on moving targets, in control steps: the valve
+# (50 ms) and the finger's settling put the tip ~3 steps (0.1 s) behind its command
+# (best of 0-6 on 5 circle and 5 sweep episodes, seeds 0-4, true markers: 0.51 and 0.63 mm RMS;
+# `python benchmarks/lookahead.py --episodes 5`, benchmarks/results/lookahead.json).
+LOOKAHEAD_STEPS = 3.0
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """How to build a controller in a worker process, and what it observes."""
+
+    name: str
+    kind: str  # "open_loop", "closed_loop" or "sb3"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    path: str | None = None  # sb3: the agent (shipped name, run folder or .zip)
+    note: str = ""
+
+
+def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
+    """The benchmark's controllers: scripted ones, the shipped SAC, and `agents` (name -> path)."""
+    from .training import POLICIES_DIR, resolve_agent
+
+    specs = [
+        ControllerSpec("open loop", "open_loop", {"obs_mode": "state"}, note="calibrated map, never looks"),
+        ControllerSpec("closed loop (perceived)", "closed_loop", {"obs_mode": "perception"},
+                       note="map + integral on the CNN's markers (loop-A)"),
+        ControllerSpec("closed loop (true markers)", "closed_loop", {"obs_mode": "state"},
+                       note="privileged reference: the simulator's markers"),
+    ]
+    named = {p.stem.replace("_", "-"): str(p) for p in sorted(POLICIES_DIR.glob("*.zip"))}
+    named.update(dict(agents or {}))
+    for name, path in named.items():
+        _, meta = resolve_agent(path)
+        kw = {k: v for k, v in meta["env_kwargs"].items() if k != "randomize"}
+        budget = f"{meta['algo'].upper()}, {meta['timesteps']} steps, {meta['wall_s'] / 60:.0f} min"
+        specs.append(ControllerSpec(name, "sb3", kw, path=path, note=f"{kw.get('obs_mode', 'perception')} obs; {budget}"))
+    return specs
+
+
+def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
+    from .scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
+    from .training import load_agent
+
+    lookahead = LOOKAHEAD_STEPS if env_id.startswith("SoftFingerTrack") else 0.0
+    if spec.kind == "open_loop":
+        return OpenLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead)
+    if spec.kind == "closed_loop":
+        return ClosedLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead)
+    if spec.kind == "sb3":
+        return load_agent(spec.path)  # type: ignore[arg-type]
+    raise ValueError(f"controller kind must be open_loop, closed_loop or sb3, got {spec.kind!r}")
+
+
+def _cell(job: dict[str, Any]) -> dict[str, Any]:
+    """One controller x condition (x trajectory): run in a worker process."""
+    import torch
+
+    torch.set_num_threads(1)
+    spec = ControllerSpec(**job["spec"])
+    policy = _build(spec, job["table"], job["env_id"])
+    kw = {**spec.env_kwargs, **job["condition_kwargs"], **job.get("task_kwargs", {})}
+    if kw.get("obs_mode", "perception") == "perception":
+        kw["perception_threads"] = 1
+    records = run_episodes(policy, job["env_id"], kw, seeds=range(job["seed_from"], job["seed_from"] + job["episodes"]),
+                           record_paths=job.get("record_paths", False))
+    out: dict[str, Any] = {"summary": summarize(records)}
+    if job.get("record_paths"):
+        out["tip_path_mm"] = records[0]["tip_path_mm"].tolist()
+        out["target_tip_path_mm"] = records[0]["target_tip_path_mm"].tolist()
+    return out
+
+
+def run_benchmark(out: str | os.PathLike[str], episodes: int = 100, conditions: Sequence[str] | None = None,
+                  controllers: Sequence[ControllerSpec] | None = None, track_episodes: int | None = None,
+                  workers: int = 1, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run every cell not already in `<out>/cells`, then write the tables and plots."""
+    from .scripted import SteadyStateTable
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
+    conditions = list(CONDITIONS) if conditions is None else list(conditions)
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown:
+        raise ValueError(f"unknown conditions {unknown}; choose from {list(CONDITIONS)}")
+    controllers = default_controllers() if controllers is None else list(controllers)
+    track_episodes = max(1, episodes // 10) if track_episodes is None else track_episodes
+    root = Path(out)
+    table_path = root / "table.npz"
+    SteadyStateTable.cached(table_path)
+    jobs: list[dict[str, Any]] = []
+    for spec in controllers:
+        base = {"spec": spec.__dict__ | {"env_kwargs": dict(spec.env_kwargs)}, "table": str(table_path)}
+        for cond in conditions:
+            jobs.append({**base, "key": f"reach|{spec.name}|{cond}", "env_id": "SoftFingerReach-v0",
+                         "condition_kwargs": CONDITIONS[cond], "episodes": episodes, "seed_from": BENCHMARK_SEEDS_FROM})
+        for traj in TRACK_TRAJECTORIES:
+            jobs.append({**base, "key": f"track|{spec.name}|{traj}", "env_id": "SoftFingerTrack-v0",
+                         "condition_kwargs": {}, "task_kwargs": {"trajectory": traj}, "episodes": track_episodes,
+                         "seed_from": BENCHMARK_SEEDS_FROM, "record_paths": True})
+    cells_dir = root / "cells"
+    config = {"episodes": episodes, "track_episodes": track_episodes, "conditions": conditions,
+              "controllers": [s.__dict__ | {"env_kwargs": dict(s.env_kwargs)} for s in controllers]}
+    cfg_path = root / "benchmark_config.json"
+    if cfg_path.is_file() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
+        raise ValueError(f"{root} holds a benchmark with another configuration ({cfg_path}); choose another --out")
+    atomic_write_json(cfg_path, config)
+    results: dict[str, Any] = {}
+    todo = []
+    for job in jobs:
+        f = cells_dir / (_slug(job["key"]) + ".json")
+        if f.is_file():
+            results[job["key"]] = json.loads(f.read_text())
+        else:
+            todo.append(job)
+    if not todo:
+        say(f"{root}: every cell already measured; writing the tables again")
+    ctx = mp.get_context("forkserver")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(_cell, job): job for job in todo}
+        for i, fut in enumerate(cf.as_completed(futures), 1):
+            job = futures[fut]
+            res = fut.result()
+            atomic_write_json(cells_dir / (_slug(job["key"]) + ".json"), res)
+            results[job["key"]] = res
+            s = res["summary"]
+            say(f"[{i}/{len(todo)}] {job['key']}: success {s['success_rate']:.0%}, "
+                f"median {s['marker_error_median_mm']:.2f} mm, tip RMS {s['tip_rms_mm']:.2f} mm")
+    report = _tables(results, controllers, conditions, config)
+    atomic_write_json(root / "benchmark.json", {"config": config, "results": {k: v["summary"] for k, v in results.items()}})
+    atomic_write_text(root / "benchmark.md", report)
+    _plot_success(results, controllers, conditions, root / "success.png")
+    for traj in TRACK_TRAJECTORIES:
+        _plot_track(results, controllers, traj, root / f"track_{traj}.png")
+    say(f"wrote {root / 'benchmark.md'}")
+    return results
+
+
+def _slug(key: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in key)
+
+
+def _table(controllers: Sequence[ControllerSpec], columns: Sequence[str],
+           cell: Callable[[str, str], str]) -> list[str]:
+    """A Markdown table: a row per controller, `cell(controller name, column)` in each column."""
+    return (["| controller | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+            + [f"| {spec.name} | " + " | ".join(cell(spec.name, c) for c in columns) + " |" for spec in controllers])
+
+
+def _tables(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], conditions: Sequence[str],
+            config: Mapping[str, Any]) -> str:
+    def reach(name: str, cond: str) -> dict[str, Any]:
+        return results[f"reach|{name}|{cond}"]["summary"]
+
+    lines = ["# Benchmark: Reach success (mean marker error <= 2 mm at the end) / median final marker error", "",
+             f"{config['episodes']} episodes a cell, held-out seeds {BENCHMARK_SEEDS_FROM}+.", ""]
+    lines += _table(controllers, conditions, lambda n, c: f"{100 * reach(n, c)['success_rate']:.0f} % / "
+                                                          f"{reach(n, c)['marker_error_median_mm']:.2f} mm")
+    lines += ["", "## Reach: mean final marker / tip / shape error (mm)", ""]
+    lines += _table(controllers, conditions, lambda n, c: " / ".join(
+        f"{reach(n, c)[k]:.2f}" for k in ("marker_error_mean_mm", "tip_error_mean_mm", "shape_error_mean_mm")))
+    lines += ["", f"## Track: RMS tip error over the episode (mm), {config['track_episodes']} episodes each", ""]
+    lines += _table(controllers, TRACK_TRAJECTORIES,
+                    lambda n, t: f"{results[f'track|{n}|{t}']['summary']['tip_rms_mm']:.2f}")
+    lines += ["", "## Controllers", ""] + [f"- **{s.name}**: {s.note}" for s in controllers]
+    return "\n".join(lines) + "\n"
+
+
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _plot_success(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], conditions: Sequence[str],
+                  path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(conditions)), 4))
+    w = 0.8 / len(controllers)
+    x = np.arange(len(conditions))
+    for i, spec in enumerate(controllers):
+        ys = [100 * results[f"reach|{spec.name}|{c}"]["summary"]["success_rate"] for c in conditions]
+        ax.bar(x + (i - (len(controllers) - 1) / 2) * w, ys, w, label=spec.name)
+    ax.set_xticks(x, conditions, rotation=20)
+    ax.set_ylabel("Reach success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def _plot_track(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], traj: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(controllers)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), squeeze=False)
+    for ax, spec in zip(axes[0], controllers):
+        cell = results[f"track|{spec.name}|{traj}"]
+        tgt, got = np.asarray(cell["target_tip_path_mm"]), np.asarray(cell["tip_path_mm"])
+        ax.plot(tgt[:, 0], tgt[:, 1], color="tab:orange", label="target")
+        ax.plot(got[:, 0], got[:, 1], color="tab:blue", lw=1, label="tracked")
+        ax.set_title(f"{spec.name}\nRMS {cell['summary']['tip_rms_mm']:.2f} mm", fontsize=8)
+        ax.set_aspect("equal")
+        ax.set_xlabel("tip x (mm)")
+    axes[0][0].set_ylabel("tip y (mm)")
+    axes[0][0].legend(fontsize=7)
+    _save(fig, path)

@@ -1,0 +1,77 @@
+"""The perception CNN as a pretrained backbone of an image-observation policy.
+
+    from agents.features import PerceptionExtractor
+    model = SAC("MultiInputPolicy", gym.make("SoftFingerReach-v0", obs_mode="image"),
+                policy_kwargs={"features_extractor_class": PerceptionExtractor,
+                               "features_extractor_kwargs": {"perception_model": "loop-A", "freeze": True}})
+
+`PerceptionExtractor` reads the observation's camera entry (`image` for method-A
+models, `boundary` for method-B models: the view each was trained on) through a copy
+of the shipped CNN, and gives the policy its marker estimates (9, units of l = 100 mm,
+as `obs["markers"]`) and direction probabilities (4), optionally the CNN's shared
+features too (`include_features`), concatenated with the other entries flattened
+(`target`, `pressure`). `freeze=True` keeps the CNN as trained (the policy learns on
+its outputs; the same information as `obs_mode="perception"`), `freeze=False`
+fine-tunes it with the policy's loss.
+
+SB3 hands the extractor images transposed to channels-first and divided by 255,
+which is exactly the paper's method-A input (x / 255, RGB) and the boundary image's
+(0/1) for method B: the CNN sees what it was trained on.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+
+class PerceptionExtractor(BaseFeaturesExtractor):
+    """Features = [CNN markers (9), CNN direction probabilities (4), (CNN features),
+    the other observation entries, flattened]."""
+
+    def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = "loop-A",
+                 freeze: bool = True, include_features: bool = False) -> None:
+        from perception.inference import BendingPerception
+
+        if not isinstance(observation_space, gym.spaces.Dict):
+            raise ValueError(f"PerceptionExtractor needs a Dict observation space, got {observation_space!r}")
+        model = BendingPerception.load(perception_model)
+        key = "image" if model.method == "A" else "boundary"
+        if key not in observation_space.spaces:
+            raise ValueError(f"perception model {str(perception_model)!r} (method {model.method}) reads obs[{key!r}]; "
+                             f"the observation has {list(observation_space.spaces)} (use obs_mode="
+                             f"{'image' if key == 'image' else 'boundary'!r})")
+        shape = tuple(observation_space[key].shape)
+        want = (model.net.config.in_channels, *model.net.config.input_hw)
+        if shape != want:
+            raise ValueError(f"obs[{key!r}] has shape {shape} after SB3's transpose; the CNN reads {want}")
+        others = [k for k in sorted(observation_space.spaces) if k != key]
+        other_dim = sum(int(torch.tensor(observation_space[k].shape).prod()) for k in others)
+        hidden = model.net.config.hidden if include_features else 0
+        super().__init__(observation_space, features_dim=9 + 4 + hidden + other_dim)
+        self.key, self.others = key, others
+        self.freeze, self.include_features = bool(freeze), bool(include_features)
+        self.net = copy.deepcopy(model.net).train(not freeze)
+        if freeze:
+            self.net.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> PerceptionExtractor:
+        super().train(mode)
+        if self.freeze:
+            self.net.eval()  # a frozen backbone stays in inference mode
+        return self
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        x = observations[self.key].float()
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze):
+            h = self.net.features(x)
+            logits, markers, _ = self.net.heads(h)
+        parts = [markers.flatten(1), torch.softmax(logits, dim=1)]
+        if self.include_features:
+            parts.append(h)
+        parts += [observations[k].flatten(1).float() for k in self.others]
+        return torch.cat(parts, dim=1)

@@ -1,0 +1,169 @@
+"""Sweeps of seeds x hyperparameters x conditions through Ray Tune (the optional extra
+`pip install softfinger[cluster]`), on this machine's cores by default or on a Ray
+cluster (`address="auto"` or "ray://host:10001").
+
+    from agents.sweep import sweep, plot_sweep
+    results = sweep("runs/sweep", algo="sac", grid={"gamma": [0.9, 0.99]}, seeds=[0, 1],
+                    base={"obs_mode": "state", "max_wall_s": 600})
+    plot_sweep(results, "runs/sweep/success_vs_time.png")
+
+Every trial is an ordinary `agents.training.train_agent` run in `<out>/runs/<name>`
+(named by its grid values and seed), so a trial resumes from its checkpoint and a
+finished trial is not trained again when the sweep is started again; Ray only places
+the trials on cores (one CPU and one torch thread each) and collects their held-out
+evaluations (`tune.report` of every eval.csv row). Grid keys are hyperparameters of the
+rl-zoo3 entry, `env_kwargs.<keyword>` for an environment keyword (a condition), or
+`obs_mode`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from perception.files import atomic_write_json
+
+from .training import _read_eval_csv, resolve_config
+
+
+def _trial_name(point: Mapping[str, Any], seed: int) -> str:
+    parts = [f"{k.split('.')[-1]}={v}" for k, v in point.items()] + [f"seed={seed}"]
+    name = "_".join(parts)
+    return "".join(c if c.isalnum() or c in "=._-" else "-" for c in name)
+
+
+def grid_points(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """A dict of value lists -> every combination; a list of dicts -> those points."""
+    if isinstance(grid, Mapping):
+        for key, values in grid.items():
+            if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+                raise ValueError(f"grid[{key!r}] must be a non-empty list of values, got {values!r}")
+        keys = list(grid)
+        return [dict(zip(keys, values)) for values in itertools.product(*(grid[k] for k in keys))]
+    points = [dict(p) for p in grid]
+    if not points or not all(isinstance(p, Mapping) for p in grid):
+        raise ValueError(f"grid must be a dict of value lists or a non-empty list of dicts, got {grid!r}")
+    return points
+
+
+def trials(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seeds: Sequence[int],
+           base: Mapping[str, Any] | None = None, algo: str = "sac",
+           env_id: str = "SoftFingerReach-v0") -> list[dict[str, Any]]:
+    """The grid's points x seeds as `train_agent` keyword sets (checked by resolve_config
+    before anything starts: a typo fails here, not in the 20th trial)."""
+    if not seeds:
+        raise ValueError("seeds must hold at least one seed")
+    out = []
+    for point in grid_points(grid):
+        for seed in seeds:
+            kw: dict[str, Any] = {k: v for k, v in dict(base or {}).items()}
+            kw["overrides"] = dict(kw.get("overrides") or {})
+            kw["env_kwargs"] = dict(kw.get("env_kwargs") or {})
+            for k, v in point.items():
+                if k.startswith("env_kwargs."):
+                    kw["env_kwargs"][k.split(".", 1)[1]] = v
+                elif k == "obs_mode":
+                    kw["obs_mode"] = v
+                else:
+                    kw["overrides"][k] = v
+            kw["seed"] = int(seed)
+            resolve_config(algo, env_id, **kw)
+            out.append({"name": _trial_name(point, seed), "point": point, "seed": int(seed), "kwargs": kw})
+    return out
+
+
+def _run_trial(param: dict[str, Any]) -> None:
+    """Ray's function trainable: one train_agent run (the grid point in param["trial"]),
+    reporting each evaluation."""
+    from ray import tune
+
+    config = param["trial"]
+
+    from .training import train_agent
+
+    def report(row: dict[str, float]) -> None:
+        tune.report(row)
+
+    train_agent(config["out"], config["algo"], config["env_id"], progress_bar=False, threads=1,
+                say=lambda s: print(f"[{config['name']}] {s}", flush=True), on_eval=report, **config["kwargs"])
+    rows = _read_eval_csv(Path(config["out"]) / "eval.csv")
+    if rows:
+        tune.report({**rows[-1], "done": 1.0})
+
+
+def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
+          grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seeds: Sequence[int] = (0,), base: Mapping[str, Any] | None = None,
+          max_concurrent: int | None = None, address: str | None = None) -> list[dict[str, Any]]:
+    """Run every trial (skipping finished ones, resuming interrupted ones); returns per
+    trial its name, grid point, seed, eval rows and final evaluation, also written to
+    `<out>/sweep.json`."""
+    try:
+        import ray
+        from ray import tune
+    except ImportError as exc:  # the optional extra
+        raise RuntimeError("sweeps need Ray Tune: pip install 'softfinger[cluster]'") from exc
+    root = Path(out).resolve()
+    todo = trials(grid, seeds, base, algo, env_id)
+    configs = [{"out": str(root / "runs" / t["name"]), "algo": algo, "env_id": env_id, **t} for t in todo]
+    pending = [c for c in configs if not (Path(c["out"]) / "model.json").is_file()]
+    if pending:
+        started = False
+        if not ray.is_initialized():
+            ray.init(address=address, num_cpus=None if address else (max_concurrent or os.cpu_count()),
+                     include_dashboard=False, log_to_driver=True, configure_logging=False)
+            started = True
+        try:
+            tuner = tune.Tuner(
+                tune.with_resources(_run_trial, {"cpu": 1}),
+                param_space={"trial": tune.grid_search(pending)},
+                tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent,
+                                            trial_name_creator=lambda t: t.config["trial"]["name"],
+                                            trial_dirname_creator=lambda t: t.config["trial"]["name"]),
+                run_config=tune.RunConfig(storage_path=str(root / "ray"), name="tune", verbose=1),
+            )
+            grid_results = tuner.fit()
+            errors = [r.error for r in grid_results if r.error is not None]
+            if errors:
+                raise RuntimeError(f"{len(errors)} sweep trial(s) failed; the first: {errors[0]}")
+        finally:
+            if started:
+                ray.shutdown()
+    results = []
+    for c in configs:
+        meta = json.loads((Path(c["out"]) / "model.json").read_text())
+        results.append({"name": c["name"], "point": c["point"], "seed": c["seed"], "out": c["out"],
+                        "evals": _read_eval_csv(Path(c["out"]) / "eval.csv"), "final_eval": meta["final_eval"],
+                        "wall_s": meta["wall_s"], "timesteps": meta["timesteps"]})
+    atomic_write_json(root / "sweep.json", results)
+    return results
+
+
+def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], title: str = "") -> Path:
+    """Held-out success rate against training wall-clock time, one line per trial."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from perception.files import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in results:
+        t = [e["wall_s"] / 60 for e in r["evals"]]
+        ax.plot(t, [100 * e["success_rate"] for e in r["evals"]], marker=".", label=r["name"])
+    ax.set_xlabel("training wall-clock time (min)")
+    ax.set_ylabel("held-out Reach success (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title or "success against wall-clock time")
+    import io
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())

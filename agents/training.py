@@ -1,0 +1,445 @@
+"""Training Stable-Baselines3 agents (SAC, TD3, PPO) on the softfinger environments.
+
+    from agents.training import train_agent, load_agent
+    model_zip = train_agent("runs/sac", algo="sac", env_id="SoftFingerReach-v0")   # resumes if interrupted
+    model = load_agent("runs/sac")            # or a shipped name: load_agent("sac-reach-perception")
+
+Hyperparameters live in rl-zoo3's YAML format, one file per algorithm, shipped with
+the package (`agents/hyperparams/{sac,td3,ppo}.yml`, `hyperparams_file(algo)`), so
+`python -m rl_zoo3.train --gym-packages softfinger_env --env SoftFingerReach-v0 --algo sac
+--conf-file <that file>` trains the same agent with rl-zoo3's own loop.
+
+A run folder holds:
+
+| file | content |
+|------|---------|
+| `run.json` | the resolved configuration (algorithm, env id and keywords, hyperparameters, seed, budget); a rerun into the folder must match it |
+| `checkpoints/` | `CheckpointCallback`'s model and replay buffer every `checkpoint_freq` steps: an interrupted run resumes from the newest |
+| `eval.csv` | every `eval_freq` steps: timesteps, wall-clock seconds, success rate and final errors on held-out seeds |
+| `best_model.zip` | the model of the best held-out success (ties: lower median error) |
+| `tb/` | TensorBoard logs (with `tensorboard` installed) |
+| `model.zip`, `model.json` | the final model and what it measured; their presence means the run is finished |
+
+Perceived observations with `n_envs` > 1 use `agents.vec_env.make_perceived_sb3_vec`
+(subprocess workers render, one batched CNN forward per step here); other modes use
+SB3's `make_vec_env` (`DummyVecEnv` for one env, `SubprocVecEnv` for more).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import yaml
+
+from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+from .evaluation import TRAINING_EVAL_SEEDS_FROM, run_episodes, summarize
+
+ALGOS = ("sac", "td3", "ppo")
+HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
+POLICIES_DIR = Path(__file__).with_name("policies")
+OBS_MODES = ("perception", "state", "image", "boundary")
+# Keys of an rl-zoo3 entry that configure the run rather than the algorithm.
+_RUN_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "frame_stack", "env_wrapper", "callback")
+EVAL_CSV_FIELDS = ("timesteps", "wall_s", "success_rate", "marker_error_median_mm", "marker_error_mean_mm",
+                   "tip_error_mean_mm")
+
+
+def _algo_class(algo: str) -> Any:
+    from stable_baselines3 import PPO, SAC, TD3
+
+    classes = {"sac": SAC, "td3": TD3, "ppo": PPO}
+    if algo not in classes:
+        raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
+    return classes[algo]
+
+
+def hyperparams_file(algo: str) -> Path:
+    """The shipped rl-zoo3 YAML of `algo`."""
+    _algo_class(algo)
+    return HYPERPARAMS_DIR / f"{algo}.yml"
+
+
+def load_hyperparams(algo: str, env_id: str, conf_file: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """The rl-zoo3 entry of `env_id` in `conf_file` (default: the shipped YAML of `algo`)."""
+    path = Path(conf_file) if conf_file is not None else hyperparams_file(algo)
+    if not path.is_file():
+        raise ValueError(f"hyperparameter file {str(path)!r} does not exist")
+    entries = yaml.safe_load(path.read_text()) or {}
+    if env_id not in entries:
+        raise ValueError(f"{path} has no entry for {env_id!r}; it has {sorted(entries)}")
+    return dict(entries[env_id])
+
+
+def _eval_kwargs(text: str) -> dict[str, Any]:
+    """rl-zoo3 writes policy_kwargs as a Python expression ("dict(net_arch=[64, 64])"):
+    evaluate it with nothing but dict and torch.nn in reach."""
+    import torch.nn as nn
+
+    value = eval(text, {"__builtins__": {}}, {"dict": dict, "nn": nn})  # noqa: S307 (trusted config, no builtins)
+    if not isinstance(value, dict):
+        raise ValueError(f"policy_kwargs must evaluate to a dict, got {text!r}")
+    return value
+
+
+def _schedule(value: Any) -> Any:
+    """rl-zoo3's "lin_0.001": a learning rate falling linearly to 0."""
+    if isinstance(value, str) and (m := re.fullmatch(r"lin_([0-9.eE+-]+)", value)):
+        start = float(m.group(1))
+        return lambda progress_remaining: progress_remaining * start
+    return value
+
+
+def algo_kwargs(algo: str, hyperparams: Mapping[str, Any], n_actions: int = 4) -> dict[str, Any]:
+    """SB3 constructor keywords from an rl-zoo3 entry (noise_type/noise_std -> action_noise,
+    string policy_kwargs and schedules evaluated)."""
+    kw = {k: v for k, v in hyperparams.items() if k not in _RUN_KEYS}
+    unsupported = [k for k in ("normalize", "frame_stack", "env_wrapper", "callback") if hyperparams.get(k)]
+    if unsupported:
+        raise ValueError(f"rl-zoo3 keys {unsupported} are not supported by softfinger train-agent (use rl_zoo3.train)")
+    if isinstance(kw.get("policy_kwargs"), str):
+        kw["policy_kwargs"] = _eval_kwargs(kw["policy_kwargs"])
+    noise_type, noise_std = kw.pop("noise_type", None), kw.pop("noise_std", None)
+    if noise_type is not None:
+        from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+        cls = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckActionNoise}.get(noise_type)
+        if cls is None:
+            raise ValueError(f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {noise_type!r}")
+        kw["action_noise"] = cls(mean=np.zeros(n_actions), sigma=float(noise_std or 0.1) * np.ones(n_actions))
+    for key in ("learning_rate", "clip_range"):
+        if key in kw:
+            kw[key] = _schedule(kw[key])
+    return kw
+
+
+def resolve_config(
+    algo: str = "sac",
+    env_id: str = "SoftFingerReach-v0",
+    *,
+    obs_mode: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    n_timesteps: int | None = None,
+    n_envs: int | None = None,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+    conf_file: str | os.PathLike[str] | None = None,
+    eval_freq: int = 5000,
+    eval_episodes: int = 20,
+    checkpoint_freq: int = 10_000,
+    max_wall_s: float | None = None,
+) -> dict[str, Any]:
+    """The run's whole configuration as JSON-able data: the YAML entry, then the
+    keywords on top of it (`overrides` for hyperparameters, `env_kwargs` merged into the
+    entry's, `obs_mode` last)."""
+    _algo_class(algo)
+    hp = load_hyperparams(algo, env_id, conf_file)
+    hp.update(dict(overrides or {}))
+    kwargs = {**dict(hp.get("env_kwargs") or {}), **dict(env_kwargs or {})}
+    if obs_mode is not None:
+        kwargs["obs_mode"] = obs_mode
+    if kwargs.get("obs_mode", "perception") not in OBS_MODES:
+        raise ValueError(f"obs_mode must be one of {list(OBS_MODES)}, got {kwargs['obs_mode']!r}")
+    steps = int(n_timesteps if n_timesteps is not None else hp.get("n_timesteps", 100_000))
+    envs = int(n_envs if n_envs is not None else hp.get("n_envs", 1))
+    for name, value, low in (("n_timesteps", steps, 1), ("n_envs", envs, 1), ("eval_freq", eval_freq, 1),
+                             ("eval_episodes", eval_episodes, 1), ("checkpoint_freq", checkpoint_freq, 1)):
+        if value < low:
+            raise ValueError(f"{name} must be >= {low}, got {value!r}")
+    if max_wall_s is not None and not (np.isfinite(max_wall_s) and max_wall_s > 0):
+        raise ValueError(f"max_wall_s must be a positive number of seconds or None, got {max_wall_s!r}")
+    hp = {k: v for k, v in hp.items() if k not in ("n_timesteps", "n_envs", "env_kwargs")}
+    import inspect
+
+    accepted = set(inspect.signature(_algo_class(algo).__init__).parameters) | {"noise_type", "noise_std"}
+    for key in hp:
+        if key not in accepted and key not in _RUN_KEYS:
+            raise ValueError(f"hyperparameter {key!r} is not a {algo.upper()} keyword; "
+                             f"{algo.upper()} takes {sorted(accepted - {'self', 'env', 'policy'})}")
+    return {"algo": algo, "env_id": env_id, "env_kwargs": kwargs, "hyperparams": hp, "n_timesteps": steps,
+            "n_envs": envs, "seed": int(seed), "eval_freq": int(eval_freq), "eval_episodes": int(eval_episodes),
+            "checkpoint_freq": int(checkpoint_freq), "max_wall_s": max_wall_s}
+
+
+def make_train_env(cfg: Mapping[str, Any]) -> Any:
+    """The training VecEnv of a resolved config."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    kwargs = dict(cfg["env_kwargs"])
+    full_id = cfg["env_id"] if ":" in cfg["env_id"] else f"softfinger_env:{cfg['env_id']}"
+    if kwargs.get("obs_mode", "perception") == "perception" and cfg["n_envs"] > 1:
+        from .vec_env import make_perceived_sb3_vec
+
+        return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=cfg["seed"],
+                                      perception_model=kwargs.get("perception_model", "loop-A"),
+                                      perception_threads=1, env_kwargs=kwargs)
+    if cfg["n_envs"] == 1:
+        return make_vec_env(full_id, n_envs=1, seed=cfg["seed"], vec_env_cls=DummyVecEnv, env_kwargs=kwargs)
+    return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=cfg["seed"], vec_env_cls=SubprocVecEnv,
+                        env_kwargs=kwargs, vec_env_kwargs={"start_method": "forkserver"})
+
+
+def _read_eval_csv(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _write_eval_csv(path: Path, rows: list[dict[str, float]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=EVAL_CSV_FIELDS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r[k] for k in EVAL_CSV_FIELDS})
+    atomic_write_text(path, buf.getvalue())
+
+
+def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Callable[[str], None],
+               on_eval: Callable[[dict[str, float]], None] | None = None) -> list[Any]:
+    import gymnasium as gym
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    import softfinger_env  # noqa: F401
+
+    n_envs = cfg["n_envs"]
+    eval_kwargs = {**cfg["env_kwargs"], "perception_threads": 1} if cfg["env_kwargs"].get("obs_mode", "perception") == "perception" else dict(cfg["env_kwargs"])
+    seeds = range(TRAINING_EVAL_SEEDS_FROM, TRAINING_EVAL_SEEDS_FROM + cfg["eval_episodes"])
+
+    class HeldOutEval(BaseCallback):
+        """`EvalCallback`'s job on the environments' own measure: every `eval_freq` env
+        steps, deterministic episodes on fixed held-out seeds; appends a row to
+        `eval.csv` (with the run's wall-clock seconds, carried across resumes), logs
+        `eval/*` to TensorBoard, keeps `best_model.zip`, and stops at `max_wall_s`."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.t0 = time.perf_counter()
+            self.eval_s = 0.0  # time spent evaluating: not training time
+            self.last: dict[str, Any] | None = None
+            self.rows = _read_eval_csv(out / "eval.csv")
+            self.best = max(((r["success_rate"], -r["marker_error_median_mm"]) for r in self.rows), default=None)
+            self.next_eval = (int(self.rows[-1]["timesteps"]) if self.rows else 0) + cfg["eval_freq"]
+            self.env: Any = None
+
+        def wall_s(self) -> float:
+            return wall_before + time.perf_counter() - self.t0 - self.eval_s
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next_eval:
+                self.evaluate()
+                self.next_eval += cfg["eval_freq"] * max(1, (self.num_timesteps - self.next_eval) // cfg["eval_freq"] + 1)
+            if cfg["max_wall_s"] is not None and self.wall_s() >= cfg["max_wall_s"]:
+                say(f"wall-clock budget of {cfg['max_wall_s']:.0f} s reached at {self.num_timesteps} steps")
+                return False
+            return True
+
+        def evaluate(self, final: bool = False) -> dict[str, Any]:
+            """Evaluate now. The final evaluation replaces one made at the same step count
+            during `learn` (SB3 calls callbacks before that step's gradient update)."""
+            if final and self.rows and self.rows[-1]["timesteps"] == self.num_timesteps:
+                self.rows.pop()
+            wall = self.wall_s()
+            t = time.perf_counter()
+            if self.env is None:
+                self.env = gym.make(cfg["env_id"], **eval_kwargs)
+            records = run_episodes(self.model, cfg["env_id"], seeds=seeds, env=self.env)
+            s = self.last = summarize(records)
+            self.eval_s += time.perf_counter() - t
+            row = {"timesteps": float(self.num_timesteps), "wall_s": round(wall, 1), "success_rate": s["success_rate"],
+                   "marker_error_median_mm": s["marker_error_median_mm"], "marker_error_mean_mm": s["marker_error_mean_mm"],
+                   "tip_error_mean_mm": s["tip_error_mean_mm"]}
+            self.rows.append(row)
+            _write_eval_csv(out / "eval.csv", self.rows)
+            atomic_write_json(out / "progress.json", {"wall_s": wall, "timesteps": self.num_timesteps})
+            for k in ("success_rate", "marker_error_median_mm", "tip_error_mean_mm"):
+                self.logger.record(f"eval/{k}", row[k])
+            key = (s["success_rate"], -s["marker_error_median_mm"])
+            if self.best is None or key > self.best:
+                self.best = key
+                _save_model(self.model, out / "best_model.zip")
+            if on_eval is not None:
+                on_eval(dict(row))
+            say(f"{self.num_timesteps} steps, {wall:.0f} s: success {s['success_rate']:.0%}, "
+                f"median final marker error {s['marker_error_median_mm']:.2f} mm")
+            return s
+
+        def _on_training_end(self) -> None:
+            atomic_write_json(out / "progress.json", {"wall_s": self.wall_s(), "timesteps": self.num_timesteps})
+
+        def close(self) -> None:
+            if self.env is not None:
+                self.env.close()
+                self.env = None
+
+    class AtomicCheckpoint(BaseCallback):
+        """`CheckpointCallback`'s files (rl_model_<steps>_steps.zip and the replay
+        buffer beside it), each written atomically, and only the newest kept: a
+        replay buffer is tens of MB."""
+
+        def _on_step(self) -> bool:
+            if self.n_calls % max(cfg["checkpoint_freq"] // n_envs, 1) == 0:
+                save_checkpoint(self.model, out / "checkpoints")
+            return True
+
+    return [AtomicCheckpoint(), HeldOutEval()]
+
+
+def save_checkpoint(model: Any, folder: Path) -> Path:
+    """Model and replay buffer at `model.num_timesteps`, atomically; older ones removed."""
+    steps = int(model.num_timesteps)
+    path = _save_model(model, folder / f"rl_model_{steps}_steps.zip")
+    if getattr(model, "replay_buffer", None) is not None:
+        buf = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
+        tmp = buf.with_name(f".{buf.name}.tmp")
+        model.save_replay_buffer(tmp)
+        os.replace(tmp, buf)
+    for old in folder.glob("rl_model_*_steps.*"):
+        if not old.name.endswith(f"_{steps}_steps.zip") and not old.name.endswith(f"_{steps}_steps.pkl"):
+            old.unlink(missing_ok=True)
+    return path
+
+
+def _save_model(model: Any, path: Path) -> Path:
+    """SB3's save, atomically (a zip written in memory, then renamed into place)."""
+    buf = io.BytesIO()
+    model.save(buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def _latest_checkpoint(out: Path) -> tuple[Path, Path | None, int] | None:
+    folder = out / "checkpoints"
+    found = []
+    for p in folder.glob("rl_model_*_steps.zip"):
+        m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    for steps, p in sorted(found, reverse=True):
+        buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
+        return p, (buffer if buffer.is_file() else None), steps
+    return None
+
+
+def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
+                progress_bar: bool = True, threads: int = 1, say: Callable[[str], None] = print,
+                on_eval: Callable[[dict[str, float]], None] | None = None, **config: Any) -> Path:
+    """Train (or resume, or find finished) the run in `out`; returns its model.zip.
+    `config`: `resolve_config`'s keywords (obs_mode, env_kwargs, n_timesteps, n_envs,
+    seed, overrides, conf_file, eval_freq, eval_episodes, checkpoint_freq, max_wall_s).
+    `on_eval` is called with each held-out evaluation's row of eval.csv (sweeps report it)."""
+    import torch
+
+    out = Path(out)
+    cfg = resolve_config(algo, env_id, **config)
+    run_json = out / "run.json"
+    if run_json.is_file():
+        old = json.loads(run_json.read_text())
+        if old != json.loads(json.dumps(cfg)):
+            diff = {k: (old.get(k), cfg.get(k)) for k in set(old) | set(cfg) if old.get(k) != json.loads(json.dumps(cfg)).get(k)}
+            raise ValueError(f"{out} holds a different run (was vs now: {diff}); choose another --out")
+    if (out / "model.json").is_file() and (out / "model.zip").is_file():
+        final = json.loads((out / "model.json").read_text())["final_eval"]
+        say(f"{out}: already finished ({final['success_rate']:.0%} success, median final marker error "
+            f"{final['marker_error_median_mm']:.2f} mm on held-out seeds); nothing to do")
+        return out / "model.zip"
+    atomic_write_json(run_json, cfg)
+    if threads:
+        torch.set_num_threads(threads)
+    cls = _algo_class(algo)
+    env = make_train_env(cfg)
+    callbacks: list[Any] = []
+    try:
+        kw = algo_kwargs(algo, cfg["hyperparams"], n_actions=int(np.prod(env.action_space.shape)))
+        policy = cfg["hyperparams"].get("policy", "MultiInputPolicy")
+        try:
+            import tensorboard  # noqa: F401
+
+            tb: str | None = str(out / "tb")
+        except ImportError:
+            tb = None
+        latest = _latest_checkpoint(out)
+        wall_before = 0.0
+        if latest is not None:
+            path, buffer, steps = latest
+            model = cls.load(path, env=env, device="cpu", tensorboard_log=tb,
+                             custom_objects={k: kw[k] for k in ("action_noise",) if k in kw})
+            if buffer is not None and hasattr(model, "load_replay_buffer"):
+                model.load_replay_buffer(buffer)
+            if (out / "progress.json").is_file():
+                progress = json.loads((out / "progress.json").read_text())
+                wall_before = float(progress["wall_s"]) * steps / max(int(progress["timesteps"]), 1)
+            # Evaluations after the checkpoint are redone by the resumed run.
+            rows = [r for r in _read_eval_csv(out / "eval.csv") if r["timesteps"] <= steps]
+            _write_eval_csv(out / "eval.csv", rows) if rows else (out / "eval.csv").unlink(missing_ok=True)
+            wall_before = _wall_at(steps, rows, wall_before)
+            say(f"{out}: resuming from {path.name} ({steps} of {cfg['n_timesteps']} steps)")
+        else:
+            model = cls(policy, env, seed=cfg["seed"], device="cpu", tensorboard_log=tb, verbose=0, **kw)
+            steps = 0
+        callbacks = _callbacks(cfg, out, wall_before, say, on_eval)
+        remaining = cfg["n_timesteps"] - steps
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=progress_bar,
+                        reset_num_timesteps=steps == 0, tb_log_name=algo)
+        else:
+            callbacks[1].init_callback(model)
+        final = callbacks[1].evaluate(final=True)
+        _save_model(model, out / "model.zip")
+        meta = {"algo": algo, "env_id": env_id, "env_kwargs": cfg["env_kwargs"], "timesteps": int(model.num_timesteps),
+                "wall_s": round(callbacks[1].wall_s(), 1), "seed": cfg["seed"], "final_eval": final,
+                "eval_seeds": [TRAINING_EVAL_SEEDS_FROM, TRAINING_EVAL_SEEDS_FROM + cfg["eval_episodes"]]}
+        atomic_write_json(out / "model.json", meta)
+        say(f"{out}: finished: {final['success_rate']:.0%} success on {cfg['eval_episodes']} held-out seeds")
+    finally:
+        env.close()
+        if callbacks:
+            callbacks[1].close()
+    return out / "model.zip"
+
+
+def _wall_at(steps: int, rows: list[dict[str, float]], fallback: float) -> float:
+    """The run's training seconds at the checkpoint it resumes from: the last kept
+    evaluation's, plus the steps after it at the run's average rate (the exact figure
+    died with the interrupted process)."""
+    if not rows:
+        return fallback
+    last = rows[-1]
+    rate = last["wall_s"] / max(last["timesteps"], 1.0)
+    return last["wall_s"] + max(0.0, steps - last["timesteps"]) * rate
+
+
+def resolve_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
+    """A shipped policy name ("sac-reach-perception"), a run folder or a model .zip ->
+    (the .zip, its metadata)."""
+    p = Path(name_or_path)
+    shipped = POLICIES_DIR / (str(name_or_path).replace("-", "_") + ".zip")
+    if not p.exists() and shipped.is_file():
+        p = shipped
+    if p.is_dir():
+        p = p / "model.zip"
+    if p.suffix != ".zip" or not p.is_file():
+        names = sorted(q.stem.replace("_", "-") for q in POLICIES_DIR.glob("*.zip"))
+        raise ValueError(f"no agent at {str(name_or_path)!r}: expected a shipped name {names}, a run folder "
+                         "holding model.zip, or a model .zip")
+    meta_path = p.with_suffix(".json") if p.name != "model.zip" else p.with_name("model.json")
+    if not meta_path.is_file():
+        raise ValueError(f"{p} has no metadata beside it ({meta_path.name}: algo, env_id, env_kwargs)")
+    return p, json.loads(meta_path.read_text())
+
+
+def load_agent(name_or_path: str | os.PathLike[str]) -> Any:
+    """An SB3 model from a shipped name, a run folder or a .zip (with its metadata
+    beside it); `model.softfinger` holds that metadata (env id and keywords it was trained on)."""
+    path, meta = resolve_agent(name_or_path)
+    model = _algo_class(meta["algo"]).load(path, device="cpu")
+    model.softfinger = meta
+    return model

@@ -1,0 +1,210 @@
+"""SB3 agents: training on every observation mode, resumable runs, the held-out
+evaluation, the perception backbone as a features extractor, the shipped rl-zoo3
+YAML, and the Ray sweep."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import softfinger_env  # noqa: F401
+from agents.evaluation import run_episodes, summarize
+from agents.training import ALGOS, OBS_MODES, algo_kwargs, load_agent, load_hyperparams, resolve_config, train_agent
+
+TINY = {"learning_starts": 32, "batch_size": 16, "buffer_size": 2000, "policy_kwargs": "dict(net_arch=[16])"}
+TINY_PPO = {"n_steps": 32, "batch_size": 16, "n_epochs": 1, "n_envs": 1, "policy_kwargs": "dict(net_arch=[16])"}
+
+
+def _tiny(algo: str) -> dict:
+    return dict(TINY_PPO if algo == "ppo" else TINY)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("obs_mode", OBS_MODES)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_each_algorithm_learns_on_each_observation_mode(algo, obs_mode):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from agents.training import _algo_class
+
+    hp = {**load_hyperparams(algo, "SoftFingerReach-v0"), **_tiny(algo)}
+    kw = algo_kwargs(algo, hp)
+    policy = hp["policy"]
+    env = make_vec_env("SoftFingerReach-v0", n_envs=1, seed=0, env_kwargs={"obs_mode": obs_mode})
+    model = _algo_class(algo)(policy, env, seed=0, device="cpu", **kw)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(64)
+    assert model.num_timesteps == 64
+    changed = sum(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters()))
+    assert changed > 0, "no parameter moved: nothing was learnt"
+    obs = env.reset()
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.shape == (1, 4) and np.all(np.abs(action) <= 1.0)
+    env.close()
+
+
+def test_the_shipped_yaml_is_rl_zoo3s_format_with_a_dict_policy():
+    for algo in ALGOS:
+        for env_id in ("SoftFingerReach-v0", "SoftFingerTrack-v0"):
+            hp = load_hyperparams(algo, env_id)
+            assert hp["policy"] == "MultiInputPolicy"  # the observation is a Dict
+            assert hp["n_timesteps"] > 0
+            kw = algo_kwargs(algo, hp)
+            assert isinstance(kw["policy_kwargs"], dict) and kw["policy_kwargs"]["net_arch"]
+    td3 = algo_kwargs("td3", load_hyperparams("td3", "SoftFingerReach-v0"))
+    assert td3["action_noise"]._sigma.tolist() == [0.1] * 4
+    with pytest.raises(ValueError, match="no entry for 'Nope-v0'"):
+        load_hyperparams("sac", "Nope-v0")
+    with pytest.raises(ValueError, match="algo must be one of"):
+        resolve_config("a2c")
+    with pytest.raises(ValueError, match="obs_mode must be one of"):
+        resolve_config("sac", obs_mode="pixels")
+    cfg = resolve_config("sac", obs_mode="state", overrides={"gamma": 0.5}, env_kwargs={"tip_payload_g": 5.0})
+    assert cfg["hyperparams"]["gamma"] == 0.5
+    assert cfg["env_kwargs"] == {"obs_mode": "state", "randomize": True, "tip_payload_g": 5.0}
+
+
+@pytest.mark.slow
+def test_rl_zoo3_trains_from_the_shipped_yaml(tmp_path):
+    pytest.importorskip("rl_zoo3")
+    from agents.training import hyperparams_file
+
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--gym-packages", "softfinger_env", "--env", "SoftFingerReach-v0",
+           "--algo", "sac", "--conf-file", str(hyperparams_file("sac")), "-n", "150", "--eval-freq", "-1",
+           "--env-kwargs", "obs_mode:'state'", "-params", "learning_starts:50", "-f", str(tmp_path), "--seed", "0"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert list(tmp_path.glob("sac/SoftFingerReach-v0_1/SoftFingerReach-v0.zip"))
+
+
+RUN = {"obs_mode": "state", "n_timesteps": 300, "eval_freq": 150, "eval_episodes": 2, "checkpoint_freq": 100,
+       "overrides": {**TINY, "learning_starts": 50}}
+
+
+@pytest.mark.slow
+def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
+    out = tmp_path / "run"
+    said: list[str] = []
+    rows: list[dict] = []
+    model_zip = train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=rows.append, **RUN)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["timesteps"] == 300 and meta["algo"] == "sac"
+    csv_steps = [float(line.split(",")[0]) for line in (out / "eval.csv").read_text().splitlines()[1:]]
+    assert csv_steps == [150.0, 300.0]
+    # on_eval saw each evaluation; the last is the final model's (after the last gradient step).
+    assert rows[-1]["timesteps"] == 300 and rows[-1]["marker_error_median_mm"] == meta["final_eval"]["marker_error_median_mm"]
+    assert (out / "best_model.zip").is_file()
+    # Only the newest checkpoint is kept, with its replay buffer.
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "rl_model_300_steps.zip", "rl_model_replay_buffer_300_steps.pkl"]
+    # Save / load gives the same action.
+    model = load_agent(out)
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    obs, _ = env.reset(seed=5)
+    trained = json.loads((out / "model.json").read_text())
+    a1, _ = model.predict(obs, deterministic=True)
+    from stable_baselines3 import SAC
+
+    a2, _ = SAC.load(model_zip, device="cpu").predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    # The final evaluation is what run_episodes measures on the held-out seeds.
+    again = summarize(run_episodes(model, "SoftFingerReach-v0", {"obs_mode": "state", "randomize": True},
+                                   seeds=range(*trained["eval_seeds"]), env=None))
+    assert again["marker_error_median_mm"] == pytest.approx(meta["final_eval"]["marker_error_median_mm"])
+    env.close()
+    # A finished run started again says so and changes nothing.
+    stamp = (out / "model.zip").stat().st_mtime_ns
+    said.clear()
+    train_agent(out, "sac", progress_bar=False, say=said.append, **RUN)
+    assert "already finished" in said[0] and (out / "model.zip").stat().st_mtime_ns == stamp
+    # Another configuration in the same folder is refused, naming what differs.
+    with pytest.raises(ValueError, match="different run.*n_timesteps"):
+        train_agent(out, "sac", progress_bar=False, say=said.append, **{**RUN, "n_timesteps": 400})
+    # An interrupted run (here: the final files and the last checkpoint lost) resumes
+    # from the newest checkpoint left and reaches the same number of steps.
+    for name in ("model.zip", "model.json"):
+        (out / name).unlink()
+    for p in (out / "checkpoints").iterdir():
+        p.unlink()
+    from agents.training import save_checkpoint
+
+    half = SAC.load(out / "best_model.zip", device="cpu")
+    half.num_timesteps = 150
+    save_checkpoint(half, out / "checkpoints")
+    said.clear()
+    train_agent(out, "sac", progress_bar=False, say=said.append, **RUN)
+    assert any("resuming from rl_model_150_steps.zip" in s for s in said)
+    assert json.loads((out / "model.json").read_text())["timesteps"] == 300
+    wall = [float(line.split(",")[1]) for line in (out / "eval.csv").read_text().splitlines()[1:]]
+    assert len(wall) == 2 and wall[1] > wall[0] > 0  # the clock carries over the resume
+
+
+def test_a_wall_clock_budget_stops_training(tmp_path):
+    said: list[str] = []
+    train_agent(tmp_path / "r", "sac", progress_bar=False, say=said.append,
+                **{**RUN, "n_timesteps": 100_000, "max_wall_s": 2.0, "eval_freq": 10_000})
+    meta = json.loads((tmp_path / "r" / "model.json").read_text())
+    assert 0 < meta["timesteps"] < 100_000
+    assert any("wall-clock budget" in s for s in said)
+
+
+def test_the_perception_backbone_gives_the_policy_what_the_sensor_reads():
+    from stable_baselines3 import SAC
+
+    from agents.features import PerceptionExtractor
+    from softfinger_env.envs.perceived import Perceiver
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    obs, _ = env.reset(seed=3)
+    for _ in range(15):
+        obs, *_ = env.step(np.array([1.0, -1.0, -1.0, 0.5], np.float32))
+    for freeze in (True, False):
+        model = SAC("MultiInputPolicy", env, batch_size=8, learning_starts=8, buffer_size=100, seed=0, device="cpu",
+                    policy_kwargs={"features_extractor_class": PerceptionExtractor,
+                                   "features_extractor_kwargs": {"freeze": freeze}})
+        t = model.policy.obs_to_tensor(obs)[0]
+        f = model.actor.extract_features(t, model.actor.features_extractor).detach().numpy()[0]
+        markers, probs, _ = Perceiver("loop-A")(obs["image"][None])
+        np.testing.assert_allclose(f[:9], markers.reshape(-1) / 100.0, atol=1e-5)
+        np.testing.assert_allclose(f[9:13], probs[0], atol=1e-6)
+        np.testing.assert_allclose(f[13:], np.concatenate([obs["pressure"], obs["target"]]), atol=1e-7)
+        net = model.actor.features_extractor.net
+        before = [p.detach().clone() for p in net.parameters()]
+        model.learn(24)
+        moved = any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
+        assert moved == (not freeze), f"freeze={freeze}: the backbone {'moved' if moved else 'stayed'}"
+    with pytest.raises(ValueError, match="reads obs\\['image'\\]"):
+        PerceptionExtractor(gym.make("SoftFingerReach-v0", obs_mode="state").observation_space)
+    env.close()
+
+
+@pytest.mark.slow
+def test_the_ray_sweep_runs_two_trials_locally_and_skips_them_when_done(tmp_path):
+    pytest.importorskip("ray")
+    from agents.sweep import plot_sweep, sweep, trials
+
+    base = {**RUN, "n_timesteps": 120, "eval_freq": 60, "overrides": {**TINY, "learning_starts": 30}}
+    results = sweep(tmp_path / "sw", grid={"gamma": [0.5, 0.9]}, seeds=[0], base=base, max_concurrent=2)
+    assert sorted(r["name"] for r in results) == ["gamma=0.5_seed=0", "gamma=0.9_seed=0"]
+    for r in results:
+        run = json.loads((tmp_path / "sw" / "runs" / r["name"] / "run.json").read_text())
+        assert run["hyperparams"]["gamma"] == r["point"]["gamma"]
+        assert [e["timesteps"] for e in r["evals"]] == [60.0, 120.0]
+    assert plot_sweep(results, tmp_path / "sw" / "p.png").stat().st_size > 1000
+    # Started again, nothing is trained: every trial's run is finished.
+    import time
+
+    t = time.perf_counter()
+    assert [r["final_eval"] for r in sweep(tmp_path / "sw", grid={"gamma": [0.5, 0.9]}, seeds=[0], base=base)] == \
+        [r["final_eval"] for r in results]
+    assert time.perf_counter() - t < 5.0
+    with pytest.raises(ValueError, match="gamma"):
+        trials({"gamma": "0.9"}, [0])
+    with pytest.raises(ValueError, match="'learning_rat' is not a SAC keyword"):
+        trials({"learning_rat": [1e-3]}, [0])  # a typo fails before any trial starts

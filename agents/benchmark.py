@@ -51,6 +51,7 @@ class ControllerSpec:
     kind: str  # "open_loop", "closed_loop" or "sb3"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     path: str | None = None  # sb3: the agent (shipped name, run folder or .zip)
+    env_wrapper: Any = None  # sb3: the wrapper it was trained through (rl-zoo3's env_wrapper)
     note: str = ""
 
 
@@ -71,7 +72,8 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
         _, meta = resolve_agent(path)
         kw = {k: v for k, v in meta["env_kwargs"].items() if k != "randomize"}
         budget = f"{meta['algo'].upper()}, {meta['timesteps']} steps, {meta['wall_s'] / 60:.0f} min"
-        specs.append(ControllerSpec(name, "sb3", kw, path=path, note=f"{kw.get('obs_mode', 'perception')} obs; {budget}"))
+        specs.append(ControllerSpec(name, "sb3", kw, path=path, env_wrapper=meta.get("env_wrapper"),
+                                    note=f"{kw.get('obs_mode', 'perception')} obs; {budget}"))
     return specs
 
 
@@ -100,7 +102,7 @@ def _cell(job: dict[str, Any]) -> dict[str, Any]:
     if kw.get("obs_mode", "perception") == "perception":
         kw["perception_threads"] = 1
     records = run_episodes(policy, job["env_id"], kw, seeds=range(job["seed_from"], job["seed_from"] + job["episodes"]),
-                           record_paths=job.get("record_paths", False))
+                           record_paths=job.get("record_paths", False), env_wrapper=spec.env_wrapper)
     out: dict[str, Any] = {"summary": summarize(records)}
     if job.get("record_paths"):
         out["tip_path_mm"] = records[0]["tip_path_mm"].tolist()

@@ -123,6 +123,13 @@ def _key_values(pairs: Sequence[str] | None, what: str) -> dict[str, object]:
 def _train_agent(args: argparse.Namespace) -> int:
     from agents.training import train_agent
 
+    if args.recipe is not None:
+        from agents.recipes import AGENT_RECIPES
+
+        recipe = dict(AGENT_RECIPES[args.recipe])
+        train_agent(args.out, str(recipe.pop("algo")), str(recipe.pop("env_id")), progress_bar=not args.no_progress,
+                    **recipe)
+        return 0
     train_agent(args.out, args.algo, args.env, obs_mode=args.obs_mode, env_kwargs=_key_values(args.env_kwarg, "--env-kwarg"),
                 n_timesteps=args.n_timesteps, n_envs=args.n_envs, seed=args.seed,
                 overrides=_key_values(args.hyperparam, "--hyperparam"), conf_file=args.conf_file,
@@ -157,7 +164,8 @@ def _eval_agent(args: argparse.Namespace) -> int:
             print(f"note: {args.agent} was trained on {policy.softfinger['env_id']}, evaluated on {args.env}", file=sys.stderr)
     kw.update(CONDITIONS[args.condition])
     kw.update(_key_values(args.env_kwarg, "--env-kwarg"))
-    records = run_episodes(policy, args.env, kw, seeds=held_out_seeds(args.episodes, args.seed_from))
+    wrapper = None if args.agent in SCRIPTED else policy.softfinger.get("env_wrapper")
+    records = run_episodes(policy, args.env, kw, seeds=held_out_seeds(args.episodes, args.seed_from), env_wrapper=wrapper)
     out = {"agent": args.agent, "env_id": args.env, "condition": args.condition, "env_kwargs": kw,
            "seeds": [args.seed_from, args.seed_from + args.episodes], **summarize(records)}
     print(json.dumps(out, indent=2, default=str))
@@ -279,6 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     envs = ["SoftFingerReach-v0", "SoftFingerTrack-v0"]
     p = sub.add_parser("train-agent", help="train an SB3 agent (SAC, TD3, PPO) with the shipped rl-zoo3 hyperparameters (resumes)")
     p.add_argument("--out", required=True, help="run folder (see agents/training.py)")
+    from agents.recipes import AGENT_RECIPES
+
+    p.add_argument("--recipe", choices=list(AGENT_RECIPES), default=None,
+                   help="retrain a shipped agent exactly as it was made (agents/recipes.py); other options are ignored")
     p.add_argument("--algo", choices=ALGOS, default="sac")
     p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
     p.add_argument("--obs-mode", choices=OBS_MODES, default=None, help="default: the YAML entry's env_kwargs (perception)")

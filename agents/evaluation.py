@@ -13,7 +13,9 @@ own error along the episode where the observation is perceived.
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Mapping, Protocol
+import functools
+import importlib
+from typing import Any, Callable, Iterable, Mapping, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +45,35 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
+WrapperSpec = Any  # rl-zoo3's env_wrapper: "module.Class", {"module.Class": {kwargs}} or None
+
+
+def wrapper_from_spec(spec: WrapperSpec) -> Callable[[gym.Env], gym.Env] | None:
+    """rl-zoo3's `env_wrapper` entry -> a picklable callable that wraps an env (None: none)."""
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        path, kwargs = spec, {}
+    elif isinstance(spec, Mapping) and len(spec) == 1:
+        path, kwargs = next(iter(spec.items()))
+        kwargs = dict(kwargs or {})
+    else:
+        raise ValueError(f"env_wrapper must be 'module.Class' or {{'module.Class': {{kwargs}}}}, got {spec!r}")
+    module, _, name = str(path).rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"env_wrapper {path!r} cannot be imported: {exc}") from exc
+    return functools.partial(cls, **kwargs)
+
+
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_wrapper: WrapperSpec = None) -> gym.Env:
+    """`gym.make(env_id, **env_kwargs)`, wrapped as the agent was trained."""
+    env = gym.make(env_id, **dict(env_kwargs or {}))
+    wrap = wrapper_from_spec(env_wrapper)
+    return wrap(env) if wrap is not None else env
+
+
 class Policy(Protocol):
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]: ...
@@ -56,15 +87,17 @@ def run_episodes(
     deterministic: bool = True,
     record_paths: bool = False,
     env: gym.Env | None = None,
+    env_wrapper: WrapperSpec = None,
 ) -> list[dict[str, Any]]:
     """One episode per seed; per episode: `is_success`, final `marker_error_mm`,
     `tip_error_mm`, `shape_error_mm`, the RMS and mean tip error over the episode, the
     mean perception error (perceived observations) and, with `record_paths`, the true
     and target tip paths (T, 3) in mm. Pass `env` to reuse an open environment (it is
-    then neither made nor closed here)."""
+    then neither made nor closed here); `env_wrapper` (rl-zoo3's format) wraps the one
+    made here as the policy was trained."""
     own = env is None
     if env is None:
-        env = gym.make(env_id, **dict(env_kwargs or {}))
+        env = make_env(env_id, env_kwargs, env_wrapper)
     records = []
     try:
         for seed in seeds:

@@ -75,3 +75,27 @@ class PerceptionExtractor(BaseFeaturesExtractor):
             parts.append(h)
         parts += [observations[k].flatten(1).float() for k in self.others]
         return torch.cat(parts, dim=1)
+
+
+class MarkerErrorExtractor(BaseFeaturesExtractor):
+    """Features = every observation entry flattened (as SB3's `CombinedExtractor` does
+    for vectors) plus the marker error `(target - markers) * error_gain`.
+
+    The observation holds both curves in units of l = 100 mm, so the 2 mm that decide
+    success are a difference of 0.02 between two inputs; an MLP learns to read it, but
+    slowly. Handing the policy the difference, scaled so that 1 mm is `error_gain`/100
+    (0.2 by default), is the error a feedback controller acts on. It reads whatever
+    `markers` holds (true in `obs_mode="state"`, the CNN's in `"perception"`)."""
+
+    def __init__(self, observation_space: gym.spaces.Dict, error_gain: float = 20.0) -> None:
+        if not isinstance(observation_space, gym.spaces.Dict) or not {"target", "markers"} <= set(observation_space.spaces):
+            raise ValueError("MarkerErrorExtractor needs a Dict observation with 'target' and 'markers' "
+                             f"(obs_mode 'state' or 'perception'), got {observation_space!r}")
+        keys = sorted(observation_space.spaces)
+        dim = sum(int(torch.tensor(observation_space[k].shape).prod()) for k in keys)
+        super().__init__(observation_space, features_dim=dim + observation_space["target"].shape[0])
+        self.keys, self.error_gain = keys, float(error_gain)
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        error = (observations["target"] - observations["markers"]) * self.error_gain
+        return torch.cat([observations[k].flatten(1).float() for k in self.keys] + [error.float()], dim=1)

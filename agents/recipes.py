@@ -45,6 +45,18 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
+# Shipped agents (agents/policies/<name with _>.zip + .json): `softfinger train-agent --recipe NAME --out DIR`
+# retrains one; keyword arguments of agents.training.train_agent.
+AGENT_RECIPES: dict[str, dict[str, object]] = {
+    # SAC on the perceived observation (loop-A), nominal finger, the sac.yml entry (gamma 0.9,
+    # 256 x 256), 60,000 steps. Trained with domain randomisation instead, SAC had not
+    # learnt to reach in 30 min (benchmarks/results/agent_choices.png): see the README.
+    "sac-reach-perception": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
+                             "env_kwargs": {"randomize": False}, "n_timesteps": 60_000, "seed": 0,
+                             "eval_freq": 5000, "eval_episodes": 20},
+}
+
+
 def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
               say: Callable[[str], None] = print) -> dict[str, Path]:
     """Collect and train the shipped models `names` (default: all) under `out`;

@@ -141,8 +141,29 @@ def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFin
     return results
 
 
+def run_results(folders: Sequence[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    """`sweep`'s result records for finished train_agent run folders (to plot runs made by hand)."""
+    out = []
+    for f in folders:
+        f = Path(f)
+        evals = _read_eval_csv(f / "eval.csv")
+        if (f / "model.json").is_file():
+            meta = json.loads((f / "model.json").read_text())
+            final, wall, steps = meta["final_eval"], meta["wall_s"], meta["timesteps"]
+        elif evals:  # stopped before the end: its evaluations so far
+            final, wall, steps = None, evals[-1]["wall_s"], int(evals[-1]["timesteps"])
+        else:
+            raise ValueError(f"{f} holds no evaluations (eval.csv) of a train_agent run")
+        out.append({"name": f.name, "point": {}, "out": str(f), "evals": evals, "final_eval": final, "wall_s": wall,
+                    "timesteps": steps})
+    return out
+
+
 def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], title: str = "") -> Path:
-    """Held-out success rate against training wall-clock time, one line per trial."""
+    """Held-out success rate and median final marker error against training wall-clock
+    time, one line per trial."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,20 +171,23 @@ def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str
 
     from perception.files import atomic_write_bytes
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     for r in results:
         t = [e["wall_s"] / 60 for e in r["evals"]]
         ax.plot(t, [100 * e["success_rate"] for e in r["evals"]], marker=".", label=r["name"])
-    ax.set_xlabel("training wall-clock time (min)")
-    ax.set_ylabel("held-out Reach success (%)")
+        bx.plot(t, [e["marker_error_median_mm"] for e in r["evals"]], marker=".", label=r["name"])
+    ax.set_ylabel("held-out success (%)")
     ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title(title or "success against wall-clock time")
-    import io
-
+    bx.set_ylabel("median final marker error (mm)")
+    bx.set_yscale("log")
+    bx.axhline(2.0, color="grey", lw=0.8, ls="--")
+    for a in (ax, bx):
+        a.set_xlabel("training wall-clock time (min)")
+        a.grid(alpha=0.3)
+    bx.legend(fontsize=7)
+    fig.suptitle(title or "held-out evaluations against wall-clock time")
     buf = io.BytesIO()
     fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=120)
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
     return atomic_write_bytes(path, buf.getvalue())

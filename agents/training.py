@@ -41,7 +41,7 @@ import yaml
 
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
-from .evaluation import TRAINING_EVAL_SEEDS_FROM, run_episodes, summarize
+from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
 
 ALGOS = ("sac", "td3", "ppo")
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
@@ -49,6 +49,8 @@ POLICIES_DIR = Path(__file__).with_name("policies")
 OBS_MODES = ("perception", "state", "image", "boundary")
 # Keys of an rl-zoo3 entry that configure the run rather than the algorithm.
 _RUN_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "frame_stack", "env_wrapper", "callback")
+# Keys of the rl-zoo3 entry that become the run's own fields.
+_MOVED_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "env_wrapper")
 EVAL_CSV_FIELDS = ("timesteps", "wall_s", "success_rate", "marker_error_median_mm", "marker_error_mean_mm",
                    "tip_error_mean_mm")
 
@@ -81,10 +83,21 @@ def load_hyperparams(algo: str, env_id: str, conf_file: str | os.PathLike[str] |
 
 def _eval_kwargs(text: str) -> dict[str, Any]:
     """rl-zoo3 writes policy_kwargs as a Python expression ("dict(net_arch=[64, 64])"):
-    evaluate it with nothing but dict and torch.nn in reach."""
+    evaluate it with nothing but dict, torch.nn and imports from `agents` in reach. A
+    features extractor is named as rl-zoo3 can evaluate it too:
+    `features_extractor_class=__import__('agents.features', fromlist=['_']).MarkerErrorExtractor`."""
     import torch.nn as nn
 
-    value = eval(text, {"__builtins__": {}}, {"dict": dict, "nn": nn})  # noqa: S307 (trusted config, no builtins)
+    import importlib
+
+    def only_agents(name: str, *args: Any, **kwargs: Any) -> Any:
+        if not (name == "agents" or name.startswith("agents.")):
+            raise ValueError(f"policy_kwargs may import only from this package's agents modules, not {name!r}")
+        importlib.import_module(name)
+        return importlib.import_module(name if kwargs.get("fromlist") or (len(args) > 2 and args[2]) else "agents")
+
+    names = {"dict": dict, "nn": nn, "__import__": only_agents}
+    value = eval(text, {"__builtins__": {"__import__": only_agents}}, names)  # noqa: S307 (trusted config)
     if not isinstance(value, dict):
         raise ValueError(f"policy_kwargs must evaluate to a dict, got {text!r}")
     return value
@@ -102,7 +115,7 @@ def algo_kwargs(algo: str, hyperparams: Mapping[str, Any], n_actions: int = 4) -
     """SB3 constructor keywords from an rl-zoo3 entry (noise_type/noise_std -> action_noise,
     string policy_kwargs and schedules evaluated)."""
     kw = {k: v for k, v in hyperparams.items() if k not in _RUN_KEYS}
-    unsupported = [k for k in ("normalize", "frame_stack", "env_wrapper", "callback") if hyperparams.get(k)]
+    unsupported = [k for k in ("normalize", "frame_stack", "callback") if hyperparams.get(k)]
     if unsupported:
         raise ValueError(f"rl-zoo3 keys {unsupported} are not supported by softfinger train-agent (use rl_zoo3.train)")
     if isinstance(kw.get("policy_kwargs"), str):
@@ -156,7 +169,9 @@ def resolve_config(
             raise ValueError(f"{name} must be >= {low}, got {value!r}")
     if max_wall_s is not None and not (np.isfinite(max_wall_s) and max_wall_s > 0):
         raise ValueError(f"max_wall_s must be a positive number of seconds or None, got {max_wall_s!r}")
-    hp = {k: v for k, v in hp.items() if k not in ("n_timesteps", "n_envs", "env_kwargs")}
+    wrapper = hp.get("env_wrapper")
+    wrapper_from_spec(wrapper)  # importable, or a clear error now
+    hp = {k: v for k, v in hp.items() if k not in _MOVED_KEYS}
     import inspect
 
     accepted = set(inspect.signature(_algo_class(algo).__init__).parameters) | {"noise_type", "noise_std"}
@@ -164,7 +179,7 @@ def resolve_config(
         if key not in accepted and key not in _RUN_KEYS:
             raise ValueError(f"hyperparameter {key!r} is not a {algo.upper()} keyword; "
                              f"{algo.upper()} takes {sorted(accepted - {'self', 'env', 'policy'})}")
-    return {"algo": algo, "env_id": env_id, "env_kwargs": kwargs, "hyperparams": hp, "n_timesteps": steps,
+    return {"algo": algo, "env_id": env_id, "env_kwargs": kwargs, "env_wrapper": wrapper, "hyperparams": hp, "n_timesteps": steps,
             "n_envs": envs, "seed": int(seed), "eval_freq": int(eval_freq), "eval_episodes": int(eval_episodes),
             "checkpoint_freq": int(checkpoint_freq), "max_wall_s": max_wall_s}
 
@@ -175,17 +190,19 @@ def make_train_env(cfg: Mapping[str, Any]) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     kwargs = dict(cfg["env_kwargs"])
+    wrap = wrapper_from_spec(cfg.get("env_wrapper"))
     full_id = cfg["env_id"] if ":" in cfg["env_id"] else f"softfinger_env:{cfg['env_id']}"
     if kwargs.get("obs_mode", "perception") == "perception" and cfg["n_envs"] > 1:
         from .vec_env import make_perceived_sb3_vec
 
         return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=cfg["seed"],
                                       perception_model=kwargs.get("perception_model", "loop-A"),
-                                      perception_threads=1, env_kwargs=kwargs)
+                                      perception_threads=1, env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
-        return make_vec_env(full_id, n_envs=1, seed=cfg["seed"], vec_env_cls=DummyVecEnv, env_kwargs=kwargs)
+        return make_vec_env(full_id, n_envs=1, seed=cfg["seed"], vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
+                            wrapper_class=wrap)
     return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=cfg["seed"], vec_env_cls=SubprocVecEnv,
-                        env_kwargs=kwargs, vec_env_kwargs={"start_method": "forkserver"})
+                        env_kwargs=kwargs, vec_env_kwargs={"start_method": "forkserver"}, wrapper_class=wrap)
 
 
 def _read_eval_csv(path: Path) -> list[dict[str, float]]:
@@ -206,7 +223,6 @@ def _write_eval_csv(path: Path, rows: list[dict[str, float]]) -> None:
 
 def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Callable[[str], None],
                on_eval: Callable[[dict[str, float]], None] | None = None) -> list[Any]:
-    import gymnasium as gym
     from stable_baselines3.common.callbacks import BaseCallback
 
     import softfinger_env  # noqa: F401
@@ -251,7 +267,7 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
             wall = self.wall_s()
             t = time.perf_counter()
             if self.env is None:
-                self.env = gym.make(cfg["env_id"], **eval_kwargs)
+                self.env = make_env(cfg["env_id"], eval_kwargs, cfg.get("env_wrapper"))
             records = run_episodes(self.model, cfg["env_id"], seeds=seeds, env=self.env)
             s = self.last = summarize(records)
             self.eval_s += time.perf_counter() - t
@@ -394,7 +410,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
             callbacks[1].init_callback(model)
         final = callbacks[1].evaluate(final=True)
         _save_model(model, out / "model.zip")
-        meta = {"algo": algo, "env_id": env_id, "env_kwargs": cfg["env_kwargs"], "timesteps": int(model.num_timesteps),
+        meta = {"algo": algo, "env_id": env_id, "env_kwargs": cfg["env_kwargs"], "env_wrapper": cfg.get("env_wrapper"),
+                "timesteps": int(model.num_timesteps),
                 "wall_s": round(callbacks[1].wall_s(), 1), "seed": cfg["seed"], "final_eval": final,
                 "eval_seeds": [TRAINING_EVAL_SEEDS_FROM, TRAINING_EVAL_SEEDS_FROM + cfg["eval_episodes"]]}
         atomic_write_json(out / "model.json", meta)

@@ -70,10 +70,13 @@ def make_perceived_sb3_vec(
     perception_threads: int = 0,
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
+    wrapper_class: Any = None,
 ) -> VecPerceived:
     """SB3's `make_vec_env` of `n_envs` rendering softfinger envs, wrapped in `VecPerceived`.
     Subprocess workers start by "forkserver" (a fork of a process that has rendered would
-    inherit its GL context) and import softfinger_env through the "module:id" form."""
+    inherit its GL context) and import softfinger_env through the "module:id" form.
+    `wrapper_class` wraps each worker's env (SB3's make_vec_env keyword; it must keep the
+    `image` entry, which is perceived here)."""
     env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in ("perception_model", "perception_threads")}
     if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
         raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
@@ -83,5 +86,5 @@ def make_perceived_sb3_vec(
         vec_env_kwargs.setdefault("start_method", "forkserver")
     full_id = env_id if ":" in env_id else f"softfinger_env:{env_id}"
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
-                        env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs)
+                        env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs, wrapper_class=wrapper_class)
     return VecPerceived(venv, perception_model, perception_threads)

@@ -67,7 +67,7 @@ def test_the_shipped_yaml_is_rl_zoo3s_format_with_a_dict_policy():
         resolve_config("sac", obs_mode="pixels")
     cfg = resolve_config("sac", obs_mode="state", overrides={"gamma": 0.5}, env_kwargs={"tip_payload_g": 5.0})
     assert cfg["hyperparams"]["gamma"] == 0.5
-    assert cfg["env_kwargs"] == {"obs_mode": "state", "randomize": True, "tip_payload_g": 5.0}
+    assert cfg["env_kwargs"] == {"obs_mode": "state", "randomize": False, "tip_payload_g": 5.0}
 
 
 @pytest.mark.slow
@@ -114,7 +114,7 @@ def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
     a2, _ = SAC.load(model_zip, device="cpu").predict(obs, deterministic=True)
     np.testing.assert_array_equal(a1, a2)
     # The final evaluation is what run_episodes measures on the held-out seeds.
-    again = summarize(run_episodes(model, "SoftFingerReach-v0", {"obs_mode": "state", "randomize": True},
+    again = summarize(run_episodes(model, "SoftFingerReach-v0", {"obs_mode": "state", "randomize": False},
                                    seeds=range(*trained["eval_seeds"]), env=None))
     assert again["marker_error_median_mm"] == pytest.approx(meta["final_eval"]["marker_error_median_mm"])
     env.close()
@@ -208,3 +208,20 @@ def test_the_ray_sweep_runs_two_trials_locally_and_skips_them_when_done(tmp_path
         trials({"gamma": "0.9"}, [0])
     with pytest.raises(ValueError, match="'learning_rat' is not a SAC keyword"):
         trials({"learning_rat": [1e-3]}, [0])  # a typo fails before any trial starts
+
+
+@pytest.mark.slow
+def test_perceived_vector_envs_train_through_one_batched_cnn(tmp_path):
+    from agents.training import make_train_env
+    from agents.vec_env import VecPerceived
+
+    cfg = resolve_config("sac", obs_mode="perception", n_envs=2, n_timesteps=80, eval_freq=80, eval_episodes=1,
+                         overrides={**TINY, "learning_starts": 20})
+    env = make_train_env(cfg)
+    assert isinstance(env, VecPerceived) and env.num_envs == 2
+    env.close()
+    train_agent(tmp_path / "r", "sac", progress_bar=False, say=lambda s: None, **{
+        k: cfg[k] for k in ("n_timesteps", "n_envs", "eval_freq", "eval_episodes")}, obs_mode="perception",
+        overrides={**TINY, "learning_starts": 20})
+    meta = json.loads((tmp_path / "r" / "model.json").read_text())
+    assert meta["timesteps"] == 80 and "perception_error_mean_mm" in meta["final_eval"]

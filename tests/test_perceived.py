@@ -182,8 +182,9 @@ def test_a_dead_worker_is_named_and_closing_does_not_hang():
 
     venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2)
     venv.reset(seed=0)
-    os.kill(venv.env.unwrapped.processes[1].pid, signal.SIGKILL)
-    time.sleep(0.5)
+    worker = venv.env.unwrapped.processes[1]
+    os.kill(worker.pid, signal.SIGKILL)
+    worker.join(timeout=30)  # dead before the step (a fixed sleep raced a loaded machine)
     with pytest.raises(RuntimeError, match=r"worker 1 \(exit code -9, killed by signal 9\)"):
         venv.step(np.zeros((2, 4), np.float32))
     t0 = time.perf_counter()

@@ -1,4 +1,5 @@
-# PPO on the softfinger environments, rl-zoo3's format (see sac.yml for the commands).
+# PPO on the softfinger environments, rl-zoo3's format (see sac.yml for the commands;
+# a starting point, not tuned: only SAC's choices are measured).
 # 8 environments: on-policy rollouts are where a vector env pays (one batched CNN
 # forward per step for all eight with `softfinger train-agent`).
 SoftFingerReach-v0:
@@ -14,7 +15,7 @@ SoftFingerReach-v0:
   policy_kwargs: "dict(net_arch=[128, 128], log_std_init=-1.0)"
   env_kwargs:
     obs_mode: perception
-    randomize: true
+    randomize: false
 
 SoftFingerTrack-v0:
   n_timesteps: 1000000

@@ -1,4 +1,5 @@
-# TD3 on the softfinger environments, rl-zoo3's format (see sac.yml for the commands).
+# TD3 on the softfinger environments, rl-zoo3's format (see sac.yml for the commands and
+# the measurements behind gamma and the nominal finger; TD3 is not tuned beyond them).
 SoftFingerReach-v0:
   n_timesteps: 100000
   policy: MultiInputPolicy
@@ -11,7 +12,7 @@ SoftFingerReach-v0:
   policy_kwargs: "dict(net_arch=[256, 256])"
   env_kwargs:
     obs_mode: perception
-    randomize: true
+    randomize: false
 
 SoftFingerTrack-v0:
   n_timesteps: 200000

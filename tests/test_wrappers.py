@@ -1,0 +1,43 @@
+"""RelativePressure: the action moves the pressure commands, the observation says where they are."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import softfinger_env  # noqa: F401
+from agents.evaluation import make_env, wrapper_from_spec
+from agents.wrappers import RelativePressure
+
+
+def test_actions_step_the_commands_and_the_observation_holds_them():
+    env = RelativePressure(gym.make("SoftFingerReach-v0", obs_mode="state"), max_step=0.25)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs["command"], -np.ones(4))  # the env starts at 0 kPa
+    obs, *_ = env.step(np.array([1.0, 0.0, -1.0, 0.5], np.float32))
+    np.testing.assert_allclose(obs["command"], [-0.75, -1.0, -1.0, -0.875])
+    for _ in range(20):  # at P_max after 7 steps, then 13 steps (0.43 s) for the valve
+        obs, *_, info = env.step(np.array([1.0, 0.0, 0.0, 0.0], np.float32))
+    np.testing.assert_allclose(obs["command"], [1.0, -1.0, -1.0, -0.875])  # clipped at P_max
+    # The env received the commands: chamber 0 at P_max (first-order valve: within 1 %).
+    assert info["pressure_kpa"][0] == pytest.approx(env.unwrapped.max_kpa, rel=0.01)
+    # A settled random start is where the commands start.
+    obs, _ = env.reset(seed=1, options={"initial": "random"})
+    np.testing.assert_allclose(obs["command"], env.unwrapped._prev_action, atol=1e-6)
+    assert np.any(obs["command"] > -1.0)
+    with pytest.raises(ValueError, match="max_step"):
+        RelativePressure(gym.make("SoftFingerReach-v0", obs_mode="state"), max_step=0.0)
+    env.close()
+
+
+def test_the_wrapped_env_passes_gymnasiums_checker_and_builds_from_rl_zoo3s_spec():
+    env = make_env("SoftFingerReach-v0", {"obs_mode": "state"}, {"agents.wrappers.RelativePressure": {"max_step": 0.05}})
+    assert isinstance(env, RelativePressure) and env.max_step == 0.05
+    with pytest.warns(UserWarning, match="different from the unwrapped"):  # the checker notes the wrapper
+        check_env(env, skip_render_check=True)
+    env.close()
+    assert wrapper_from_spec(None) is None
+    with pytest.raises(ValueError, match="cannot be imported"):
+        wrapper_from_spec("agents.wrappers.Nope")

@@ -157,16 +157,25 @@ def run_benchmark(out: str | os.PathLike[str], episodes: int = 100, conditions: 
     if not todo:
         say(f"{root}: every cell already measured; writing the tables again")
     ctx = mp.get_context("forkserver")
+    failed: list[tuple[str, BaseException]] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futures = {pool.submit(_cell, job): job for job in todo}
         for i, fut in enumerate(cf.as_completed(futures), 1):
             job = futures[fut]
-            res = fut.result()
+            try:
+                res = fut.result()
+            except Exception as exc:  # keep the other cells; report every failure at the end
+                failed.append((job["key"], exc))
+                say(f"[{i}/{len(todo)}] {job['key']}: FAILED: {exc}")
+                continue
             atomic_write_json(cells_dir / (_slug(job["key"]) + ".json"), res)
             results[job["key"]] = res
             s = res["summary"]
             say(f"[{i}/{len(todo)}] {job['key']}: success {s['success_rate']:.0%}, "
                 f"median {s['marker_error_median_mm']:.2f} mm, tip RMS {s['tip_rms_mm']:.2f} mm")
+    if failed:
+        raise RuntimeError(f"{len(failed)} benchmark cell(s) failed (the others are kept in {cells_dir}; rerun to "
+                           f"retry): " + "; ".join(f"{k}: {e!r}" for k, e in failed))
     report = _tables(results, controllers, conditions, config)
     atomic_write_json(root / "benchmark.json", {"config": config, "results": {k: v["summary"] for k, v in results.items()}})
     atomic_write_text(root / "benchmark.md", report)

@@ -107,8 +107,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _key_values(pairs: Sequence[str] | None, what: str) -> dict[str, object]:
-    """KEY=VALUE strings -> a dict, each value read as YAML (numbers, lists, true/false)."""
+def _key_values(pairs: Sequence[str] | None, what: str, parse: bool = True) -> dict[str, object]:
+    """KEY=VALUE strings -> a dict, each value read as YAML (numbers, lists, true/false)
+    unless `parse` is False (paths stay strings)."""
     import yaml
 
     out: dict[str, object] = {}
@@ -116,7 +117,10 @@ def _key_values(pairs: Sequence[str] | None, what: str) -> dict[str, object]:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise ValueError(f"{what} must be KEY=VALUE, got {pair!r}")
-        out[key] = yaml.safe_load(value)
+        try:
+            out[key] = yaml.safe_load(value) if parse else value
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{what} {pair!r}: the value is not YAML ({str(exc).splitlines()[0]})") from exc
     return out
 
 
@@ -152,7 +156,9 @@ def _eval_agent(args: argparse.Namespace) -> int:
         from agents.scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
 
         table = SteadyStateTable.cached(args.table)
-        look = 3.0 if args.env.startswith("SoftFingerTrack") else 0.0
+        from agents.benchmark import LOOKAHEAD_STEPS
+
+        look = LOOKAHEAD_STEPS if args.env.startswith("SoftFingerTrack") else 0.0
         policy = (OpenLoopController(table, look) if args.agent == "open-loop" else ClosedLoopController(table, lookahead_steps=look))
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
     else:
@@ -197,7 +203,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _benchmark(args: argparse.Namespace) -> int:
     from agents.benchmark import default_controllers, run_benchmark
 
-    agents = _key_values(args.agent, "--agent")
+    agents = _key_values(args.agent, "--agent", parse=False)
     controllers = default_controllers({k: str(v) for k, v in agents.items()})
     if args.quick:
         episodes, conditions, track = 2, args.conditions or ["nominal", "payload_20g"], 1
@@ -303,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-freq", type=int, default=5000, help="held-out evaluation every this many steps")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--checkpoint-freq", type=int, default=10_000)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop training after this much wall-clock time")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time (wall-clock, evaluations excluded)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_agent)
 
@@ -329,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--obs-mode", choices=OBS_MODES, default=None)
     p.add_argument("--n-timesteps", type=int, default=None)
-    p.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget of each trial")
+    p.add_argument("--max-minutes", type=float, default=None, help="training-time budget of each trial (wall-clock, evaluations excluded)")
     p.add_argument("--eval-freq", type=int, default=5000)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--max-concurrent", type=int, default=None, help="default: one trial per core")

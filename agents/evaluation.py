@@ -48,10 +48,19 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 WrapperSpec = Any  # rl-zoo3's env_wrapper: "module.Class", {"module.Class": {kwargs}} or None
 
 
+def _chain(env: gym.Env, wrappers: list[Callable[[gym.Env], gym.Env]]) -> gym.Env:
+    for w in wrappers:
+        env = w(env)
+    return env
+
+
 def wrapper_from_spec(spec: WrapperSpec) -> Callable[[gym.Env], gym.Env] | None:
-    """rl-zoo3's `env_wrapper` entry -> a picklable callable that wraps an env (None: none)."""
+    """rl-zoo3's `env_wrapper` entry (one, or a list applied in order) -> a picklable
+    callable that wraps an env (None: none)."""
     if spec is None:
         return None
+    if isinstance(spec, list):
+        return functools.partial(_chain, wrappers=[w for w in map(wrapper_from_spec, spec) if w is not None])
     if isinstance(spec, str):
         path, kwargs = spec, {}
     elif isinstance(spec, Mapping) and len(spec) == 1:

@@ -24,6 +24,8 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
+
 from perception.files import atomic_write_json
 
 from .training import _read_eval_csv, resolve_config
@@ -43,10 +45,9 @@ def grid_points(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]])
                 raise ValueError(f"grid[{key!r}] must be a non-empty list of values, got {values!r}")
         keys = list(grid)
         return [dict(zip(keys, values)) for values in itertools.product(*(grid[k] for k in keys))]
-    points = [dict(p) for p in grid]
-    if not points or not all(isinstance(p, Mapping) for p in grid):
+    if not grid or not all(isinstance(p, Mapping) for p in grid):
         raise ValueError(f"grid must be a dict of value lists or a non-empty list of dicts, got {grid!r}")
-    return points
+    return [dict(p) for p in grid]
 
 
 def trials(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seeds: Sequence[int],
@@ -70,8 +71,18 @@ def trials(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seed
                 else:
                     kw["overrides"][k] = v
             kw["seed"] = int(seed)
+            # Ray runs each trial in its own working directory: paths must not be relative.
+            if kw.get("conf_file"):
+                kw["conf_file"] = str(Path(kw["conf_file"]).resolve())
+            model = kw["env_kwargs"].get("perception_model")
+            if model is not None and Path(str(model)).exists():
+                kw["env_kwargs"]["perception_model"] = str(Path(str(model)).resolve())
             resolve_config(algo, env_id, **kw)
             out.append({"name": _trial_name(point, seed), "point": point, "seed": int(seed), "kwargs": kw})
+    names = [t["name"] for t in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"trials would share run folders {dup}: repeated seeds or grid keys with the same last part")
     return out
 
 
@@ -108,6 +119,14 @@ def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFin
     root = Path(out).resolve()
     todo = trials(grid, seeds, base, algo, env_id)
     configs = [{"out": str(root / "runs" / t["name"]), "algo": algo, "env_id": env_id, **t} for t in todo]
+    for c in configs:  # a finished trial counts only if it is this sweep's trial
+        run_json = Path(c["out"]) / "run.json"
+        if run_json.is_file():
+            old = json.loads(run_json.read_text())
+            now = json.loads(json.dumps(resolve_config(algo, env_id, **c["kwargs"])))
+            diff = {k: (old.get(k), now.get(k)) for k in sorted(set(old) | set(now)) if old.get(k) != now.get(k)}
+            if diff:
+                raise ValueError(f"{c['out']} holds another run (was vs now: {diff}); choose another --out")
     pending = [c for c in configs if not (Path(c["out"]) / "model.json").is_file()]
     if pending:
         started = False
@@ -172,10 +191,13 @@ def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str
     from perception.files import atomic_write_bytes
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
-    for r in results:
+    colours = plt.cm.tab20(np.linspace(0, 1, 20))
+    for i, r in enumerate(results):
         t = [e["wall_s"] / 60 for e in r["evals"]]
-        ax.plot(t, [100 * e["success_rate"] for e in r["evals"]], marker=".", label=r["name"])
-        bx.plot(t, [e["marker_error_median_mm"] for e in r["evals"]], marker=".", label=r["name"])
+        style = {"marker": ".", "label": r["name"], "color": colours[(2 * i) % 20 + (2 * i) // 20 % 2],
+                 "ls": "-" if i < 10 else "--"}
+        ax.plot(t, [100 * e["success_rate"] for e in r["evals"]], **style)
+        bx.plot(t, [e["marker_error_median_mm"] for e in r["evals"]], **style)
     ax.set_ylabel("held-out success (%)")
     ax.set_ylim(-2, 102)
     bx.set_ylabel("median final marker error (mm)")

@@ -15,7 +15,7 @@ A run folder holds:
 |------|---------|
 | `run.json` | the resolved configuration (algorithm, env id and keywords, hyperparameters, seed, budget); a rerun into the folder must match it |
 | `checkpoints/` | `CheckpointCallback`'s model and replay buffer every `checkpoint_freq` steps: an interrupted run resumes from the newest |
-| `eval.csv` | every `eval_freq` steps: timesteps, wall-clock seconds, success rate and final errors on held-out seeds |
+| `eval.csv` | every `eval_freq` steps: timesteps, training wall-clock seconds (evaluations excluded), success rate and final errors on held-out seeds |
 | `best_model.zip` | the model of the best held-out success (ties: lower median error) |
 | `tb/` | TensorBoard logs (with `tensorboard` installed) |
 | `model.zip`, `model.json` | the final model and what it measured; their presence means the run is finished |
@@ -127,8 +127,8 @@ def algo_kwargs(algo: str, hyperparams: Mapping[str, Any], n_actions: int = 4) -
         cls = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckActionNoise}.get(noise_type)
         if cls is None:
             raise ValueError(f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {noise_type!r}")
-        kw["action_noise"] = cls(mean=np.zeros(n_actions), sigma=float(noise_std or 0.1) * np.ones(n_actions))
-    for key in ("learning_rate", "clip_range"):
+        kw["action_noise"] = cls(mean=np.zeros(n_actions), sigma=float(0.1 if noise_std is None else noise_std) * np.ones(n_actions))
+    for key in ("learning_rate", "clip_range", "clip_range_vf"):
         if key in kw:
             kw[key] = _schedule(kw[key])
     return kw
@@ -174,34 +174,39 @@ def resolve_config(
     hp = {k: v for k, v in hp.items() if k not in _MOVED_KEYS}
     import inspect
 
-    accepted = set(inspect.signature(_algo_class(algo).__init__).parameters) | {"noise_type", "noise_std"}
+    reserved = {"self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model"}
+    accepted = (set(inspect.signature(_algo_class(algo).__init__).parameters) | {"noise_type", "noise_std"}) - reserved
     for key in hp:
+        if key in reserved:
+            raise ValueError(f"hyperparameter {key!r} is set by the run itself (seed: --seed; device: CPU); remove it")
         if key not in accepted and key not in _RUN_KEYS:
             raise ValueError(f"hyperparameter {key!r} is not a {algo.upper()} keyword; "
-                             f"{algo.upper()} takes {sorted(accepted - {'self', 'env', 'policy'})}")
+                             f"{algo.upper()} takes {sorted(accepted - {'policy'})}")
+    algo_kwargs(algo, hp)  # policy_kwargs, schedules and noise evaluate, or a clear error now
     return {"algo": algo, "env_id": env_id, "env_kwargs": kwargs, "env_wrapper": wrapper, "hyperparams": hp, "n_timesteps": steps,
             "n_envs": envs, "seed": int(seed), "eval_freq": int(eval_freq), "eval_episodes": int(eval_episodes),
             "checkpoint_freq": int(checkpoint_freq), "max_wall_s": max_wall_s}
 
 
-def make_train_env(cfg: Mapping[str, Any]) -> Any:
-    """The training VecEnv of a resolved config."""
+def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
+    """The training VecEnv of a resolved config (env i seeded cfg["seed"] + seed_offset + i)."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     kwargs = dict(cfg["env_kwargs"])
     wrap = wrapper_from_spec(cfg.get("env_wrapper"))
+    seed = cfg["seed"] + seed_offset
     full_id = cfg["env_id"] if ":" in cfg["env_id"] else f"softfinger_env:{cfg['env_id']}"
     if kwargs.get("obs_mode", "perception") == "perception" and cfg["n_envs"] > 1:
         from .vec_env import make_perceived_sb3_vec
 
-        return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=cfg["seed"],
+        return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=seed,
                                       perception_model=kwargs.get("perception_model", "loop-A"),
                                       perception_threads=1, env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
-        return make_vec_env(full_id, n_envs=1, seed=cfg["seed"], vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
+        return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
                             wrapper_class=wrap)
-    return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=cfg["seed"], vec_env_cls=SubprocVecEnv,
+    return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=seed, vec_env_cls=SubprocVecEnv,
                         env_kwargs=kwargs, vec_env_kwargs={"start_method": "forkserver"}, wrapper_class=wrap)
 
 
@@ -227,7 +232,6 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
 
     import softfinger_env  # noqa: F401
 
-    n_envs = cfg["n_envs"]
     eval_kwargs = {**cfg["env_kwargs"], "perception_threads": 1} if cfg["env_kwargs"].get("obs_mode", "perception") == "perception" else dict(cfg["env_kwargs"])
     seeds = range(TRAINING_EVAL_SEEDS_FROM, TRAINING_EVAL_SEEDS_FROM + cfg["eval_episodes"])
 
@@ -300,12 +304,20 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
     class AtomicCheckpoint(BaseCallback):
         """`CheckpointCallback`'s files (rl_model_<steps>_steps.zip and the replay
         buffer beside it), each written atomically, and only the newest kept: a
-        replay buffer is tens of MB."""
+        replay buffer is tens of MB. Saved at the end of the rollout that passes each
+        multiple of `checkpoint_freq` steps (the buffer then holds every transition)."""
+
+        def _on_training_start(self) -> None:
+            self.next = (self.num_timesteps // cfg["checkpoint_freq"] + 1) * cfg["checkpoint_freq"]
 
         def _on_step(self) -> bool:
-            if self.n_calls % max(cfg["checkpoint_freq"] // n_envs, 1) == 0:
-                save_checkpoint(self.model, out / "checkpoints")
             return True
+
+        def _on_rollout_end(self) -> None:
+            # At a rollout's end SB3 has stored its transitions (on_step comes before that).
+            if self.num_timesteps >= self.next:
+                save_checkpoint(self.model, out / "checkpoints")
+                self.next = (self.num_timesteps // cfg["checkpoint_freq"] + 1) * cfg["checkpoint_freq"]
 
     return [AtomicCheckpoint(), HeldOutEval()]
 
@@ -313,12 +325,15 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
 def save_checkpoint(model: Any, folder: Path) -> Path:
     """Model and replay buffer at `model.num_timesteps`, atomically; older ones removed."""
     steps = int(model.num_timesteps)
-    path = _save_model(model, folder / f"rl_model_{steps}_steps.zip")
-    if getattr(model, "replay_buffer", None) is not None:
+    folder.mkdir(parents=True, exist_ok=True)
+    if getattr(model, "replay_buffer", None) is not None:  # the buffer first: a zip is complete only with it
         buf = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
         tmp = buf.with_name(f".{buf.name}.tmp")
         model.save_replay_buffer(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
         os.replace(tmp, buf)
+    path = _save_model(model, folder / f"rl_model_{steps}_steps.zip")
     for old in folder.glob("rl_model_*_steps.*"):
         if not old.name.endswith(f"_{steps}_steps.zip") and not old.name.endswith(f"_{steps}_steps.pkl"):
             old.unlink(missing_ok=True)
@@ -332,8 +347,12 @@ def _save_model(model: Any, path: Path) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def _latest_checkpoint(out: Path) -> tuple[Path, Path | None, int] | None:
+def _latest_checkpoint(out: Path, say: Callable[[str], None] = print) -> tuple[Path, Path | None, int] | None:
+    """The newest checkpoint (zip, replay buffer or None, steps). An off-policy run's
+    checkpoint counts only with its buffer (save_checkpoint writes it first)."""
     folder = out / "checkpoints"
+    run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+    off_policy = run.get("algo", "sac") in ("sac", "td3")
     found = []
     for p in folder.glob("rl_model_*_steps.zip"):
         m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", p.name)
@@ -341,7 +360,9 @@ def _latest_checkpoint(out: Path) -> tuple[Path, Path | None, int] | None:
             found.append((int(m.group(1)), p))
     for steps, p in sorted(found, reverse=True):
         buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
-        return p, (buffer if buffer.is_file() else None), steps
+        if buffer.is_file() or not off_policy:
+            return p, (buffer if buffer.is_file() else None), steps
+        say(f"{out}: skipping {p.name}: its replay buffer is missing")
     return None
 
 
@@ -358,20 +379,22 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     cfg = resolve_config(algo, env_id, **config)
     run_json = out / "run.json"
     if run_json.is_file():
-        old = json.loads(run_json.read_text())
-        if old != json.loads(json.dumps(cfg)):
-            diff = {k: (old.get(k), cfg.get(k)) for k in set(old) | set(cfg) if old.get(k) != json.loads(json.dumps(cfg)).get(k)}
+        old, now = json.loads(run_json.read_text()), json.loads(json.dumps(cfg))
+        diff = {k: (old.get(k), now.get(k)) for k in sorted(set(old) | set(now)) if old.get(k) != now.get(k)}
+        if diff:
             raise ValueError(f"{out} holds a different run (was vs now: {diff}); choose another --out")
     if (out / "model.json").is_file() and (out / "model.zip").is_file():
         final = json.loads((out / "model.json").read_text())["final_eval"]
         say(f"{out}: already finished ({final['success_rate']:.0%} success, median final marker error "
             f"{final['marker_error_median_mm']:.2f} mm on held-out seeds); nothing to do")
         return out / "model.zip"
-    atomic_write_json(run_json, cfg)
     if threads:
         torch.set_num_threads(threads)
     cls = _algo_class(algo)
-    env = make_train_env(cfg)
+    latest = _latest_checkpoint(out, say)
+    steps = latest[2] if latest is not None else 0
+    # A resumed run draws new episodes: its env and its sampling are seeded past the steps done.
+    env = make_train_env(cfg, seed_offset=steps)
     callbacks: list[Any] = []
     try:
         kw = algo_kwargs(algo, cfg["hyperparams"], n_actions=int(np.prod(env.action_space.shape)))
@@ -382,14 +405,18 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
             tb: str | None = str(out / "tb")
         except ImportError:
             tb = None
-        latest = _latest_checkpoint(out)
         wall_before = 0.0
         if latest is not None:
             path, buffer, steps = latest
             model = cls.load(path, env=env, device="cpu", tensorboard_log=tb,
                              custom_objects={k: kw[k] for k in ("action_noise",) if k in kw})
-            if buffer is not None and hasattr(model, "load_replay_buffer"):
+            model.set_random_seed(cfg["seed"] + steps)
+            if buffer is not None:
                 model.load_replay_buffer(buffer)
+                say(f"{out}: replay buffer of {model.replay_buffer.size() * model.n_envs} transitions restored")
+            best = out / "best_model.zip"
+            if best.is_file() and best.stat().st_mtime > path.stat().st_mtime:
+                best.unlink()  # from an evaluation after the checkpoint, which is redone
             if (out / "progress.json").is_file():
                 progress = json.loads((out / "progress.json").read_text())
                 wall_before = float(progress["wall_s"]) * steps / max(int(progress["timesteps"]), 1)
@@ -400,14 +427,15 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
             say(f"{out}: resuming from {path.name} ({steps} of {cfg['n_timesteps']} steps)")
         else:
             model = cls(policy, env, seed=cfg["seed"], device="cpu", tensorboard_log=tb, verbose=0, **kw)
-            steps = 0
+        atomic_write_json(run_json, cfg)  # the run exists once its model does
         callbacks = _callbacks(cfg, out, wall_before, say, on_eval)
         remaining = cfg["n_timesteps"] - steps
         if remaining > 0:
             model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=progress_bar,
                         reset_num_timesteps=steps == 0, tb_log_name=algo)
-        else:
-            callbacks[1].init_callback(model)
+        else:  # interrupted after its last checkpoint: set up the logger and callbacks, take no step
+            model.learn(total_timesteps=0, callback=callbacks, progress_bar=False, reset_num_timesteps=False,
+                        tb_log_name=algo)
         final = callbacks[1].evaluate(final=True)
         _save_model(model, out / "model.zip")
         meta = {"algo": algo, "env_id": env_id, "env_kwargs": cfg["env_kwargs"], "env_wrapper": cfg.get("env_wrapper"),
@@ -448,9 +476,15 @@ def resolve_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str,
         raise ValueError(f"no agent at {str(name_or_path)!r}: expected a shipped name {names}, a run folder "
                          "holding model.zip, or a model .zip")
     meta_path = p.with_suffix(".json") if p.name != "model.zip" else p.with_name("model.json")
-    if not meta_path.is_file():
-        raise ValueError(f"{p} has no metadata beside it ({meta_path.name}: algo, env_id, env_kwargs)")
-    return p, json.loads(meta_path.read_text())
+    if meta_path.is_file():
+        return p, json.loads(meta_path.read_text())
+    # best_model.zip or a checkpoint: its run folder's configuration says what it is.
+    for run_json in (p.parent / "run.json", p.parent.parent / "run.json"):
+        if run_json.is_file():
+            cfg = json.loads(run_json.read_text())
+            return p, {k: cfg.get(k) for k in ("algo", "env_id", "env_kwargs", "env_wrapper", "seed")} | {
+                "timesteps": None, "wall_s": None}
+    raise ValueError(f"{p} has no metadata beside it ({meta_path.name}) nor a run.json of a train-agent run above it")
 
 
 def load_agent(name_or_path: str | os.PathLike[str]) -> Any:

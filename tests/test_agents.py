@@ -92,32 +92,22 @@ def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
     out = tmp_path / "run"
     said: list[str] = []
     rows: list[dict] = []
-    model_zip = train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=rows.append, **RUN)
+    train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=rows.append, **RUN)
     meta = json.loads((out / "model.json").read_text())
     assert meta["timesteps"] == 300 and meta["algo"] == "sac"
     csv_steps = [float(line.split(",")[0]) for line in (out / "eval.csv").read_text().splitlines()[1:]]
     assert csv_steps == [150.0, 300.0]
     # on_eval saw each evaluation; the last is the final model's (after the last gradient step).
     assert rows[-1]["timesteps"] == 300 and rows[-1]["marker_error_median_mm"] == meta["final_eval"]["marker_error_median_mm"]
-    assert (out / "best_model.zip").is_file()
+    assert (out / "best_model.zip").is_file() and load_agent(out / "best_model.zip").softfinger["algo"] == "sac"
     # Only the newest checkpoint is kept, with its replay buffer.
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
         "rl_model_300_steps.zip", "rl_model_replay_buffer_300_steps.pkl"]
-    # Save / load gives the same action.
+    # The saved model is the one evaluated: reloaded, it measures the same on the same seeds.
     model = load_agent(out)
-    env = gym.make("SoftFingerReach-v0", obs_mode="state")
-    obs, _ = env.reset(seed=5)
-    trained = json.loads((out / "model.json").read_text())
-    a1, _ = model.predict(obs, deterministic=True)
-    from stable_baselines3 import SAC
-
-    a2, _ = SAC.load(model_zip, device="cpu").predict(obs, deterministic=True)
-    np.testing.assert_array_equal(a1, a2)
-    # The final evaluation is what run_episodes measures on the held-out seeds.
-    again = summarize(run_episodes(model, "SoftFingerReach-v0", {"obs_mode": "state", "randomize": False},
-                                   seeds=range(*trained["eval_seeds"]), env=None))
-    assert again["marker_error_median_mm"] == pytest.approx(meta["final_eval"]["marker_error_median_mm"])
-    env.close()
+    again = summarize(run_episodes(model, "SoftFingerReach-v0", model.softfinger["env_kwargs"],
+                                   seeds=range(*meta["eval_seeds"]), env_wrapper=model.softfinger["env_wrapper"]))
+    assert again["marker_error_median_mm"] == pytest.approx(meta["final_eval"]["marker_error_median_mm"], abs=1e-9)
     # A finished run started again says so and changes nothing.
     stamp = (out / "model.zip").stat().st_mtime_ns
     said.clear()
@@ -126,23 +116,48 @@ def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
     # Another configuration in the same folder is refused, naming what differs.
     with pytest.raises(ValueError, match="different run.*n_timesteps"):
         train_agent(out, "sac", progress_bar=False, say=said.append, **{**RUN, "n_timesteps": 400})
-    # An interrupted run (here: the final files and the last checkpoint lost) resumes
-    # from the newest checkpoint left and reaches the same number of steps.
-    for name in ("model.zip", "model.json"):
-        (out / name).unlink()
-    for p in (out / "checkpoints").iterdir():
-        p.unlink()
-    from agents.training import save_checkpoint
 
-    half = SAC.load(out / "best_model.zip", device="cpu")
-    half.num_timesteps = 150
-    save_checkpoint(half, out / "checkpoints")
+
+class _Interrupt:
+    """on_eval that stops the process (as Ctrl-C would) at the `nth` evaluation of step `at`."""
+
+    def __init__(self, at: int, nth: int = 1) -> None:
+        self.at, self.left = at, nth
+
+    def __call__(self, row: dict) -> None:
+        if row["timesteps"] == self.at:
+            self.left -= 1
+            if self.left == 0:
+                raise KeyboardInterrupt
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_from_its_checkpoint_with_its_replay_buffer(tmp_path):
+    out = tmp_path / "run"
+    said: list[str] = []
+    # Stopped at the evaluation of step 150: the newest checkpoint is step 100's.
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=_Interrupt(150), **RUN)
+    assert not (out / "model.json").exists()
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "rl_model_100_steps.zip", "rl_model_replay_buffer_100_steps.pkl"]
+    # Stopped again in the final evaluation (the second of step 300), after the last checkpoint.
+    said.clear()
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=_Interrupt(300, nth=2), **RUN)
+    assert not (out / "model.json").exists()
+    assert any("resuming from rl_model_100_steps.zip" in s for s in said)
+    assert any("replay buffer of 100 transitions restored" in s for s in said), said
+    # The third start has nothing left to train: it evaluates and finishes.
     said.clear()
     train_agent(out, "sac", progress_bar=False, say=said.append, **RUN)
-    assert any("resuming from rl_model_150_steps.zip" in s for s in said)
-    assert json.loads((out / "model.json").read_text())["timesteps"] == 300
-    wall = [float(line.split(",")[1]) for line in (out / "eval.csv").read_text().splitlines()[1:]]
-    assert len(wall) == 2 and wall[1] > wall[0] > 0  # the clock carries over the resume
+    assert any("resuming from rl_model_300_steps.zip" in s for s in said)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["timesteps"] == 300
+    lines = (out / "eval.csv").read_text().splitlines()[1:]
+    assert [float(line.split(",")[0]) for line in lines] == [150.0, 300.0]
+    wall = [float(line.split(",")[1]) for line in lines]
+    assert wall[1] > wall[0] > 0  # the training clock carries over the resumes
 
 
 def test_a_wall_clock_budget_stops_training(tmp_path):

@@ -27,6 +27,7 @@ def test_the_shipped_sac_reaches_on_fresh_seeds_through_the_sensor():
     model = load_agent("sac-reach-perception")
     kw = {k: v for k, v in model.softfinger["env_kwargs"].items()}
     # Seeds no training or benchmark uses; a reduced form of its target (95 %, median <= 1 mm on 100).
-    s = summarize(run_episodes(model, "SoftFingerReach-v0", kw, seeds=range(300_000, 300_010)))
+    s = summarize(run_episodes(model, "SoftFingerReach-v0", kw, seeds=range(300_000, 300_010),
+                               env_wrapper=model.softfinger.get("env_wrapper")))
     assert s["success_rate"] >= 0.8 and s["marker_error_median_mm"] <= 1.5, s
     assert s["perception_error_mean_mm"] > 0  # it saw the CNN's markers, not the truth

@@ -35,8 +35,14 @@ def test_actions_step_the_commands_and_the_observation_holds_them():
 def test_the_wrapped_env_passes_gymnasiums_checker_and_builds_from_rl_zoo3s_spec():
     env = make_env("SoftFingerReach-v0", {"obs_mode": "state"}, {"agents.wrappers.RelativePressure": {"max_step": 0.05}})
     assert isinstance(env, RelativePressure) and env.max_step == 0.05
-    with pytest.warns(UserWarning, match="different from the unwrapped"):  # the checker notes the wrapper
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
+    # The only note is that a wrapper is checked: no space, dtype or API warning.
+    assert [str(w.message) for w in caught if "different from the unwrapped" not in str(w.message)] == []
+    assert any("different from the unwrapped" in str(w.message) for w in caught)
     env.close()
     assert wrapper_from_spec(None) is None
     with pytest.raises(ValueError, match="cannot be imported"):

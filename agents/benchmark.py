@@ -41,6 +41,11 @@ TRACK_TRAJECTORIES = ("circle", "sweep")
 # (best of 0-6 on 5 circle and 5 sweep episodes, seeds 0-4, true markers: 0.51 and 0.63 mm RMS;
 # `python benchmarks/lookahead.py --episodes 5`, benchmarks/results/lookahead.json).
 LOOKAHEAD_STEPS = 3.0
+# The closed loop on moving targets: Reach's default (gain 0.4, settling-gated) integrates
+# the lag of a moving finger and tracks worse (true markers, circle / sweep RMS 1.01 / 1.34
+# mm against 0.51 / 0.63 mm at gain 0.15 ungated, 5 episodes each, look-ahead 3), and the
+# gate alone, which a moving target keeps shut, 1.22 / 1.49 mm (10 episodes).
+TRACK_LOOP = {"gain": 0.15, "moving_mm": None}
 
 
 @dataclass(frozen=True)
@@ -81,11 +86,13 @@ def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
     from .scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
     from .training import load_agent
 
-    lookahead = LOOKAHEAD_STEPS if env_id.startswith("SoftFingerTrack") else 0.0
+    track = env_id.startswith("SoftFingerTrack")
+    lookahead = LOOKAHEAD_STEPS if track else 0.0
     if spec.kind == "open_loop":
         return OpenLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead)
     if spec.kind == "closed_loop":
-        return ClosedLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead)
+        kw = dict(TRACK_LOOP) if track else {}
+        return ClosedLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead, **kw)
     if spec.kind == "sb3":
         return load_agent(spec.path)  # type: ignore[arg-type]
     raise ValueError(f"controller kind must be open_loop, closed_loop or sb3, got {spec.kind!r}")

@@ -156,10 +156,12 @@ def _eval_agent(args: argparse.Namespace) -> int:
         from agents.scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
 
         table = SteadyStateTable.cached(args.table)
-        from agents.benchmark import LOOKAHEAD_STEPS
+        from agents.benchmark import LOOKAHEAD_STEPS, TRACK_LOOP
 
-        look = LOOKAHEAD_STEPS if args.env.startswith("SoftFingerTrack") else 0.0
-        policy = (OpenLoopController(table, look) if args.agent == "open-loop" else ClosedLoopController(table, lookahead_steps=look))
+        track = args.env.startswith("SoftFingerTrack")
+        look = LOOKAHEAD_STEPS if track else 0.0
+        policy = (OpenLoopController(table, look) if args.agent == "open-loop" else
+                  ClosedLoopController(table, lookahead_steps=look, **(TRACK_LOOP if track else {})))
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
     else:
         from agents.training import load_agent

@@ -17,7 +17,7 @@
 
 `predict` takes one observation (a dict of 1-D arrays) or a batch (a vector env's dict
 of (n, ...) arrays) and returns actions of the same batch shape. The controllers hold
-no per-episode state themselves: it travels in `state` (an (n, 13) array), as an
+no per-episode state themselves: it travels in `state` (an (n, 22) array), as a
 recurrent SB3 policy's does.
 
 The controllers command a net bend u in [-1, 1]^2 (x = (right - left) / P_max,
@@ -134,9 +134,9 @@ class SteadyStateTable:
 
 # The controller's memory, one row per environment: the feedforward command (2; NaN
 # before the first step), the integral's offset to it (2), the previous target (9; NaN
-# before the first step).
-_U, _D, _PREV = slice(0, 2), slice(2, 4), slice(4, 13)
-STATE_SIZE = 13
+# before the first step), the previous observed markers (9; NaN before the first step).
+_U, _D, _PREV, _PREV_M = slice(0, 2), slice(2, 4), slice(4, 13), slice(13, 22)
+STATE_SIZE = 22
 
 
 def _batch(obs: dict[str, np.ndarray], key: str) -> np.ndarray:
@@ -164,6 +164,7 @@ class OpenLoopController:
         state = np.zeros((n, STATE_SIZE))
         state[:, _U] = np.nan
         state[:, _PREV] = np.nan
+        state[:, _PREV_M] = np.nan
         return state
 
     def predict(self, obs: dict[str, np.ndarray], state: np.ndarray | None = None,
@@ -211,6 +212,15 @@ class ClosedLoopController(OpenLoopController):
     d += gain * w * J(u)^+ (target - markers) every step, command = map^-1(target) + d
     (clipped to the command square, the integral with it: no wind-up).
 
+    `moving_mm` (None: off) integrates mostly once the finger has settled: the step is
+    weighed by 1 / (1 + (s / moving_mm)^2), s the observed markers' change since the
+    previous step (norm over the three, mm). Integrating the error of a finger still on
+    its way overshoots, and a finger slowed by a payload is on its way for long: with
+    the gate the loop takes a gain of 0.4 where without it 0.3 already diverged under
+    20 g (measured on 30 episodes, true markers: 100 % vs 0 %; the ungated 0.15 that
+    stays stable reached 53 %). Default 0.66 mm a step = 20 mm/s at 30 Hz, chosen on
+    seeds 0-29 among 5, 10, 20 and 50 mm/s.
+
     `lookahead_steps` aims the feedforward at where a moving target will be (see
     `OpenLoopController`); the integral then removes what the map gets wrong.
 
@@ -223,15 +233,18 @@ class ClosedLoopController(OpenLoopController):
 
     uses_sensor = True
 
-    def __init__(self, table: SteadyStateTable, gain: float = 0.15, trust_mm: float | None = None,
-                 lookahead_steps: float = 0.0) -> None:
+    def __init__(self, table: SteadyStateTable, gain: float = 0.4, trust_mm: float | None = None,
+                 lookahead_steps: float = 0.0, moving_mm: float | None = 0.66) -> None:
         super().__init__(table, lookahead_steps)
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
         if trust_mm is not None and not (np.isfinite(trust_mm) and trust_mm > 0):
             raise ValueError(f"trust_mm must be a finite number > 0 or None, got {trust_mm!r}")
+        if moving_mm is not None and not (np.isfinite(moving_mm) and moving_mm > 0):
+            raise ValueError(f"moving_mm must be a finite number > 0 or None, got {moving_mm!r}")
         self.gain = gain
         self.trust_mm = trust_mm
+        self.moving_mm = moving_mm
 
     def weight(self, obs: dict[str, np.ndarray], i: int = 0) -> float:
         """The weight w of this step's correction (1 without `trust_mm` or an uncertainty entry)."""
@@ -240,9 +253,18 @@ class ClosedLoopController(OpenLoopController):
         s = float(_batch(obs, "uncertainty")[i, -1]) * MARKER_SCALE_MM
         return self.trust_mm**2 / (self.trust_mm**2 + s**2)
 
+    def settle_weight(self, markers: np.ndarray, previous: np.ndarray) -> float:
+        """The gate 1 / (1 + (s / moving_mm)^2) of markers (9,) after `previous` (9,; NaN: none yet)."""
+        if self.moving_mm is None or not np.all(np.isfinite(previous)) or not np.all(np.isfinite(markers)):
+            return 1.0
+        s = float(np.linalg.norm(markers - previous)) * MARKER_SCALE_MM
+        return 1.0 / (1.0 + (s / self.moving_mm) ** 2)
+
     def _feedback(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray) -> None:
-        error = _batch(obs, "target")[i] - _batch(obs, "markers")[i]
-        w = self.weight(obs, i)
+        markers = _batch(obs, "markers")[i]
+        error = _batch(obs, "target")[i] - markers
+        w = self.weight(obs, i) * self.settle_weight(markers, row[_PREV_M])
+        row[_PREV_M] = markers
         if not (np.all(np.isfinite(error)) and np.isfinite(w)):
             return
         u = np.clip(row[_U] + row[_D], -1.0, 1.0)

@@ -1,6 +1,7 @@
 """Choose the scripted controllers' look-ahead on moving targets: RMS tip error on
 SoftFingerTrack-v0 circles (true markers, nominal finger) against the look-ahead in
-control steps, on seeds 0-9 (the benchmark uses 100,000+).
+control steps, on seeds 0-9 (the benchmark uses 100,000+), the closed loop at the
+benchmark's Track settings (TRACK_LOOP).
 
     python benchmarks/lookahead.py --out benchmarks/results/lookahead.json
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from agents.benchmark import TRACK_LOOP
 from agents.evaluation import run_episodes, summarize
 from agents.scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
 from perception.files import atomic_write_json
@@ -25,7 +27,7 @@ def main() -> None:
     table = SteadyStateTable.cached(args.table)
     out: dict[str, dict[str, float]] = {}
     for name, make in (("open loop", lambda k: OpenLoopController(table, lookahead_steps=k)),
-                       ("closed loop (true markers)", lambda k: ClosedLoopController(table, lookahead_steps=k))):
+                       ("closed loop (true markers)", lambda k: ClosedLoopController(table, lookahead_steps=k, **TRACK_LOOP))):
         out[name] = {}
         for k in args.steps:
             for traj in ("circle", "sweep"):

@@ -73,7 +73,7 @@ def test_predict_is_sb3s_interface_batched_and_reset_by_episode_start(table):
     batch = {"target": np.stack(targets).astype(np.float32), "markers": np.stack(markers).astype(np.float32)}
     actions, state = ctrl.predict(batch)
     actions2, state2 = ctrl.predict(batch, state)
-    assert actions.shape == (3, 4) and state.shape == (3, 13)
+    assert actions.shape == (3, 4) and state.shape == (3, 22)
     for i in range(3):  # row i of the batch is what one env alone gets
         one = {k: v[i] for k, v in batch.items()}
         a, s = ctrl.predict(one)
@@ -99,7 +99,33 @@ def test_look_ahead_follows_a_moving_target_closer(table):
 
     rms = {}
     for k in (0.0, 3.0):
-        s = summarize(run_episodes(ClosedLoopController(table, lookahead_steps=k), "SoftFingerTrack-v0",
+        s = summarize(run_episodes(ClosedLoopController(table, gain=0.15, moving_mm=None, lookahead_steps=k), "SoftFingerTrack-v0",
                                    {"obs_mode": "state", "trajectory": "circle"}, seeds=[0]))
         rms[k] = s["tip_rms_mm"]
     assert rms[3.0] < 0.5 * rms[0.0], rms
+
+
+def test_the_settling_gate_keeps_a_fast_integral_stable_under_a_payload(table):
+    ctrl = ClosedLoopController(table)
+    assert ctrl.settle_weight(np.zeros(9), np.full(9, np.nan)) == 1.0  # no previous frame yet
+    step = np.zeros(9)
+    step[8] = 0.0066  # the tip moved 0.66 mm (units of 100 mm): the gate halves the step
+    assert ctrl.settle_weight(step, np.zeros(9)) == pytest.approx(0.5)
+    assert ClosedLoopController(table, moving_mm=None).settle_weight(step, np.zeros(9)) == 1.0
+    errors = {}
+    for name, c in (("gated", ctrl), ("ungated", ClosedLoopController(table, moving_mm=None))):
+        env = gym.make("SoftFingerReach-v0", obs_mode="state", tip_payload_g=20.0)
+        errs = []
+        for seed in (0, 1, 2):
+            obs, _ = env.reset(seed=seed)
+            state = None
+            for _ in range(91):
+                action, state = c.predict(obs, state)
+                obs, _, _, _, info = env.step(action)
+            errs.append(info["marker_error_mm"])
+        env.close()
+        errors[name] = errs
+    assert max(errors["gated"]) < 2.0, errors
+    assert max(errors["ungated"]) > 5.0, errors  # the same gain without the gate overshoots
+    with pytest.raises(ValueError, match="moving_mm"):
+        ClosedLoopController(table, moving_mm=0.0)

@@ -76,23 +76,33 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
     for name, path in named.items():
         _, meta = resolve_agent(path)
         kw = {k: v for k, v in meta["env_kwargs"].items() if k != "randomize"}
-        budget = f"{meta['algo'].upper()}, {meta['timesteps']} steps, {meta['wall_s'] / 60:.0f} min"
+        budget = (f"{meta['algo'].upper()}, {meta['timesteps']} steps, {meta['wall_s'] / 60:.0f} min"
+                  if meta.get("wall_s") is not None else f"{meta['algo'].upper()}, an unfinished run's model")
         specs.append(ControllerSpec(name, "sb3", kw, path=path, env_wrapper=meta.get("env_wrapper"),
                                     note=f"{kw.get('obs_mode', 'perception')} obs; {budget}"))
     return specs
 
 
-def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
-    from .scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
-    from .training import load_agent
+def scripted_controller(kind: str, table: Any, env_id: str) -> Any:
+    """The benchmark's scripted controller of `kind` ("open_loop", "closed_loop") for a
+    task: look-ahead and the Track loop settings on moving targets."""
+    from .scripted import ClosedLoopController, OpenLoopController
 
     track = env_id.startswith("SoftFingerTrack")
     lookahead = LOOKAHEAD_STEPS if track else 0.0
-    if spec.kind == "open_loop":
-        return OpenLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead)
-    if spec.kind == "closed_loop":
-        kw = dict(TRACK_LOOP) if track else {}
-        return ClosedLoopController(SteadyStateTable.load(table_path), lookahead_steps=lookahead, **kw)
+    if kind == "open_loop":
+        return OpenLoopController(table, lookahead_steps=lookahead)
+    if kind == "closed_loop":
+        return ClosedLoopController(table, lookahead_steps=lookahead, **(TRACK_LOOP if track else {}))
+    raise ValueError(f"scripted controller kind must be open_loop or closed_loop, got {kind!r}")
+
+
+def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
+    from .scripted import SteadyStateTable
+    from .training import load_agent
+
+    if spec.kind in ("open_loop", "closed_loop"):
+        return scripted_controller(spec.kind, SteadyStateTable.load(table_path), env_id)
     if spec.kind == "sb3":
         return load_agent(spec.path)  # type: ignore[arg-type]
     raise ValueError(f"controller kind must be open_loop, closed_loop or sb3, got {spec.kind!r}")
@@ -106,8 +116,6 @@ def _cell(job: dict[str, Any]) -> dict[str, Any]:
     spec = ControllerSpec(**job["spec"])
     policy = _build(spec, job["table"], job["env_id"])
     kw = {**spec.env_kwargs, **job["condition_kwargs"], **job.get("task_kwargs", {})}
-    if kw.get("obs_mode", "perception") == "perception":
-        kw["perception_threads"] = 1
     records = run_episodes(policy, job["env_id"], kw, seeds=range(job["seed_from"], job["seed_from"] + job["episodes"]),
                            record_paths=job.get("record_paths", False), env_wrapper=spec.env_wrapper)
     out: dict[str, Any] = {"summary": summarize(records)}

@@ -153,15 +153,10 @@ def _eval_agent(args: argparse.Namespace) -> int:
     if args.condition not in CONDITIONS:
         raise ValueError(f"--condition must be one of {list(CONDITIONS)}, got {args.condition!r}")
     if args.agent in SCRIPTED:
-        from agents.scripted import ClosedLoopController, OpenLoopController, SteadyStateTable
+        from agents.benchmark import scripted_controller
+        from agents.scripted import SteadyStateTable
 
-        table = SteadyStateTable.cached(args.table)
-        from agents.benchmark import LOOKAHEAD_STEPS, TRACK_LOOP
-
-        track = args.env.startswith("SoftFingerTrack")
-        look = LOOKAHEAD_STEPS if track else 0.0
-        policy = (OpenLoopController(table, look) if args.agent == "open-loop" else
-                  ClosedLoopController(table, lookahead_steps=look, **(TRACK_LOOP if track else {})))
+        policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env)
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
     else:
         from agents.training import load_agent

@@ -50,7 +50,7 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         if shape != want:
             raise ValueError(f"obs[{key!r}] has shape {shape} after SB3's transpose; the CNN reads {want}")
         others = [k for k in sorted(observation_space.spaces) if k != key]
-        other_dim = sum(int(torch.tensor(observation_space[k].shape).prod()) for k in others)
+        other_dim = sum(gym.spaces.flatdim(observation_space[k]) for k in others)
         hidden = model.net.config.hidden if include_features else 0
         super().__init__(observation_space, features_dim=9 + 4 + hidden + other_dim)
         self.key, self.others = key, others
@@ -92,7 +92,7 @@ class MarkerErrorExtractor(BaseFeaturesExtractor):
             raise ValueError("MarkerErrorExtractor needs a Dict observation with 'target' and 'markers' "
                              f"(obs_mode 'state' or 'perception'), got {observation_space!r}")
         keys = sorted(observation_space.spaces)
-        dim = sum(int(torch.tensor(observation_space[k].shape).prod()) for k in keys)
+        dim = sum(gym.spaces.flatdim(observation_space[k]) for k in keys)
         super().__init__(observation_space, features_dim=dim + observation_space["target"].shape[0])
         self.keys, self.error_gain = keys, float(error_gain)
 

@@ -180,8 +180,10 @@ class OpenLoopController:
         actions = np.zeros((n, 4), np.float32)
         for i in range(n):
             prev = state[i, _PREV]
-            aim = target[i] + self.lookahead_steps * (target[i] - prev) if np.all(np.isfinite(prev)) else target[i]
-            state[i, _U] = self.table.invert(aim, u0=state[i, _U])
+            held = np.array_equal(target[i], prev) and np.all(np.isfinite(state[i, _U]))
+            if not held:  # a held target keeps its inverse: Reach inverts once an episode
+                aim = target[i] + self.lookahead_steps * (target[i] - prev) if np.all(np.isfinite(prev)) else target[i]
+                state[i, _U] = self.table.invert(aim, u0=state[i, _U])
             self._feedback(obs, i, state[i])
             state[i, _PREV] = target[i]
             u = np.clip(state[i, _U] + state[i, _D], -1.0, 1.0)

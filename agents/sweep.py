@@ -28,7 +28,7 @@ import numpy as np
 
 from perception.files import atomic_write_json
 
-from .training import _read_eval_csv, resolve_config
+from .training import _read_eval_csv, config_diff, resolve_config
 
 
 def _trial_name(point: Mapping[str, Any], seed: int) -> str:
@@ -122,9 +122,7 @@ def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFin
     for c in configs:  # a finished trial counts only if it is this sweep's trial
         run_json = Path(c["out"]) / "run.json"
         if run_json.is_file():
-            old = json.loads(run_json.read_text())
-            now = json.loads(json.dumps(resolve_config(algo, env_id, **c["kwargs"])))
-            diff = {k: (old.get(k), now.get(k)) for k in sorted(set(old) | set(now)) if old.get(k) != now.get(k)}
+            diff = config_diff(json.loads(run_json.read_text()), resolve_config(algo, env_id, **c["kwargs"]))
             if diff:
                 raise ValueError(f"{c['out']} holds another run (was vs now: {diff}); choose another --out")
     pending = [c for c in configs if not (Path(c["out"]) / "model.json").is_file()]

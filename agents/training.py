@@ -41,6 +41,8 @@ import yaml
 
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
 from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
 
 ALGOS = ("sac", "td3", "ppo")
@@ -201,7 +203,7 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
         from .vec_env import make_perceived_sb3_vec
 
         return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=seed,
-                                      perception_model=kwargs.get("perception_model", "loop-A"),
+                                      perception_model=kwargs.get("perception_model", DEFAULT_PERCEPTION_MODEL),
                                       perception_threads=1, env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
         return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
@@ -232,7 +234,6 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
 
     import softfinger_env  # noqa: F401
 
-    eval_kwargs = {**cfg["env_kwargs"], "perception_threads": 1} if cfg["env_kwargs"].get("obs_mode", "perception") == "perception" else dict(cfg["env_kwargs"])
     seeds = range(TRAINING_EVAL_SEEDS_FROM, TRAINING_EVAL_SEEDS_FROM + cfg["eval_episodes"])
 
     class HeldOutEval(BaseCallback):
@@ -245,7 +246,6 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
             super().__init__()
             self.t0 = time.perf_counter()
             self.eval_s = 0.0  # time spent evaluating: not training time
-            self.last: dict[str, Any] | None = None
             self.rows = _read_eval_csv(out / "eval.csv")
             self.best = max(((r["success_rate"], -r["marker_error_median_mm"]) for r in self.rows), default=None)
             self.next_eval = (int(self.rows[-1]["timesteps"]) if self.rows else 0) + cfg["eval_freq"]
@@ -257,7 +257,7 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.next_eval:
                 self.evaluate()
-                self.next_eval += cfg["eval_freq"] * max(1, (self.num_timesteps - self.next_eval) // cfg["eval_freq"] + 1)
+                self.next_eval = _next_multiple(self.num_timesteps, cfg["eval_freq"])
             if cfg["max_wall_s"] is not None and self.wall_s() >= cfg["max_wall_s"]:
                 say(f"wall-clock budget of {cfg['max_wall_s']:.0f} s reached at {self.num_timesteps} steps")
                 return False
@@ -271,9 +271,9 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
             wall = self.wall_s()
             t = time.perf_counter()
             if self.env is None:
-                self.env = make_env(cfg["env_id"], eval_kwargs, cfg.get("env_wrapper"))
+                self.env = make_env(cfg["env_id"], cfg["env_kwargs"], cfg.get("env_wrapper"))
             records = run_episodes(self.model, cfg["env_id"], seeds=seeds, env=self.env)
-            s = self.last = summarize(records)
+            s = summarize(records)
             self.eval_s += time.perf_counter() - t
             row = {"timesteps": float(self.num_timesteps), "wall_s": round(wall, 1), "success_rate": s["success_rate"],
                    "marker_error_median_mm": s["marker_error_median_mm"], "marker_error_mean_mm": s["marker_error_mean_mm"],
@@ -308,7 +308,7 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
         multiple of `checkpoint_freq` steps (the buffer then holds every transition)."""
 
         def _on_training_start(self) -> None:
-            self.next = (self.num_timesteps // cfg["checkpoint_freq"] + 1) * cfg["checkpoint_freq"]
+            self.next = _next_multiple(self.num_timesteps, cfg["checkpoint_freq"])
 
         def _on_step(self) -> bool:
             return True
@@ -317,9 +317,20 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
             # At a rollout's end SB3 has stored its transitions (on_step comes before that).
             if self.num_timesteps >= self.next:
                 save_checkpoint(self.model, out / "checkpoints")
-                self.next = (self.num_timesteps // cfg["checkpoint_freq"] + 1) * cfg["checkpoint_freq"]
+                self.next = _next_multiple(self.num_timesteps, cfg["checkpoint_freq"])
 
     return [AtomicCheckpoint(), HeldOutEval()]
+
+
+def _next_multiple(steps: int, every: int) -> int:
+    """The first multiple of `every` after `steps`."""
+    return (steps // every + 1) * every
+
+
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Keys whose values differ between two run configurations (JSON forms; a missing key is None)."""
+    old, new = json.loads(json.dumps(old)), json.loads(json.dumps(new))
+    return {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
 
 
 def save_checkpoint(model: Any, folder: Path) -> Path:
@@ -347,12 +358,10 @@ def _save_model(model: Any, path: Path) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def _latest_checkpoint(out: Path, say: Callable[[str], None] = print) -> tuple[Path, Path | None, int] | None:
+def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] = print) -> tuple[Path, Path | None, int] | None:
     """The newest checkpoint (zip, replay buffer or None, steps). An off-policy run's
     checkpoint counts only with its buffer (save_checkpoint writes it first)."""
     folder = out / "checkpoints"
-    run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
-    off_policy = run.get("algo", "sac") in ("sac", "td3")
     found = []
     for p in folder.glob("rl_model_*_steps.zip"):
         m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", p.name)
@@ -379,8 +388,7 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     cfg = resolve_config(algo, env_id, **config)
     run_json = out / "run.json"
     if run_json.is_file():
-        old, now = json.loads(run_json.read_text()), json.loads(json.dumps(cfg))
-        diff = {k: (old.get(k), now.get(k)) for k in sorted(set(old) | set(now)) if old.get(k) != now.get(k)}
+        diff = config_diff(json.loads(run_json.read_text()), cfg)
         if diff:
             raise ValueError(f"{out} holds a different run (was vs now: {diff}); choose another --out")
     if (out / "model.json").is_file() and (out / "model.zip").is_file():
@@ -391,7 +399,7 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     if threads:
         torch.set_num_threads(threads)
     cls = _algo_class(algo)
-    latest = _latest_checkpoint(out, say)
+    latest = _latest_checkpoint(out, algo in ("sac", "td3"), say)
     steps = latest[2] if latest is not None else 0
     # A resumed run draws new episodes: its env and its sampling are seeded past the steps done.
     env = make_train_env(cfg, seed_offset=steps)

@@ -212,13 +212,11 @@ def test_the_ray_sweep_runs_two_trials_locally_and_skips_them_when_done(tmp_path
         assert run["hyperparams"]["gamma"] == r["point"]["gamma"]
         assert [e["timesteps"] for e in r["evals"]] == [60.0, 120.0]
     assert plot_sweep(results, tmp_path / "sw" / "p.png").stat().st_size > 1000
-    # Started again, nothing is trained: every trial's run is finished.
-    import time
-
-    t = time.perf_counter()
+    # Started again, nothing is trained: every trial's run is finished and left as it was.
+    stamps = {r["name"]: (tmp_path / "sw" / "runs" / r["name"] / "model.zip").stat().st_mtime_ns for r in results}
     assert [r["final_eval"] for r in sweep(tmp_path / "sw", grid={"gamma": [0.5, 0.9]}, seeds=[0], base=base)] == \
         [r["final_eval"] for r in results]
-    assert time.perf_counter() - t < 5.0
+    assert stamps == {n: (tmp_path / "sw" / "runs" / n / "model.zip").stat().st_mtime_ns for n in stamps}
     with pytest.raises(ValueError, match="gamma"):
         trials({"gamma": "0.9"}, [0])
     with pytest.raises(ValueError, match="'learning_rat' is not a SAC keyword"):

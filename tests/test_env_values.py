@@ -215,22 +215,23 @@ def test_success_counts_the_mean_of_all_three_markers_not_the_tip_alone():
     assert info["is_success"] is True
 
 
-def _orange(frame: np.ndarray) -> np.ndarray:
-    r, g, b = (frame[..., k].astype(int) for k in range(3))
-    return (r > 180) & (g > 60) & (g < 190) & (b < 80)
+def _exact(frame: np.ndarray, rgba) -> np.ndarray:
+    """Pixels of exactly a curve's colour (the core of its anti-aliased line), legend excluded."""
+    from softfinger_env.envs.overlay import rgb255
 
-
-def _cyan(frame: np.ndarray) -> np.ndarray:
-    r, g, b = (frame[..., k].astype(int) for k in range(3))
-    return (r < 130) & (g > 150) & (b > 150)
+    hit = np.all(frame == np.array(rgb255(rgba), np.uint8), axis=2)
+    hit[:130, 440:] = False  # the legend's swatches
+    return hit
 
 
 def test_rgb_array_frame_shows_target_and_true_curves_and_the_embedded_inset():
-    env = gym.make("SoftFingerReach-v0", obs_mode="state", render_mode="rgb_array", render_size=(640, 480))
+    from softfinger_env.envs.overlay import TARGET_RGBA, TRUE_RGBA
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", render_mode="rgb_array")
     assert env.unwrapped.render_mode == "rgb_array"
     env.reset(seed=4)
     frame = env.render()
-    assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8
+    assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8  # the default render_size
     # Inset: the CNN view at its own size, in the top-left corner, and only there.
     cnn = env.unwrapped.sim.render_embedded_cnn()
     np.testing.assert_array_equal(frame[:115, :224], cnn)
@@ -239,21 +240,21 @@ def test_rgb_array_frame_shows_target_and_true_curves_and_the_embedded_inset():
     small.reset(seed=4)
     np.testing.assert_array_equal(small.render()[:, :], np.asarray(cnn[:100, :200]))  # cropped to the frame
     small.close()
-    # The bent target (orange) and the straight finger's true curve (cyan) both show, apart.
-    orange, cyan = _orange(frame), _cyan(frame)
-    orange[:115, :224] = cyan[:115, :224] = False  # not the inset
-    assert orange.sum() > 200 and cyan.sum() > 200, (orange.sum(), cyan.sum())
+    # The bent target (orange) and the straight finger's true curve (blue) both show, apart.
+    orange, blue = _exact(frame, TARGET_RGBA), _exact(frame, TRUE_RGBA)
+    orange[:115, :224] = blue[:115, :224] = False  # not the inset
+    assert orange.sum() > 100 and blue.sum() > 100, (orange.sum(), blue.sum())
     ys_o, xs_o = np.nonzero(orange)
-    ys_c, xs_c = np.nonzero(cyan)
+    ys_c, xs_c = np.nonzero(blue)
     assert np.hypot(xs_o.mean() - xs_c.mean(), ys_o.mean() - ys_c.mean()) > 20
-    # Reaching the target puts the true curve under the (thicker) target curve.
+    # Reaching the target puts the (thicker) true curve over the target's.
     action = _action_for(env.unwrapped.target.pressure_kpa)
     for _ in range(60):
         env.step(action)
     reached = env.render()
-    hidden = _cyan(reached)
+    hidden = _exact(reached, TARGET_RGBA)
     hidden[:115, :224] = False
-    assert hidden.sum() < 0.2 * cyan.sum()
+    assert hidden.sum() < 0.2 * orange.sum(), (hidden.sum(), orange.sum())
     env.close()
     plain = gym.make("SoftFingerReach-v0", obs_mode="state")
     plain.reset(seed=0)
@@ -427,7 +428,7 @@ def test_a_default_env_behaves_as_its_documented_defaults():
     assert (u.ctrl_cost_weight, u.success_threshold_mm, u.tip_payload_g, u.stiffness_scale, u.reward_scale_mm) == (
         0.0, 2.0, 0.0, 1.0, 10.0)
     assert (u.obs_mode, u.render_mode, u.render_size, u.push, u.frame_skip, u.metadata["render_fps"]) == (
-        "perception", None, (480, 480), None, 33, 30)
+        "perception", None, (640, 480), None, 33, 30)
     assert Path(u._perceiver.path).name == "loop-A.pt" and u._perceiver.num_threads == 1
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.ones(4, np.float32))

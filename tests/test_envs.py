@@ -124,12 +124,12 @@ def test_every_reach_target_is_reachable_by_its_own_pressures():
     env.close()
 
 
-@pytest.mark.parametrize("trajectory", ["sweep", "circle", "random_walk"])
+@pytest.mark.parametrize("trajectory", ["sweep", "star", "circle", "random_walk"])
 def test_track_targets_move_and_replaying_their_pressures_tracks_them_exactly(trajectory):
     env = gym.make("SoftFingerTrack-v0", trajectory=trajectory)
     env.reset(seed=2)
     u = env.unwrapped
-    path = u._moving.path
+    path = u.path
     starts, errors = [], []
     for _ in range(90):
         p = path(u.sim.time_s)
@@ -296,7 +296,7 @@ def test_human_rendering_without_a_display_fails_clearly(monkeypatch):
     env.reset(seed=0)
     env.step(np.zeros(4, np.float32))
     frames = env.render()
-    assert isinstance(frames, list) and len(frames) == 2 and frames[0].shape == (480, 480, 3)
+    assert isinstance(frames, list) and len(frames) == 2 and frames[0].shape == (480, 640, 3)
     env.close()
 
 
@@ -377,3 +377,22 @@ def test_diverging_physics_ends_the_episode_without_nan_and_reset_recovers(mode,
     obs, _, terminated, _, info = env.step(np.zeros(4, np.float32))
     assert not terminated and not info["physics_diverged"] and all(np.all(np.isfinite(v)) for v in obs.values())
     env.close()
+
+
+def test_star_goes_out_to_the_four_directions_then_the_diagonals():
+    from softfinger_env.sim.paths import StarPath
+
+    path = StarPath(np.random.default_rng(0), 100.0)
+    peaks = [path((2 * k + 1) * path.leg_s) for k in range(8)]  # the top of each leg
+    a = path.amplitude
+    # up, right, down, left: one chamber at the amplitude; then two adjacent ones at a / sqrt(2)
+    np.testing.assert_allclose(peaks[0], [100 * a, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(peaks[1], [0, 0, 0, 100 * a], atol=1e-9)
+    np.testing.assert_allclose(peaks[2], [0, 100 * a, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(peaks[3], [0, 0, 100 * a, 0], atol=1e-9)
+    d = 100 * a / np.sqrt(2)
+    np.testing.assert_allclose(peaks[4], [d, 0, 0, d], atol=1e-9)  # up-right
+    np.testing.assert_allclose(peaks[6], [0, d, d, 0], atol=1e-9)  # down-left
+    assert [path.leg((2 * k + 1) * path.leg_s) for k in (0, 5)] == ["up", "down-right"]
+    np.testing.assert_allclose(path(2 * path.leg_s * 3), 0.0, atol=1e-9)  # back at rest between legs
+    assert 0.6 <= a <= 1.0

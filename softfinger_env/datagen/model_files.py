@@ -1,6 +1,6 @@
 """Write the shipped model folder of the default finger, ``softfinger_env/models/softfinger/``:
-``finger.xml``, ``scene.xml`` (which includes it) and ``softfinger.png``, the picture in
-the folder's README. A test fails when the XML drifts from the generator. Regenerate
+``finger.xml``, ``scene.xml`` (which includes it), ``stage_grid.png`` (the stage's grid
+texture) and ``softfinger.png``, the picture in the folder's README. A test fails when the XML drifts from the generator. Regenerate
 after a change to the model:
 
     python -m softfinger_env.datagen.model_files
@@ -15,14 +15,15 @@ import numpy as np
 from perception.files import atomic_write_bytes, atomic_write_text, encode_png
 
 from ..sim.config import FingerConfig
-from ..sim.mjcf import FINGER_FILE, MODEL_DIR, build_finger_xml, build_scene_xml
+from ..sim.mjcf import FINGER_FILE, MODEL_DIR, STAGE_TEXTURE_FILE, build_finger_xml, build_scene_xml, stage_grid_png
 
 
 def write_model_files(directory: Path = MODEL_DIR, config: FingerConfig | None = None) -> list[Path]:
-    """Write finger.xml and scene.xml of `config` (default: the paper's finger) to `directory`."""
+    """Write finger.xml, scene.xml and the stage's texture of `config` (default: the paper's finger) to `directory`."""
     return [
         atomic_write_text(Path(directory) / FINGER_FILE, build_finger_xml(config) + "\n"),
         atomic_write_text(Path(directory) / "scene.xml", build_scene_xml(config) + "\n"),
+        atomic_write_bytes(Path(directory) / STAGE_TEXTURE_FILE, stage_grid_png()),
     ]
 
 
@@ -39,7 +40,7 @@ def write_model_picture(directory: Path = MODEL_DIR, config: FingerConfig | None
         for pressure in PICTURE_POSES_KPA:
             sim.reset(seed=0)
             sim.settle_at(np.array(pressure), SETTLE_S)
-            tiles.append(sim.render_overview(320, 320))
+            tiles.append(sim.render_overview(400, 300))
     return atomic_write_bytes(Path(directory) / "softfinger.png", encode_png(np.concatenate(tiles, axis=1)))
 
 

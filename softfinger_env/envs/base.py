@@ -17,7 +17,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from perception.curve import bezier_curve
 from perception.labels import MARKER_SCALE_MM
 from perception.preprocess import MethodB
 
@@ -26,6 +25,7 @@ from ..sim.finger import FingerSim, GroundTruth
 from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
 from ..sim.randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
+from .overlay import draw_legend, draw_polyline, outside_curves
 
 
 
@@ -268,8 +268,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `push` | None | `Push(force_n=(fx, fy), start_s, duration_s)`: lateral force at the tip, N, base frame |
     | `lighting` | `"common"` | `"dark"`, `"a_bit_dark"`, `"common"`, `"bright"`, `"random"` (seeded per episode), or a LightingConfig |
     | `camera_noise_std` | 0.0 | Gaussian sensor noise, 8-bit grey levels |
-    | `render_mode` | None | `"rgb_array"`: outside view with target (orange) and true (cyan) curves, embedded inset; `"human"`: MuJoCo viewer (needs a display) |
-    | `render_size` | (480, 480) | width, height of the rgb_array frame |
+    | `render_mode` | None | `"rgb_array"`: outside view on a 10 mm grid with target (orange), true (blue) and perceived (magenta) curves, legend, embedded inset (`render_outside`); `"human"`: MuJoCo viewer (needs a display) |
+    | `render_size` | (640, 480) | width, height of the rgb_array frame (at most 640x480) |
     | `perception_model` | `"loop-A"` | `"perception"` mode's CNN: a shipped name (`"loop-A"`, trained on the states the environments visit; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
     | `perception_threads` | 1 | torch threads for that CNN's forward pass, set for each forward and restored after it; 0 leaves torch's setting. One thread because environments usually run several to a machine (vector envs, one per worker): torch's default of a thread per core in every worker oversubscribes the cores, and its spinning threads then slow each forward many times over; a single frame gains little from a second thread |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
@@ -293,7 +293,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         lighting: str | LightingConfig = "common",
         camera_noise_std: float = 0.0,
         render_mode: str | None = None,
-        render_size: tuple[int, int] = (480, 480),
+        render_size: tuple[int, int] = (640, 480),
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
         perception_threads: int = 1,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
@@ -516,18 +516,29 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         return None
 
     def _composite_frame(self) -> np.ndarray:
-        """Outside view with the target (orange) and true (cyan) Bezier curves, embedded view inset."""
-        assert self.target is not None
         w, h = self.render_size
-        target_pts = np.concatenate([np.zeros((1, 3)), self.target.markers_mm])
-        frame = self.sim.render_overview(w, h, curves=[
-            (bezier_curve(target_pts, 24), (1.0, 0.55, 0.0, 1.0), 0.0012),
-            (bezier_curve(self.sim.markers_mm(), 24), (0.0, 0.9, 1.0, 1.0), 0.0009),
-        ])
-        # At native size: the off-screen buffer (640x480) never leaves room to enlarge it.
-        inset = self.sim.render_embedded_cnn()
-        ih, iw = min(inset.shape[0], h), min(inset.shape[1], w)
-        frame[:ih, :iw] = inset[:ih, :iw]
+        return self.render_outside(w, h, inset=True)
+
+    def render_outside(self, width: int = 640, height: int = 480, inset: bool = True, legend: bool = True) -> np.ndarray:
+        """The outside view (`render_mode="rgb_array"`'s frame): the finger on a stage with a
+        10 mm grid, seen three-quarter from between the right and down bending planes, with
+        the target (orange), true (blue) and, in the perceived mode, perceived (magenta)
+        Bezier curves; `inset` puts the CNN's view of the embedded camera in the top
+        left corner, `legend` names the curves (frames of 400x240 and more).
+        (height, width, 3) uint8."""
+        self._check_open("render_outside")
+        if self.target is None:
+            raise RuntimeError("call reset() before rendering")
+        curves = outside_curves(self)
+        frame = self.sim.render_overview(width, height)
+        for _, pts, rgba, line_px in curves:
+            draw_polyline(frame, self.sim.overview_pixels(pts, width, height), rgba, line_px)
+        if inset:
+            view = self.sim.render_embedded_cnn()
+            ih, iw = min(view.shape[0], height), min(view.shape[1], width)
+            frame[:ih, :iw] = view[:ih, :iw]
+        if legend and width >= 400 and height >= 240:  # no room for it in a thumbnail
+            draw_legend(frame, [(label, rgba) for label, _, rgba, _ in curves] + [("grid: 10 mm", None)])
         return frame
 
     def _render_human(self) -> None:

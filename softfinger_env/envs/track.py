@@ -6,13 +6,14 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..sim.paths import CirclePath, PressurePath, RandomWalkPath, SweepPath
+from ..sim.paths import CirclePath, PressurePath, RandomWalkPath, StarPath, SweepPath
 from .base import SoftFingerEnv
 from .targets import MovingTarget, Target
 
 # Track's scripted trajectories: name -> path factory (episode RNG, P_max in kPa).
 TRAJECTORIES: dict[str, Callable[[np.random.Generator, float], PressurePath]] = {
     "sweep": SweepPath,
+    "star": StarPath,
     "circle": CirclePath,
     "random_walk": RandomWalkPath,
 }
@@ -30,6 +31,7 @@ class SoftFingerTrackEnv(SoftFingerEnv):
     | trajectory | motion |
     |------------|--------|
     | `"sweep"` | out to up, down, left and right in turn and back to rest, 2.5 s each, amplitude 50-100 % of P_max |
+    | `"star"` | out to the four directions, then the four diagonals, and back, 1.25 s each, amplitude 60-100 % of P_max |
     | `"circle"` | the tip circles the rest axis, 4 s a turn, either way, net command 30-80 % of P_max, ramped in over 1 s |
     | `"random_walk"` | a slow random walk of the net command inside [-1, 1]^2 |
 
@@ -45,11 +47,11 @@ class SoftFingerTrackEnv(SoftFingerEnv):
 
     | keyword | default | meaning |
     |---------|---------|---------|
-    | `trajectory` | `"sweep"` | `"sweep"`, `"circle"` or `"random_walk"` |
+    | `trajectory` | `"sweep"` | `"sweep"`, `"star"`, `"circle"` or `"random_walk"` |
 
     ## Version history
 
-    - v0: first version.
+    - v0: first version; `"star"` added in 0.5.0 (the other trajectories unchanged).
     """
 
     def __init__(self, trajectory: str = "sweep", **kwargs: Any) -> None:
@@ -67,3 +69,10 @@ class SoftFingerTrackEnv(SoftFingerEnv):
     def _advance_target(self) -> Target:
         assert self._moving is not None
         return self._moving.advance(self.frame_skip)
+
+    @property
+    def path(self) -> PressurePath:
+        """The episode's pressure path (after reset): `path(t)` kPa at time t s."""
+        if self._moving is None:
+            raise RuntimeError("call reset() first: the path is drawn from the episode's seed")
+        return self._moving.path

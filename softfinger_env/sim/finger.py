@@ -23,7 +23,7 @@ from .config import CHAMBERS, FingerConfig, LightingConfig
 from .derived import DerivedParameters, derive
 from .frames import nearest_direction
 from .mjcf import LABEL_VIEWS as _LABEL_VIEW_AXES, compile_scene, label_calibration
-from .rendering import EMBEDDED_GROUPS, LABEL_GROUPS, LightingState, OffscreenRenderer, scene_option
+from .rendering import EMBEDDED_GROUPS, LABEL_GROUPS, OVERVIEW_GROUPS, LightingState, OffscreenRenderer, scene_option
 
 LabelView = Literal["side", "front"]
 LABEL_VIEWS: tuple[str, ...] = tuple(_LABEL_VIEW_AXES)
@@ -94,7 +94,7 @@ class FingerSim:
         }
         self._light = {
             name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, name)
-            for name in ("led", "label_light_side", "label_light_front")
+            for name in ("led", "label_light_side", "label_light_front", "stage_key", "stage_fill")
         }
         self._k0 = m.jnt_stiffness.copy()
         self._c0 = m.dof_damping.copy()
@@ -106,6 +106,7 @@ class FingerSim:
         self._renderer: OffscreenRenderer | None = None
         self._opt_embedded = scene_option(EMBEDDED_GROUPS)
         self._opt_label = scene_option(LABEL_GROUPS)
+        self._opt_overview = scene_option(OVERVIEW_GROUPS)
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
         self.lighting = LightingState.resolve(self.config.lighting, None)
@@ -140,7 +141,7 @@ class FingerSim:
         # MuJoCo structs pickle; GL contexts do not and are recreated on demand.
         state = self.__dict__.copy()
         state["_renderer"] = None
-        for key in ("_opt_embedded", "_opt_label"):
+        for key in ("_opt_embedded", "_opt_label", "_opt_overview"):
             state.pop(key)
         return state
 
@@ -148,6 +149,7 @@ class FingerSim:
         self.__dict__.update(state)
         self._opt_embedded = scene_option(EMBEDDED_GROUPS)
         self._opt_label = scene_option(LABEL_GROUPS)
+        self._opt_overview = scene_option(OVERVIEW_GROUPS)
 
     # ------------------------------------------------------------------ actuation
     @property
@@ -383,12 +385,14 @@ class FingerSim:
             self._renderer = OffscreenRenderer(self.model)
         return self._renderer
 
-    def _set_lights(self, embedded: bool) -> None:
+    def _set_lights(self, camera: Literal["embedded", "label", "overview"]) -> None:
+        """Each camera sees by its own lights: the LED inside, the label views' outside
+        lights, the stage lights for the overview."""
         m, L = self.model, self._light
-        m.light_active[L["led"]] = embedded
-        m.light_active[L["label_light_side"]] = not embedded
-        m.light_active[L["label_light_front"]] = not embedded
-        if embedded:
+        m.light_active[L["led"]] = camera == "embedded"
+        m.light_active[L["label_light_side"]] = m.light_active[L["label_light_front"]] = camera == "label"
+        m.light_active[L["stage_key"]] = m.light_active[L["stage_fill"]] = camera == "overview"
+        if camera == "embedded":
             m.light_diffuse[L["led"]] = self.lighting.led_rgb
             m.light_ambient[L["led"]] = self.lighting.ambient_rgb
 
@@ -404,14 +408,14 @@ class FingerSim:
         cam = self.config.embedded_camera
         w = cam.width_px if width is None else width
         h = cam.height_px if height is None else height
-        self._set_lights(embedded=True)
+        self._set_lights("embedded")
         return self._add_noise(self.renderer.render(self.data, self._cam["embedded"], self._opt_embedded, w, h))
 
     def render_embedded_cnn(self) -> np.ndarray:
         """The CNN's input view (115x224x3 by default): the paper's centred crop of the
         640x480 image, scaled, rendered directly at that size through a narrower lens."""
         w, h = self.config.embedded_camera.cnn_input_px
-        self._set_lights(embedded=True)
+        self._set_lights("embedded")
         return self._add_noise(self.renderer.render(self.data, self._cam["embedded_cnn"], self._opt_embedded, w, h))
 
     def render_label(self, view: LabelView = "side") -> np.ndarray:
@@ -419,7 +423,7 @@ class FingerSim:
         if view not in LABEL_VIEWS:
             raise ValueError(f"label view must be one of {LABEL_VIEWS}, got {view!r}")
         lab = self.config.label_camera
-        self._set_lights(embedded=False)
+        self._set_lights("label")
         return self.renderer.render(self.data, self._cam[f"label_{view}"], self._opt_label, lab.width_px, lab.height_px)
 
     def render_labels(self) -> dict[str, np.ndarray]:
@@ -443,10 +447,12 @@ class FingerSim:
         height: int = 480,
         curves: Sequence[tuple[np.ndarray, tuple[float, float, float, float], float]] = (),
     ) -> np.ndarray:
-        """An outside view of the finger (translucent wall, marker dots) for humans, with
-        optional polylines drawn in: (points (n, 3) in base-frame mm, rgba, width in m)."""
-        self._set_lights(embedded=False)
-        scene = self.renderer.update(self.data, self._cam["overview"], self._opt_label)
+        """An outside view of the finger for humans: the coloured chamber through the
+        translucent wall, the marker dots, on a stage with a 10 mm grid; with optional
+        polylines drawn into the scene: (points (n, 3) in base-frame mm, rgba, width in m).
+        (`overview_pixels` projects points for lines drawn over the image instead.)"""
+        self._set_lights("overview")
+        scene = self.renderer.update(self.data, self._cam["overview"], self._opt_overview)
         for points_mm, rgba, width_m in curves:
             pts = self.base_to_world(points_mm)
             colour = np.asarray(rgba, np.float32)
@@ -458,6 +464,17 @@ class FingerSim:
                 mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width_m, a, b)
                 scene.ngeom += 1
         return self.renderer.draw(width, height)
+
+    def overview_pixels(self, points_mm: np.ndarray, width: int, height: int) -> np.ndarray:
+        """Pixel coordinates (n, 2: column, row) in a `render_overview(width, height)` frame
+        of base-frame points (n, 3) mm: the overview camera's pinhole projection."""
+        cam = self._cam["overview"]
+        d = self.data
+        rel = self.base_to_world(np.atleast_2d(points_mm)) - d.cam_xpos[cam]
+        local = rel @ d.cam_xmat[cam].reshape(3, 3)  # camera frame: x right, y up, looking along -z
+        f = 0.5 * height / math.tan(math.radians(float(self.model.cam_fovy[cam])) / 2)
+        depth = np.maximum(-local[:, 2], 1e-9)
+        return np.stack([0.5 * width + f * local[:, 0] / depth, 0.5 * height - f * local[:, 1] / depth], axis=1)
 
 
 __all__ = ["FingerSim", "GroundTruth", "LABEL_VIEWS", "MAX_TIP_PAYLOAD_G", "SETTLE_S", "STIFFNESS_SCALE_RANGE", "SettleError"]

@@ -11,7 +11,9 @@ what it could see:
 
 - group 1: the coloured inner wall and the tip cap -- the embedded camera's view;
 - group 2: the translucent outer wall and the mount -- the label cameras' view;
-- group 3: the marker dots on the backbone -- the label cameras' view.
+- group 3: the marker dots on the backbone -- the label cameras' view;
+- group 5: the stage (floor and two back walls with a 10 mm grid) -- the overview
+  camera's only; no sensor ever sees it.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from .frames import base_quat, quat_to_mat
 GROUP_INNER = 1
 GROUP_OUTER = 2
 GROUP_MARKERS = 3
+GROUP_STAGE = 5
 
 # Colours of the three regions, chosen so one channel relation names each
 # (paper §2, §4.3): red R highest; blue B highest; yellow R and G high, B low.
@@ -174,17 +177,57 @@ def build_scene_xml(config: FingerConfig | None = None) -> str:
 
 def compile_scene(config: FingerConfig | None = None) -> mujoco.MjModel:
     """The scene of `config` as a MuJoCo model, without writing any file."""
-    assets = {FINGER_FILE: build_finger_xml(config).encode()}
+    assets = {FINGER_FILE: build_finger_xml(config).encode(), STAGE_TEXTURE_FILE: stage_grid_png()}
     return mujoco.MjModel.from_xml_string(build_scene_xml(config), assets=assets)
+
+
+# The stage the overview camera shows: a floor beyond the tip and two walls behind the
+# finger, 10 mm grid (darker every 50 mm), so bends read against a scale. For humans
+# only (group 5, drawn by no sensor's camera, no contact, no mass). Distances in the
+# base frame (mm): the straight finger ends at 100 mm plus the 2.5 mm cap; a full bend
+# swings the tip ~75 mm sideways, so walls at 110 mm and the floor at 125 mm clear it.
+STAGE_TEXTURE_FILE = "stage_grid.png"
+STAGE_TILE_MM = 50.0  # one texture tile: five 10 mm cells
+STAGE_WALL_MM = 110.0
+STAGE_FLOOR_MM = 125.0
+STAGE_TOP_MM = -90.0  # the walls rise this far behind the base (towards the mount)
+STAGE_FRONT_MM = 300.0  # the floor and walls reach this far towards the camera
+
+
+def stage_grid_png(px_per_mm: int = 5) -> bytes:
+    """One tile of the stage's grid as PNG: light paper, a line every 10 mm, a bold one every 50 mm."""
+    import cv2
+
+    n = int(STAGE_TILE_MM * px_per_mm)
+    tile = np.full((n, n, 3), 236, np.uint8)
+    step = 10 * px_per_mm
+    for k in range(step, n, step):
+        tile[k - 1:k + 1, :] = tile[:, k - 1:k + 1] = 196
+    for edge in (slice(0, 2), slice(n - 2, n)):
+        tile[edge, :] = tile[:, edge] = 150
+    ok, png = cv2.imencode(".png", tile)  # grey: the channel order does not matter
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the stage texture as PNG")
+    return png.tobytes()
 
 
 def _build_scene(cfg: FingerConfig) -> ET.Element:
     lab = cfg.label_camera
     root = ET.Element("mujoco", model="softfinger scene")
     _sub(root, "include", file=FINGER_FILE)
+    asset = _sub(root, "asset")
+    _sub(asset, "texture", name="stage_grid", type="2d", file=STAGE_TEXTURE_FILE)
+    # texuniform: texrepeat counts tiles per metre, so a tile is STAGE_TILE_MM on every plane.
+    reps = 1000.0 / STAGE_TILE_MM
+    _sub(asset, "material", name="stage_grid", texture="stage_grid", texuniform="true", texrepeat=(reps, reps),
+         specular=0.0, shininess=0.0, reflectance=0.0)
     world = _sub(root, "worldbody")
     base_w = np.asarray(BASE_WORLD_POS_M)
     rot = quat_to_mat(base_quat(cfg.base_orientation))
+
+    def world_of(p_base_mm: tuple[float, float, float]) -> np.ndarray:
+        return base_w + rot @ (np.asarray(p_base_mm, dtype=float) * 1e-3)
+
     c, d = lab.centre_arclength_mm * 1e-3, LABEL_CAMERA_DISTANCE_M
     # Outside light for the label cameras (the LED inside is off for them and vice versa),
     # shining along each view's line of sight; directions and positions are the base
@@ -194,13 +237,44 @@ def _build_scene(cfg: FingerConfig) -> ET.Element:
         _sub(world, "light", name=f"label_light_{name}", type="directional", pos=base_w + rot @ np.array(pos_b),
              dir=rot @ np.array(dir_b), castshadow="false", diffuse=(0.6, 0.6, 0.6), ambient=ambient,
              specular=(0, 0, 0))
-    # Overview: from the front-right, slightly above, at the middle of the workspace.
-    centre = base_w + rot @ np.array([0.0, 0.0, 0.05])
-    eye = centre + np.array([0.2, -0.2, 0.08])
+
+    # The stage: planes face the finger (local z = their normal, towards it); xyaxes keep
+    # the grid's lines along the base frame's axes.
+    w, f, top = STAGE_WALL_MM, STAGE_FLOOR_MM, STAGE_TOP_MM
+    ex, ey, ez = rot[:, 0], rot[:, 1], rot[:, 2]
+    half_z, mid_z = (f - top) / 2, (f + top) / 2
+    # Laterally from the walls to STAGE_FRONT_MM on the camera's side, past the frame's edges.
+    half_l, mid_l = (STAGE_FRONT_MM + w) / 2, (STAGE_FRONT_MM - w) / 2
+    for name, centre_mm, xaxis, yaxis, size_mm in (
+        ("stage_floor", (mid_l, mid_l, f), ex, -ey, (half_l, half_l)),
+        ("stage_wall_x", (-w, mid_l, mid_z), ey, ez, (half_l, half_z)),
+        ("stage_wall_y", (mid_l, -w, mid_z), ez, ex, (half_z, half_l)),
+    ):
+        _sub(world, "geom", name=name, type="plane", pos=world_of(centre_mm), xyaxes=(*xaxis, *yaxis),
+             size=(size_mm[0] * 1e-3, size_mm[1] * 1e-3, 0.01), material="stage_grid", group=str(GROUP_STAGE),
+             contype="0", conaffinity="0")
+
+    # Overview: a three-quarter view from between the right and down bending planes,
+    # 25 degrees above the lateral plane (towards the base), aimed at the middle of the
+    # workspace, so that a bend in any of the four directions and the diagonals reads
+    # as a distinct shape; the workspace (~150 mm tall) fills a 640x480 frame.
+    centre = world_of((0.0, 0.0, 40.0))
+    elev, azim, dist = math.radians(25.0), math.radians(45.0), 0.42
+    eye = centre + rot @ (dist * np.array([math.cos(elev) * math.cos(azim), math.cos(elev) * math.sin(azim),
+                                           -math.sin(elev)]))
     fwd = (centre - eye) / np.linalg.norm(centre - eye)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    up = -ez  # the base's side is up in the picture: the finger hangs from the top
+    right = np.cross(fwd, up)
     right /= np.linalg.norm(right)
-    _sub(world, "camera", name="overview", pos=eye, xyaxes=(*right, *np.cross(right, fwd)), fovy=50)
+    _sub(world, "camera", name="overview", pos=eye, xyaxes=(*right, *np.cross(right, fwd)), fovy=26)
+    # The overview's own lights (off for every sensor camera; FingerSim turns them on
+    # only for the overview): a key light from above the camera and a dimmer fill.
+    for name, from_b, diffuse, ambient in (("stage_key", (1.0, 0.3, -1.2), 0.75, 0.25),
+                                           ("stage_fill", (-0.2, 1.0, -0.4), 0.3, 0.0)):
+        dir_w = -(rot @ np.asarray(from_b))
+        _sub(world, "light", name=name, type="directional", pos=world_of((0.0, 0.0, -100.0)),
+             dir=dir_w / np.linalg.norm(dir_w), castshadow="false", diffuse=(diffuse,) * 3,
+             ambient=(ambient,) * 3, specular=(0.15, 0.15, 0.15), active="false")
     ET.indent(root, space="  ")
     return root
 

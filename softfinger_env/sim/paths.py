@@ -83,6 +83,31 @@ class SweepPath:
         return net_to_chambers(self.amplitude * level * self.NETS[k], self.max_kpa)
 
 
+class StarPath:
+    """Out to each of the eight directions and back to rest, in turn: the four chamber
+    directions (up, right, down, left), then the diagonals (up-right, down-right,
+    down-left, up-left, two chambers at once); `leg_s` out, `leg_s` back, amplitude 60-100 %
+    of P_max drawn from `rng` (a diagonal is the unit direction times it, 71 % per chamber)."""
+
+    _D = math.sqrt(0.5)
+    NETS = tuple(np.array(v) for v in ((0.0, -1.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0),
+                                       (_D, -_D), (_D, _D), (-_D, _D), (-_D, -_D)))
+    NAMES = ("up", "right", "down", "left", "up-right", "down-right", "down-left", "up-left")
+
+    def __init__(self, rng: np.random.Generator, max_kpa: float, leg_s: float = 0.625) -> None:
+        self.amplitude = float(rng.uniform(0.6, 1.0))
+        self.max_kpa, self.leg_s = max_kpa, leg_s
+
+    def leg(self, t: float) -> str:
+        """The direction the path is out to (or coming back from) at time t."""
+        return self.NAMES[int(t // (2 * self.leg_s)) % len(self.NETS)]
+
+    def __call__(self, t: float) -> np.ndarray:
+        k = int(t // (2 * self.leg_s)) % len(self.NETS)
+        level = rise_and_fall((t % (2 * self.leg_s)) / self.leg_s)
+        return net_to_chambers(self.amplitude * level * self.NETS[k], self.max_kpa)
+
+
 class CirclePath:
     """The tip circles the rest axis: the net command turns at a constant rate (one turn
     per `period_s`, either way), amplitude 30-80 % of P_max, ramped in over `ramp_s`."""

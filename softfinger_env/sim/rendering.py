@@ -17,7 +17,7 @@ import numpy as np
 
 from .config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
 from .gl import GL_PACKAGES_HINT, context_class
-from .mjcf import GROUP_INNER, GROUP_MARKERS, GROUP_OUTER
+from .mjcf import GROUP_INNER, GROUP_MARKERS, GROUP_OUTER, GROUP_STAGE
 
 # Endoscope LED (diffuse) and light reaching the lumen from outside through the
 # silicone (ambient, 0-1 of full scale), per level of paper Fig. 10(a)/11. Reason,
@@ -99,6 +99,8 @@ def scene_option(groups: tuple[int, ...]) -> mujoco.MjvOption:
 
 EMBEDDED_GROUPS = (GROUP_INNER,)
 LABEL_GROUPS = (GROUP_OUTER, GROUP_MARKERS)
+# The overview shows the coloured chamber through the translucent wall, on the stage.
+OVERVIEW_GROUPS = (GROUP_INNER, GROUP_OUTER, GROUP_MARKERS, GROUP_STAGE)
 
 
 _contexts_made = 0

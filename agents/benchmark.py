@@ -21,7 +21,6 @@ benchmark resumes and a finished one says so.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import io
 import json
 import multiprocessing as mp
 import os
@@ -31,7 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+from perception.files import atomic_write_json, atomic_write_text, save_figure
 
 from .evaluation import BENCHMARK_SEEDS_FROM, CONDITIONS, run_episodes, summarize
 
@@ -232,13 +231,7 @@ def _tables(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], c
 
 
 def _save(fig: Any, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path)
 
 
 def _plot_success(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], conditions: Sequence[str],

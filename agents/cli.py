@@ -1,5 +1,6 @@
 """The `softfinger` command line: one entry point for the project's jobs.
 
+    softfinger demo                                   # the main job: tracking video with the sensor in the loop
     softfinger contact-sheet --out out/contact_sheet
     softfinger collect --out data/default [--n-samples 2200] [--lighting common] [--seed 0]
     softfinger train-perception --data data/default --method B --out runs/default-B [--labels ground_truth]
@@ -17,10 +18,32 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import platform
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
+
+# Where --out goes when it is not given: a new folder per run, never an existing one.
+RUNS_DIR = Path("runs")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from agents.demo import DemoConfig, run_demo
+
+    controller = {"sac": "sac-reach-perception"}.get(args.controller, args.controller)
+    cfg = DemoConfig(controller=controller, weights=args.weights, segments=tuple(args.segments), seconds=args.seconds,
+                     seed=args.seed, gif_seconds=0.0 if args.no_gif else 8.0, table=args.table)
+    already = (Path(args.out) / "summary.json").is_file()
+    result = run_demo(args.out, cfg, progress=not args.no_progress)
+    if already:
+        print(f"{args.out}: this demo is already complete; nothing to do")
+    print((Path(args.out) / "summary.md").read_text())
+    for key, path in result.files.items():
+        print(f"{key:>13}: {path}")
+    print(f"took {result.summary['wall_s']:.0f} s")
+    return 0
 
 
 def _contact_sheet(args: argparse.Namespace) -> int:
@@ -77,6 +100,12 @@ def _eval(args: argparse.Namespace) -> int:
             model = BendingPerception.load(w)
             out[w] = evaluate(model, frames=frames, seed=args.seed, lighting=args.lighting)
             out[w]["latency"] = latency(model, frames[0])
+        if args.out:
+            from agents.perception_eval import plot_marker_errors
+
+            png = plot_marker_errors(out, Path(args.out) / "marker_errors.png",
+                                     f"{args.n} fresh frames, {args.lighting} light, seeds {args.seed}+")
+            print(f"wrote {png}", file=sys.stderr)
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
@@ -168,13 +197,19 @@ def _eval_agent(args: argparse.Namespace) -> int:
     kw.update(CONDITIONS[args.condition])
     kw.update(_key_values(args.env_kwarg, "--env-kwarg"))
     wrapper = None if args.agent in SCRIPTED else policy.softfinger.get("env_wrapper")
-    records = run_episodes(policy, args.env, kw, seeds=held_out_seeds(args.episodes, args.seed_from), env_wrapper=wrapper)
+    from tqdm.auto import tqdm
+
+    seeds = tqdm(held_out_seeds(args.episodes, args.seed_from), unit="episode", desc=f"eval {args.agent}", leave=False)
+    records = run_episodes(policy, args.env, kw, seeds=seeds, env_wrapper=wrapper)
     out = {"agent": args.agent, "env_id": args.env, "condition": args.condition, "env_kwargs": kw,
            "seeds": [args.seed_from, args.seed_from + args.episodes], **summarize(records)}
     print(json.dumps(out, indent=2, default=str))
     if args.out:
-        print(f"wrote {atomic_write_json(Path(args.out) / 'eval_agent.json', json.loads(json.dumps(out, default=str)))}",
-              file=sys.stderr)
+        from agents.evaluation import plot_final_errors
+
+        png = plot_final_errors(records, Path(args.out) / "final_errors.png", f"{args.agent} on {args.env}, {args.condition}")
+        print(f"wrote {atomic_write_json(Path(args.out) / 'eval_agent.json', json.loads(json.dumps(out, default=str)))} "
+              f"and {png}", file=sys.stderr)
     return 0
 
 
@@ -211,19 +246,109 @@ def _benchmark(args: argparse.Namespace) -> int:
     print((Path(args.out) / "benchmark.md").read_text())
     return 0
 
+EXAMPLES: dict[str, str] = {
+    "demo": "softfinger demo --out runs/demo                  # closed loop on the perceived markers\n"
+            "  softfinger demo --controller sac --out runs/demo-sac",
+    "contact-sheet": "softfinger contact-sheet --out runs/contact-sheet",
+    "collect": "softfinger collect --out data/default --n 2200 --seed 0\n"
+               "  softfinger collect --out data/loop --mode loop --n 24000",
+    "train-perception": "softfinger train-perception --data data/default --method B --out runs/default-B",
+    "eval-perception": "softfinger eval-perception --weights loop-A default-B --n 600 --out runs/eval\n"
+                       "  softfinger eval-perception --rollouts --randomize --weights loop-A --out runs/eval-rollouts",
+    "export-onnx": "softfinger export-onnx --weights default-B --out default-B.onnx",
+    "import-recording": "softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json "
+                        "--out data/real",
+    "reproduce-weights": "softfinger reproduce-weights --models loop-A --out runs/reproduce-weights",
+    "train-agent": "softfinger train-agent --algo sac --out runs/sac --max-minutes 30\n"
+                   "  softfinger train-agent --recipe sac-reach-perception --out runs/sac-shipped",
+    "eval-agent": "softfinger eval-agent --agent sac-reach-perception --condition randomized --n 100 --out runs/eval-sac",
+    "sweep": "softfinger sweep --algo sac --grid 'gamma=[0.9, 0.99]' --seeds 0 1 --max-minutes 10 --out runs/sweep",
+    "benchmark": "softfinger benchmark --quick --out runs/benchmark-quick\n"
+                 "  softfinger benchmark --workers 2 --out runs/benchmark",
+}
+
+
+def _command(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
+    """A subcommand whose --help ends with an example."""
+    return sub.add_parser(name, help=help, description=help[:1].upper() + help[1:] + ".",
+                          epilog=f"example:\n  {EXAMPLES[name]}", formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def _out(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--out", default=None, help=f"{what} (default: a new folder runs/{p.prog.split()[-1]}-<date>-<time>)")
+
+
+def default_out(command: str, runs: Path | None = None) -> Path:
+    """A new folder under runs/ for a command's output: runs/<command>-<date>-<time>, with a
+    suffix if that exists already; never an existing folder."""
+    runs = RUNS_DIR if runs is None else runs
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path, k = runs / f"{command}-{stamp}", 1
+    while path.exists():
+        path, k = runs / f"{command}-{stamp}-{k}", k + 1
+    return path
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    import softfinger_env
+
+    out = {"python": platform.python_version(), "softfinger": softfinger_env.__version__}
+    for dist in ("mujoco", "gymnasium", "torch", "stable-baselines3", "numpy", "opencv-python-headless"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def record_command(args: argparse.Namespace, argv: Sequence[str]) -> Path | None:
+    """Write the run's full configuration (every option, defaults included, the command
+    line and the versions) beside its output: `<out>/command.json`, or `<file>.command.json`
+    for a command whose --out is a file. A resumed run appends its entry."""
+    from perception.files import atomic_write_json
+
+    out = getattr(args, "out", None)
+    if out is None:
+        return None
+    out = Path(out)
+    path = out.with_name(out.name + ".command.json") if args.command == "export-onnx" else out / "command.json"
+    entry = {"command": args.command, "argv": list(argv),
+             "options": {k: v for k, v in vars(args).items() if k not in ("func", "command")},
+             "started": datetime.datetime.now().isoformat(timespec="seconds"), "versions": _versions()}
+    runs = json.loads(path.read_text())["runs"] if path.is_file() else []
+    return atomic_write_json(path, {"runs": [*runs, json.loads(json.dumps(entry, default=str))]})
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="softfinger", description="The vision-sensed soft finger: simulate, perceive, control.")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("contact-sheet", help="embedded and label views of characteristic bends, as one PNG")
-    p.add_argument("--out", default="out/contact_sheet", help="output folder (default: %(default)s)")
+    p = _command(sub, "demo", help="the main job: target-curve tracking with the sensor in the loop, as MP4 + GIF")
+    _out(p, "folder for demo.mp4, demo.gif, frame.png, steps.csv and summary.md/json")
+    p.add_argument("--controller", default="closed-loop",
+                   help="closed-loop (default), open-loop, sac (the shipped sac-reach-perception), or an SB3 run "
+                        "folder / .zip")
+    p.add_argument("--weights", default="loop-A", help="the perception model in the loop (default: %(default)s)")
+    p.add_argument("--segments", nargs="+", default=["star", "circle"],
+                   help="Track trajectories, one episode each (default: star circle)")
+    p.add_argument("--seconds", type=float, default=None, help="length of each segment (default: the episode's 10 s)")
+    p.add_argument("--seed", type=int, default=0, help="the first segment's episode seed (default: %(default)s)")
+    p.add_argument("--table", default=None,
+                   help="scripted controllers: steady-state table cache (.npz, built if missing; default: in --out)")
+    p.add_argument("--no-gif", action="store_true", help="only the MP4")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_demo)
+
+    p = _command(sub, "contact-sheet", help="embedded and label views of characteristic bends, as one PNG")
+    _out(p, "folder for contact_sheet.png")
     p.set_defaults(func=_contact_sheet)
 
-    p = sub.add_parser("collect", help="record a perception dataset from the simulated finger (resumes if interrupted)")
-    p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--n-samples", type=int, default=2200)
+    p = _command(sub, "collect", help="record a perception dataset from the simulated finger (resumes if interrupted)")
+    _out(p, "dataset folder (run again with the same --out to resume)")
+    p.add_argument("--n", "--n-samples", dest="n_samples", type=int, default=2200, help="frames (default: %(default)s)")
     p.add_argument("--test-fraction", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
@@ -233,9 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "steps, walks, disturbances and every lighting level (default: %(default)s)")
     p.set_defaults(func=_collect)
 
-    p = sub.add_parser("train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")
+    p = _command(sub, "train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")
     p.add_argument("--data", required=True)
-    p.add_argument("--out", required=True, help="run folder: log.csv, loss_curves.png, last.pt, model.pt + model.json")
+    _out(p, "run folder: log.csv, loss_curves.png, last.pt, model.pt + model.json (the same --out resumes)")
     p.add_argument("--method", choices=["A", "B"], default="B")
     p.add_argument("--labels", choices=["label_images", "ground_truth"], default="label_images",
                    help="train on markers found in the label images (the paper's way) or on the simulator's ground truth")
@@ -249,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="method A: vary each training frame's light (channel gains, ambient offset, sensor noise)")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("eval-perception", help="accuracy and latency on freshly simulated frames (JSON)")
+    p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")
     p.add_argument("--weights", nargs="+", default=["loop-A", "default-A", "default-B"])
     p.add_argument("--n", type=int, default=600)
     p.add_argument("--seed", type=int, default=10_000)
@@ -259,28 +384,27 @@ def build_parser() -> argparse.ArgumentParser:
                         "the collection's bending processes; adds a heat map of tip error over the command square")
     p.add_argument("--episodes", type=int, default=10, help="--rollouts: episodes per rollout policy (default: %(default)s)")
     p.add_argument("--randomize", action="store_true", help="--rollouts: per-episode payload, stiffness, pushes and light")
-    p.add_argument("--out", default=None, help="folder for eval_perception.json (and heat maps with --rollouts)")
+    _out(p, "folder for eval_perception.json (and heat maps with --rollouts)")
     p.set_defaults(func=_eval)
 
-    p = sub.add_parser("export-onnx", help="export a perception CNN to ONNX")
-    p.add_argument("--weights", default="default-B")
-    p.add_argument("--out", required=True)
+    p = _command(sub, "export-onnx", help="export a perception CNN to ONNX")
+    p.add_argument("--weights", default="default-B", help="a shipped name, a model.pt or a run folder (default: %(default)s)")
+    p.add_argument("--out", default=None, help="the .onnx file (default: <weights>.onnx in a new folder under runs/)")
     p.set_defaults(func=_export)
 
-    p = sub.add_parser("import-recording", help="turn two videos or frame folders (embedded, outer camera) into a dataset")
+    p = _command(sub, "import-recording", help="turn two videos or frame folders (embedded, outer camera) into a dataset")
     p.add_argument("--embedded", required=True, help="video file or folder of frames from the embedded camera")
     p.add_argument("--outer", required=True, help="video file or folder of frames from the outer (label) camera")
     p.add_argument("--calibration", required=True, help="JSON: the outer camera's views (see perception/recordings.py)")
-    p.add_argument("--out", required=True)
+    _out(p, "dataset folder")
     p.add_argument("--test-fraction", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_import_recording)
 
     from agents.recipes import RECIPES
 
-    p = sub.add_parser("reproduce-weights", help="collect the datasets and train the shipped perception models (resumes)")
-    p.add_argument("--out", default="runs/reproduce-weights",
-                   help="folder for the datasets and the runs; nothing is written into the installed package (default: %(default)s)")
+    p = _command(sub, "reproduce-weights", help="collect the datasets and train the shipped perception models (resumes)")
+    _out(p, "folder for the datasets and the runs (the same --out resumes); nothing is written into the installed package")
     p.add_argument("--models", nargs="+", choices=list(RECIPES), default=list(RECIPES),
                    help="which shipped models to make (default: all; recipes in agents/recipes.py)")
     p.set_defaults(func=_reproduce)
@@ -288,8 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     from agents.training import ALGOS, OBS_MODES
 
     envs = ["SoftFingerReach-v0", "SoftFingerTrack-v0"]
-    p = sub.add_parser("train-agent", help="train an SB3 agent (SAC, TD3, PPO) with the shipped rl-zoo3 hyperparameters (resumes)")
-    p.add_argument("--out", required=True, help="run folder (see agents/training.py)")
+    p = _command(sub, "train-agent", help="train an SB3 agent (SAC, TD3, PPO) with the shipped rl-zoo3 hyperparameters (resumes)")
+    _out(p, "run folder (see agents/training.py; the same --out resumes)")
     from agents.recipes import AGENT_RECIPES
 
     p.add_argument("--recipe", choices=list(AGENT_RECIPES), default=None,
@@ -310,21 +434,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_agent)
 
-    p = sub.add_parser("eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")
+    p = _command(sub, "eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")
     p.add_argument("--agent", required=True,
                    help="a shipped policy (sac-reach-perception), a train-agent run folder or .zip, or open-loop / closed-loop")
     p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
     p.add_argument("--condition", default="nominal", help="one of agents.evaluation.CONDITIONS (default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed-from", type=int, default=100_000, help="first held-out seed (default: %(default)s)")
+    p.add_argument("--n", "--episodes", dest="episodes", type=int, default=100, help="episodes (default: %(default)s)")
+    p.add_argument("--seed", "--seed-from", dest="seed_from", type=int, default=100_000,
+                   help="first held-out seed (default: %(default)s)")
     p.add_argument("--obs-mode", choices=OBS_MODES, default=None, help="scripted controllers: what they observe")
     p.add_argument("--env-kwarg", nargs="*", metavar="KEY=VALUE", help="extra environment keyword (values read as YAML)")
     p.add_argument("--table", default=None, help="scripted: steady-state table cache (.npz, built if missing)")
-    p.add_argument("--out", default=None, help="folder for eval_agent.json")
+    _out(p, "folder for eval_agent.json and final_errors.png")
     p.set_defaults(func=_eval_agent)
 
-    p = sub.add_parser("sweep", help="seeds x hyperparameters x conditions through Ray Tune (pip install softfinger[cluster])")
-    p.add_argument("--out", required=True)
+    p = _command(sub, "sweep", help="seeds x hyperparameters x conditions through Ray Tune (pip install softfinger[cluster])")
+    _out(p, "sweep folder: one train-agent run per trial (the same --out resumes)")
     p.add_argument("--algo", choices=ALGOS, default="sac")
     p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
     p.add_argument("--grid", nargs="+", required=True, metavar="KEY=[V1, V2]",
@@ -341,10 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from agents.evaluation import CONDITIONS
 
-    p = sub.add_parser("benchmark", help="controllers x conditions on held-out seeds: Markdown table and plots (resumes)")
-    p.add_argument("--out", required=True)
+    p = _command(sub, "benchmark", help="controllers x conditions on held-out seeds: Markdown table and plots (resumes)")
+    _out(p, "folder for benchmark.md/json and plots (the same --out resumes)")
     p.add_argument("--quick", action="store_true", help="2 episodes a cell, two conditions: checks that it all runs")
-    p.add_argument("--episodes", type=int, default=100, help="Reach episodes a cell (Track: a tenth)")
+    p.add_argument("--n", "--episodes", dest="episodes", type=int, default=100, help="Reach episodes a cell (Track: a tenth)")
     p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), default=None, help="default: all")
     p.add_argument("--agent", nargs="*", metavar="NAME=PATH", help="also benchmark these trained agents")
     p.add_argument("--workers", type=int, default=1, help="cells run in this many processes")
@@ -354,19 +479,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run a command. A user error (missing folder, bad dataset, unknown model, a value
-    out of range) is one line on stderr and exit status 2; `--debug` shows the traceback."""
+    out of range) is one line on stderr and exit status 2; `--debug` shows the traceback.
+    Without --out, a command writes to a new folder under runs/ (and says which)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    created: Path | None = None
+    if hasattr(args, "out") and args.out is None:
+        folder = default_out(args.command)
+        args.out = str(folder / f"{Path(str(args.weights)).name}.onnx") if args.command == "export-onnx" else str(folder)
+        defaulted = True
+    else:
+        defaulted = False
     try:
-        return int(args.func(args))
+        out = Path(args.out) if getattr(args, "out", None) else None
+        if out is not None:
+            folder = out.parent if args.command == "export-onnx" else out
+            if not folder.exists():
+                created = folder
+            folder.mkdir(parents=True, exist_ok=True)
+            record_command(args, argv)
+        status = int(args.func(args))
+        if defaulted:
+            print(f"softfinger {args.command}: output in {args.out}", file=sys.stderr)
+        return status
     except KeyboardInterrupt:
-        print(f"softfinger {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        where = f" --out {args.out}" if getattr(args, "out", None) else ""
+        print(f"softfinger {args.command}: interrupted; run the same command{where} again to resume", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, OSError, KeyError) as exc:
+        _forget(created)
         if args.debug:
             raise
         print(f"softfinger {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _forget(created: Path | None) -> None:
+    """After a user error, remove the folder this command made if it holds nothing but its command.json."""
+    if created is not None and created.is_dir() and {p.name for p in created.iterdir()} <= {"command.json"}:
+        for p in created.iterdir():
+            p.unlink()
+        created.rmdir()
 
 
 if __name__ == "__main__":

@@ -179,3 +179,26 @@ def held_out_seeds(n: int, start: int = BENCHMARK_SEEDS_FROM) -> range:
     if n < 1:
         raise ValueError(f"the number of episodes must be >= 1, got {n!r}")
     return range(start, start + n)
+
+
+def plot_final_errors(records: list[dict[str, Any]], path: Any, title: str, threshold_mm: float = 2.0) -> Any:
+    """Histogram of the episodes' final marker errors (log scale) with the success threshold: PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from perception.files import save_figure
+
+    m = np.asarray([r["marker_error_mm"] for r in records], float)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+    lo = max(1e-3, float(np.nanmin(m)) / 1.5) if np.isfinite(m).any() else 1e-3
+    hi = max(threshold_mm * 2, float(np.nanmax(m)) * 1.5) if np.isfinite(m).any() else 10.0
+    ax.hist(m[np.isfinite(m)], bins=np.geomspace(lo, hi, 30), color="#3b7dd8")
+    ax.axvline(threshold_mm, color="#e07000", lw=2, label=f"success: <= {threshold_mm:g} mm")
+    ax.set_xscale("log")
+    ax.set_xlabel("final mean marker error (mm)")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"{title}: {np.mean([r['is_success'] for r in records]):.0%} success of {len(m)}", fontsize=10)
+    ax.legend(frameon=False)
+    return save_figure(fig, path, dpi=100)

@@ -81,8 +81,10 @@ def simulate_test_frames(
     """(images (N, 480, 640, 3), direction classes (N,), ground-truth markers (N, 3, 3) mm)."""
     cfg = replace(CollectConfig(), n_samples=n_samples, seed=seed, lighting=lighting, test_fraction=0.0,
                   frame_stride=frame_stride)
+    from tqdm.auto import tqdm
+
     images, dirs, markers = [], [], []
-    for s in simulate(cfg):
+    for s in tqdm(simulate(cfg), total=n_samples, unit="frame", desc="simulate test frames", leave=False):
         images.append(s.image)
         dirs.append(s.row["direction_index"])
         markers.append(row_markers(s.row, "gt"))
@@ -347,14 +349,12 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
 
 def plot_heatmap(result: dict[str, Any], path: Any, title: str = "") -> None:
     """The command-square heat map of `evaluate_rollouts` as a PNG."""
-    import io as _io
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from perception.files import atomic_write_bytes
+    from perception.files import save_figure
 
     h = result["heatmap"]
     grid = np.array([[np.nan if v is None else v for v in row] for row in h["tip_error_mean_mm"]], dtype=float)
@@ -370,8 +370,31 @@ def plot_heatmap(result: dict[str, Any], path: Any, title: str = "") -> None:
     ax.set_ylabel("net command y = (down - up) / P_max")
     ax.set_title(title or f"method {result['method']}: tip error (mm) over the command square", fontsize=9)
     fig.colorbar(im, ax=ax, label="tip marker error, mean (mm)")
-    fig.tight_layout()
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path, dpi=120)
+
+
+def plot_marker_errors(results: dict[str, dict[str, Any]], path: Any, title: str) -> Any:
+    """Bars of each model's mean (with p95 whiskers) marker error per marker: PNG.
+    `results` maps model names to `evaluate`'s output."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from perception.files import save_figure
+
+    names = list(results)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+    width = 0.8 / max(len(names), 1)
+    for k, name in enumerate(names):
+        labels = list(results[name]["per_marker_mean_mm"])
+        mean = [results[name]["per_marker_mean_mm"][m] for m in labels]
+        p95 = [results[name]["per_marker_p95_mm"][m] for m in labels]
+        x = np.arange(len(labels)) + (k - (len(names) - 1) / 2) * width
+        ax.bar(x, mean, width, label=name)
+        ax.errorbar(x, mean, yerr=[np.zeros(len(mean)), np.subtract(p95, mean)], fmt="none", ecolor="k", capsize=3, lw=1)
+    ax.set_xticks(np.arange(len(labels)), labels)
+    ax.set_ylabel("marker error (mm): mean, whisker to p95")
+    ax.set_title(title, fontsize=10)
+    ax.legend(frameon=False)
+    return save_figure(fig, path, dpi=100)

@@ -179,14 +179,12 @@ def run_results(folders: Sequence[str | os.PathLike[str]]) -> list[dict[str, Any
 def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], title: str = "") -> Path:
     """Held-out success rate and median final marker error against training wall-clock
     time, one line per trial."""
-    import io
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from perception.files import atomic_write_bytes
+    from perception.files import save_figure
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     colours = plt.cm.tab20(np.linspace(0, 1, 20))
@@ -206,8 +204,4 @@ def plot_sweep(results: Sequence[Mapping[str, Any]], path: str | os.PathLike[str
         a.grid(alpha=0.3)
     bx.legend(fontsize=7)
     fig.suptitle(title or "held-out evaluations against wall-clock time")
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return save_figure(fig, path)

@@ -50,6 +50,19 @@ def write_png(path: str | os.PathLike[str], image_rgb: np.ndarray) -> Path:
     return atomic_write_bytes(path, encode_png(image_rgb))
 
 
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """A matplotlib figure as PNG, laid out tight, written atomically; the figure is closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def read_png(path: str | os.PathLike[str]) -> np.ndarray | None:
     """An RGB image from a file, or None if it is missing or not an image."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)

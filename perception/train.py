@@ -26,7 +26,7 @@ import torch
 
 from .checkpoint import save_weights
 from .dataset import Dataset, load_dataset
-from .files import atomic_write_bytes, atomic_write_text
+from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS
 from .model import BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
@@ -192,11 +192,7 @@ def _plot(log_rows: list[dict[str, float]], path: Path) -> None:
     ax[1].set_xlabel("epoch")
     ax[1].set_ylabel("validation marker error (mm)")
     ax[1].legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path)
 
 
 def _with_defaults(run_key: Any) -> Any:

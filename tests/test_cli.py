@@ -19,7 +19,8 @@ from agents.cli import main
     (["sweep", "--out", "OUT/s", "--grid", "gamma=0.9"], "grid['gamma'] must be a non-empty list"),
     (["benchmark", "--out", "OUT/b", "--episodes", "0"], "episodes must be >= 1"),
 ])
-def test_user_errors_are_one_line_on_stderr_with_exit_status_2(argv, match, tmp_path, capsys):
+def test_user_errors_are_one_line_on_stderr_with_exit_status_2(argv, match, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # commands without --out write under ./runs
     argv = [a.replace("OUT", str(tmp_path)) for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
@@ -29,3 +30,48 @@ def test_user_errors_are_one_line_on_stderr_with_exit_status_2(argv, match, tmp_
 def test_debug_shows_the_traceback(tmp_path):
     with pytest.raises(Exception, match="no-such-model"):
         main(["--debug", "export-onnx", "--weights", "no-such-model", "--out", str(tmp_path / "m.onnx")])
+
+
+def test_every_command_has_an_example_in_its_help(capsys):
+    from agents.cli import EXAMPLES, build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert set(sub.choices) == set(EXAMPLES)
+    for name in sub.choices:
+        with pytest.raises(SystemExit) as exit_:
+            main([name, "--help"])
+        assert exit_.value.code == 0
+        text = capsys.readouterr().out
+        assert f"example:\n  softfinger {name} " in text and "--out" in text, name
+
+
+def test_without_out_each_run_gets_a_new_folder_with_its_config(tmp_path, monkeypatch, capsys):
+    import json
+
+    from agents.scripted import SteadyStateTable
+
+    table = tmp_path / "table.npz"
+    SteadyStateTable.build(n=5).save(table)
+    monkeypatch.chdir(tmp_path)
+    argv = ["demo", "--seconds", "0.1", "--segments", "circle", "--no-gif", "--no-progress", "--table", str(table)]
+    assert main(argv) == 0
+    assert main(argv) == 0
+    folders = sorted((tmp_path / "runs").iterdir())
+    assert len(folders) == 2 and all(f.name.startswith("demo-") for f in folders)
+    for f in folders:
+        runs = json.loads((f / "command.json").read_text())["runs"]
+        assert len(runs) == 1 and runs[0]["options"]["seconds"] == 0.1 and runs[0]["options"]["out"] == str(f.relative_to(tmp_path))
+        assert (f / "demo.mp4").is_file() and (f / "summary.json").is_file()
+    out = capsys.readouterr()
+    assert "output in runs/demo-" in out.err and "already complete" not in out.out
+    # The same --out again: complete, nothing redone, one more entry in command.json.
+    assert main([*argv, "--out", str(folders[0])]) == 0
+    assert "already complete" in capsys.readouterr().out
+    assert len(json.loads((folders[0] / "command.json").read_text())["runs"]) == 2
+
+
+def test_a_user_error_leaves_no_empty_folder_behind(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["collect", "--n", "-5"]) == 2
+    assert "n_samples" in capsys.readouterr().err
+    assert list((tmp_path / "runs").iterdir()) == []

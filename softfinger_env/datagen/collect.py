@@ -49,6 +49,9 @@ _LOOP_ROTATION = ["steps"] * 5 + ["walk"] * 3 + ["reach"] * 2  # 50 / 30 / 20 %
 MODES = ("paper", "loop")
 
 
+VARIED_LIGHTING = ("random", "every_level")
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """What to record. Defaults follow the paper: 2,200 samples, 10 % held out.
@@ -65,7 +68,10 @@ class CollectConfig:
     n_samples: int = 2200
     test_fraction: float = 0.1
     seed: int = 0
-    lighting: str = "common"  # paper mode: a level, or "random": LED, ambient, colour temperature, noise per sequence
+    # Paper mode: a level; "random": LED, ambient, colour temperature, noise drawn per
+    # sequence around "common"; "every_level": the same draws around each level in turn
+    # (dark, a_bit_dark, common, bright), for training that holds in every light.
+    lighting: str = "common"
     # Paper mode keeps every 4th 30 Hz frame of a bending process: 18 frames per process,
     # 122 processes in 2,200 samples; fewer, nearly identical neighbours and more distinct
     # bends than keeping every frame, for the same number of samples. Loop mode keeps
@@ -85,8 +91,8 @@ class CollectConfig:
             raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
         if not (0.0 <= self.test_fraction < 1.0):
             raise ValueError(f"test_fraction must be in [0, 1), got {self.test_fraction!r}")
-        if self.lighting not in (*LIGHTING_LEVELS, "random"):
-            raise ValueError(f"lighting must be one of {LIGHTING_LEVELS} or 'random', got {self.lighting!r}")
+        if self.lighting not in (*LIGHTING_LEVELS, *VARIED_LIGHTING):
+            raise ValueError(f"lighting must be one of {LIGHTING_LEVELS} or {VARIED_LIGHTING}, got {self.lighting!r}")
         if self.frame_stride is not None and not (isinstance(self.frame_stride, int) and self.frame_stride >= 1):
             raise ValueError(f"frame_stride must be an integer >= 1 or None (the mode's default), got {self.frame_stride!r}")
         if not (self.ramp_s > 0 and math.isfinite(self.ramp_s)):
@@ -104,7 +110,7 @@ class CollectConfig:
         return {**asdict(self), "frame_stride": self.stride}
 
     def lighting_config(self) -> LightingConfig:
-        if self.lighting == "random":
+        if self.lighting in VARIED_LIGHTING:
             return LightingConfig(randomization=LightingRandomization())
         return LightingConfig(level=self.lighting)  # type: ignore[arg-type]
 
@@ -165,6 +171,8 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
     sim.reset(seed=int(rng.integers(2**31)))
     if cfg.mode == "loop" or sim.tip_payload_g or sim.stiffness_scale != 1.0:
         _apply_disturbances(sim, drawn)
+    if cfg.mode == "paper" and cfg.lighting == "every_level":
+        sim.set_lighting(Randomization().lighting_config(LIGHTING_LEVELS[k % len(LIGHTING_LEVELS)], 0.0))
     push = drawn["push"] if drawn is not None else None
     frame_steps = int(round(1.0 / (sim.config.embedded_camera.frame_rate_hz * sim.timestep_s)))
     rest = sim.tip_position_mm()
@@ -195,7 +203,7 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
             markers_label_mm=found,
             pressure_kpa=sim.pressure_kpa(),
             lighting=f"loop:{sim.lighting.level}" if cfg.mode == "loop" else (
-                cfg.lighting if cfg.lighting != "random" else f"random:{sim.lighting.level}"),
+                cfg.lighting if cfg.lighting not in VARIED_LIGHTING else f"{cfg.lighting}:{sim.lighting.level}"),
         )
         yield Sample(image, labels if cfg.save_label_images else None, row, kind)
 
@@ -224,6 +232,15 @@ def frames_per_sequence(cfg: CollectConfig, frame_rate_hz: float = 30.0) -> int:
     return max(1, int(round(seconds * frame_rate_hz / cfg.stride)))
 
 
+def _with_defaults(finger_config: Any) -> Any:
+    """A stored finger config with the fields added since it was written at their
+    defaults (a dataset of an older version still resumes and still counts as complete)."""
+    try:
+        return json.loads(json.dumps(FingerConfig.from_dict(finger_config).to_dict()))
+    except (TypeError, ValueError):
+        return finger_config
+
+
 def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: FingerConfig | None = None, progress: bool = True) -> Path:
     """Record a dataset into `out_dir`, resuming a partial one made with the same config."""
     cfg = cfg or CollectConfig()
@@ -233,7 +250,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: Finge
     meta = json.loads(json.dumps({"collect_config": cfg.to_dict(), "finger_config": finger.to_dict()}))
     if (root / "dataset.json").exists():
         existing = load_dataset(root)
-        if existing.info.get("collect_config") != meta["collect_config"] or existing.info.get("finger_config") != meta["finger_config"]:
+        if existing.info.get("collect_config") != meta["collect_config"] or _with_defaults(existing.info.get("finger_config")) != meta["finger_config"]:
             raise DatasetError(f"{root} already holds a complete dataset made with another config; choose another --out")
         if progress:
             print(f"{root}: the dataset is already complete ({len(existing)} samples); nothing to do")
@@ -242,7 +259,8 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, finger: Finge
     partial.mkdir(parents=True, exist_ok=True)
     cfg_path = partial / "config.json"
     if cfg_path.exists():
-        if json.loads(cfg_path.read_text()) != meta:
+        stored = json.loads(cfg_path.read_text())
+        if {**stored, "finger_config": _with_defaults(stored.get("finger_config"))} != meta:
             raise DatasetError(
                 f"{root} holds a partial dataset collected with another config; resume with the same options or use a new --out"
             )

@@ -154,6 +154,70 @@ class ChamberConfig:
 
 
 @dataclass(frozen=True)
+class SensorConfig:
+    """What a real endoscope's sensor and its USB pipeline do to the rendered image
+    (`softfinger_env/sim/sensor.py`). `enabled=False` (the default) is the ideal camera:
+    the rendered image as it is, plus `LightingConfig.noise_std`. `SensorConfig.realistic()`
+    is a typical small VGA endoscope module; the sources of its values are in the model
+    README's "Realistic camera" section.
+
+    In order: vignetting (relative illumination falling to `corner_illumination` at the
+    corners, cos^4-like), auto-exposure (an analog gain within `gain_range` that brings
+    the frame's mean to `ae_target`, moving `ae_speed` of the way each frame), shot and
+    read noise (`full_well_e` electrons at saturation, `read_noise_e`; both amplified by
+    the gain, so the noise grows in the dark), 8-bit quantisation, auto white balance (a
+    grey-world estimate, `awb_strength` of it, gains bounded by `awb_max_gain`, moving
+    `awb_speed` a frame) with a slow random drift (`wb_drift_std` a frame), and MJPEG
+    compression at `jpeg_quality` (0: none), as USB endoscopes stream 640x480 at 30 fps."""
+
+    enabled: bool = False
+    # Relative illumination at the corner (fraction): "more than 60 %" for a ~110 degree
+    # endoscope lens (PMC5823421).
+    corner_illumination: float = 0.6
+    # Mean of the frame the exposure aims at (fraction of full scale), and the fraction of
+    # the way (in log gain) it moves each frame: settles in ~10 frames (assumed, UVC-like).
+    ae_target: float = 0.40
+    ae_speed: float = 0.3
+    # Analog gain (x): 0-24 dB, the usual AGC range of small VGA camera chips (OV7910: +18 dB boost).
+    gain_range: tuple[float, float] = (1.0, 16.0)
+    # Electrons at saturation and read noise (e-): peak SNR 40 dB, below the 48 dB of a
+    # 6 um-pixel VGA chip (OV7950 datasheet) as suits smaller endoscope pixels (assumed).
+    full_well_e: float = 10_000.0
+    read_noise_e: float = 10.0
+    # Grey-world auto white balance: fraction applied, bound on each gain (x), fraction of
+    # the way per frame; and its drift (log std per frame). Assumed typical values.
+    awb_strength: float = 0.5
+    awb_max_gain: float = 1.25
+    awb_speed: float = 0.1
+    wb_drift_std: float = 0.005
+    # MJPEG quality (0-100; 0: none): USB endoscopes stream 640x480 at 30 fps as MJPEG.
+    jpeg_quality: int = 75
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.corner_illumination <= 1.0):
+            raise ValueError(f"corner_illumination must be in (0, 1], got {self.corner_illumination!r}")
+        if not (0.0 < self.ae_target < 1.0):
+            raise ValueError(f"ae_target must be in (0, 1), got {self.ae_target!r}")
+        for name in ("ae_speed", "awb_speed", "awb_strength"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        _range("gain_range", self.gain_range, lo=1e-3)
+        _positive("full_well_e", self.full_well_e)
+        _non_negative("read_noise_e", self.read_noise_e)
+        _non_negative("wb_drift_std", self.wb_drift_std)
+        if not (self.awb_max_gain >= 1.0 and math.isfinite(self.awb_max_gain)):
+            raise ValueError(f"awb_max_gain must be >= 1, got {self.awb_max_gain!r}")
+        if not (isinstance(self.jpeg_quality, int) and 0 <= self.jpeg_quality <= 100):
+            raise ValueError(f"jpeg_quality must be an integer in [0, 100] (0: no compression), got {self.jpeg_quality!r}")
+
+    @classmethod
+    def realistic(cls, **changes: Any) -> SensorConfig:
+        """The typical endoscope module (every effect on), with optional changes."""
+        return dataclasses.replace(cls(enabled=True), **changes)
+
+
+@dataclass(frozen=True)
 class EmbeddedCameraConfig:
     """The endoscope at the base, inside the chamber, looking along it (paper §2)."""
 
@@ -176,6 +240,8 @@ class EmbeddedCameraConfig:
     # The endoscope's LED ring, modelled as a spot light at the lens.
     led_attenuation: tuple[float, float, float] = (1.0, 0.0, 40.0)
     led_cutoff_deg: float = 80.0
+    # The sensor and its pipeline: ideal by default; SensorConfig.realistic() for a real endoscope's.
+    sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
         for n in ("width_px", "height_px"):
@@ -356,6 +422,7 @@ def _from_dict(cls: Any, data: Mapping[str, Any]) -> Any:
         "lighting": LightingConfig,
         "physics": PhysicsConfig,
         "randomization": LightingRandomization,
+        "sensor": SensorConfig,
     }
     for key, value in data.items():
         if key in nested and value is not None:

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -23,6 +24,7 @@ from .config import CHAMBERS, FingerConfig, LightingConfig
 from .derived import DerivedParameters, derive
 from .frames import nearest_direction
 from .mjcf import LABEL_VIEWS as _LABEL_VIEW_AXES, compile_scene, label_calibration
+from .sensor import Sensor
 from .rendering import EMBEDDED_GROUPS, LABEL_GROUPS, OVERVIEW_GROUPS, LightingState, OffscreenRenderer, scene_option
 
 LabelView = Literal["side", "front"]
@@ -110,6 +112,8 @@ class FingerSim:
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
         self.lighting = LightingState.resolve(self.config.lighting, None)
+        cam = self.config.embedded_camera
+        self.sensor = Sensor(cam.sensor) if cam.sensor.enabled else None
         mujoco.mj_forward(m, self.data)
         self._tip_rest_mm = self.tip_position_mm()
 
@@ -120,6 +124,8 @@ class FingerSim:
             raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
         self._rng = np.random.default_rng(seed)
         self._noise_rng = np.random.default_rng(self._rng.integers(2**63))
+        if self.sensor is not None:
+            self.sensor.reset(np.random.default_rng(self._rng.integers(2**63)))
         mujoco.mj_resetData(self.model, self.data)
         self.data.xfrc_applied[:] = 0.0
         self.lighting = LightingState.resolve(self.config.lighting, self._rng)
@@ -404,17 +410,29 @@ class FingerSim:
         return np.clip(image + noise, 0, 255).astype(np.uint8)
 
     def render_embedded(self, width: int | None = None, height: int | None = None) -> np.ndarray:
-        """The endoscope's image (H, W, 3) uint8, 640x480 by default, with the current lighting and noise."""
+        """The endoscope's image (H, W, 3) uint8, 640x480 by default, with the current
+        lighting and noise, through the realistic sensor if the config has one."""
         cam = self.config.embedded_camera
         w = cam.width_px if width is None else width
         h = cam.height_px if height is None else height
         self._set_lights("embedded")
-        return self._add_noise(self.renderer.render(self.data, self._cam["embedded"], self._opt_embedded, w, h))
+        image = self.renderer.render(self.data, self._cam["embedded"], self._opt_embedded, w, h)
+        if self.sensor is not None:
+            return self.sensor.apply(image, self.time_s)
+        return self._add_noise(image)
 
     def render_embedded_cnn(self) -> np.ndarray:
         """The CNN's input view (115x224x3 by default): the paper's centred crop of the
-        640x480 image, scaled, rendered directly at that size through a narrower lens."""
-        w, h = self.config.embedded_camera.cnn_input_px
+        640x480 image, scaled, rendered directly at that size through a narrower lens.
+        With a realistic sensor, the full frame goes through the sensor first and is then
+        cropped and scaled, as a real frame would be."""
+        cam = self.config.embedded_camera
+        w, h = cam.cnn_input_px
+        if self.sensor is not None:
+            full = self.render_embedded()
+            cw, ch = cam.crop_px
+            y0, x0 = (cam.height_px - ch) // 2, (cam.width_px - cw) // 2
+            return cv2.resize(full[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_AREA)
         self._set_lights("embedded")
         return self._add_noise(self.renderer.render(self.data, self._cam["embedded_cnn"], self._opt_embedded, w, h))
 

@@ -13,6 +13,7 @@
     softfinger eval-agent --agent sac-reach-perception --condition randomized --episodes 100
     softfinger sweep --algo sac --grid 'gamma=[0.9, 0.99]' --seeds 0 1 --max-minutes 10 --out runs/sweep   # Ray Tune
     softfinger benchmark --out runs/benchmark [--quick]        # controllers x conditions, Markdown + plots
+    softfinger report --quick --out runs/report                # the paper's experiments, figures + Markdown
 """
 
 from __future__ import annotations
@@ -46,6 +47,16 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from agents.report import ReportConfig, run_report
+
+    cfg = ReportConfig(quick=args.quick, n_train=args.n, epochs=args.epochs, seed=args.seed, backend=args.backend,
+                       max_concurrent=args.workers)
+    path = run_report(args.out, cfg, progress=not args.no_progress)
+    print(path.read_text())
+    return 0
+
+
 def _contact_sheet(args: argparse.Namespace) -> int:
     from softfinger_env.datagen.contact_sheet import make_contact_sheet
 
@@ -56,9 +67,13 @@ def _contact_sheet(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from softfinger_env.datagen.collect import CollectConfig, collect
 
+    from softfinger_env import FingerConfig
+    from softfinger_env.sim.config import SensorConfig
+
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
                         lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode)
-    print(f"dataset complete: {collect(args.out, cfg)}")
+    sensor = SensorConfig.realistic() if args.camera == "realistic" else SensorConfig()
+    print(f"dataset complete: {collect(args.out, cfg, FingerConfig().replace(embedded_camera={'sensor': sensor}))}")
     return 0
 
 
@@ -249,6 +264,8 @@ def _benchmark(args: argparse.Namespace) -> int:
 EXAMPLES: dict[str, str] = {
     "demo": "softfinger demo --out runs/demo                  # closed loop on the perceived markers\n"
             "  softfinger demo --controller sac --out runs/demo-sac",
+    "report": "softfinger report --quick --out runs/report-quick\n"
+              "  softfinger report --out runs/report              # the paper's scale: hours here",
     "contact-sheet": "softfinger contact-sheet --out runs/contact-sheet",
     "collect": "softfinger collect --out data/default --n 2200 --seed 0\n"
                "  softfinger collect --out data/loop --mode loop --n 24000",
@@ -342,6 +359,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_demo)
 
+    p = _command(sub, "report", help="the paper's experiments (Figs. 4-11, latency) as PNG figures and a Markdown "
+                                     "report beside the paper's numbers (resumes)")
+    _out(p, "folder for report.md, report.json, the figures, datasets and runs (the same --out resumes)")
+    p.add_argument("--quick", action="store_true", help="400 samples, 40 epochs, three lambdas: under 10 min here")
+    p.add_argument("--n", type=int, default=None, help="training samples (default: 2200, the paper's; --quick: 400)")
+    p.add_argument("--epochs", type=int, default=None, help="epochs of every model (default: 100 for A, 200 for B; --quick: 40)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=["auto", "local", "ray"], default="auto",
+                   help="where the runs go: Ray Tune when installed (auto), or local processes")
+    p.add_argument("--workers", type=int, default=None, help="runs at once (default: one per core)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_report)
+
     p = _command(sub, "contact-sheet", help="embedded and label views of characteristic bends, as one PNG")
     _out(p, "folder for contact_sheet.png")
     p.set_defaults(func=_contact_sheet)
@@ -351,7 +381,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", "--n-samples", dest="n_samples", type=int, default=2200, help="frames (default: %(default)s)")
     p.add_argument("--test-fraction", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
+    p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random", "every_level"],
+                   help="a level; random: drawn around common per sequence; every_level: drawn around each level in turn")
+    p.add_argument("--camera", choices=["ideal", "realistic"], default="ideal",
+                   help="the embedded camera: ideal (the render) or realistic (vignetting, auto-exposure, noise, "
+                        "white balance, MJPEG; softfinger_env.sim.config.SensorConfig)")
     p.add_argument("--save-label-images", action="store_true", help="also store the outer label views")
     p.add_argument("--mode", choices=["paper", "loop"], default="paper",
                    help="paper: the paper's bending processes; loop: what controllers make the finger do, with "

@@ -18,11 +18,12 @@ rl-zoo3 entry, `env_kwargs.<keyword>` for an environment keyword (a condition), 
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import json
 import os
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -86,23 +87,104 @@ def trials(grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seed
     return out
 
 
-def _run_trial(param: dict[str, Any]) -> None:
-    """Ray's function trainable: one train_agent run (the grid point in param["trial"]),
-    reporting each evaluation."""
+def _ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+        from ray import tune  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _ray_trainable(param: dict[str, Any]) -> None:
+    """Ray's function trainable: the job's function on the job, with tune.report."""
     from ray import tune
 
-    config = param["trial"]
+    job = param["job"]
+    _resolve(job["fn"])(job["job"], tune.report)
 
+
+def _resolve(path: str) -> Callable[..., Any]:
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _local_job(fn: str, job: dict[str, Any]) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _resolve(fn)(job, lambda row: None)
+
+
+def run_jobs(fn: str, jobs: Sequence[dict[str, Any]], *, root: str | os.PathLike[str], backend: str = "auto",
+             max_concurrent: int | None = None, address: str | None = None) -> None:
+    """Run independent jobs, each `fn(job, report)` (`fn` a "module:function" path; a job a
+    JSON-able dict with a "name"; `report(metrics)` streams a trial's metrics to Ray Tune),
+    one CPU and one torch thread each: through Ray Tune when it is installed or `address`
+    names a cluster (`backend="ray"`), else in local processes (`backend="local"`); "auto"
+    picks Ray when it is installed. Jobs write their own results (run folders), so a job
+    that finished earlier is the caller's to skip. The agents' sweeps and the paper
+    report's runs both go through here. Raises if any job failed, after the others ran."""
+    if backend not in ("auto", "ray", "local"):
+        raise ValueError(f"backend must be 'auto', 'ray' or 'local', got {backend!r}")
+    if not jobs:
+        return
+    if backend == "ray" or (backend == "auto" and (address is not None or _ray_available())):
+        if not _ray_available():
+            raise RuntimeError("this runs through Ray Tune: pip install 'softfinger[cluster]' (or backend='local')")
+        _run_ray(fn, jobs, Path(root), max_concurrent, address)
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    workers = max(1, min(max_concurrent or os.cpu_count() or 1, len(jobs)))
+    failed: list[tuple[str, BaseException]] = []
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver")) as pool:
+        futures = {pool.submit(_local_job, fn, dict(job)): job["name"] for job in jobs}
+        for fut in cf.as_completed(futures):
+            try:
+                fut.result()
+            except Exception as exc:  # keep the others running; report every failure at the end
+                failed.append((futures[fut], exc))
+    if failed:
+        raise RuntimeError(f"{len(failed)} job(s) failed: " + "; ".join(f"{n}: {e!r}" for n, e in failed))
+
+
+def _run_ray(fn: str, jobs: Sequence[dict[str, Any]], root: Path, max_concurrent: int | None, address: str | None) -> None:
+    import ray
+    from ray import tune
+
+    started = False
+    if not ray.is_initialized():
+        ray.init(address=address, num_cpus=None if address else (max_concurrent or os.cpu_count()),
+                 include_dashboard=False, log_to_driver=True, configure_logging=False)
+        started = True
+    try:
+        tuner = tune.Tuner(
+            tune.with_resources(_ray_trainable, {"cpu": 1}),
+            param_space={"job": tune.grid_search([{"fn": fn, "job": dict(j)} for j in jobs])},
+            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent,
+                                        trial_name_creator=lambda t: t.config["job"]["job"]["name"],
+                                        trial_dirname_creator=lambda t: t.config["job"]["job"]["name"]),
+            run_config=tune.RunConfig(storage_path=str(root.resolve() / "ray"), name="tune", verbose=1),
+        )
+        errors = [r.error for r in tuner.fit() if r.error is not None]
+        if errors:
+            raise RuntimeError(f"{len(errors)} trial(s) failed; the first: {errors[0]}")
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_trial(config: dict[str, Any], report: Callable[[dict[str, float]], None]) -> None:
+    """One sweep trial: an ordinary train_agent run, reporting each held-out evaluation."""
     from .training import train_agent
-
-    def report(row: dict[str, float]) -> None:
-        tune.report(row)
 
     train_agent(config["out"], config["algo"], config["env_id"], progress_bar=False, threads=1,
                 say=lambda s: print(f"[{config['name']}] {s}", flush=True), on_eval=report, **config["kwargs"])
     rows = _read_eval_csv(Path(config["out"]) / "eval.csv")
     if rows:
-        tune.report({**rows[-1], "done": 1.0})
+        report({**rows[-1], "done": 1.0})
 
 
 def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
@@ -111,11 +193,8 @@ def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFin
     """Run every trial (skipping finished ones, resuming interrupted ones); returns per
     trial its name, grid point, seed, eval rows and final evaluation, also written to
     `<out>/sweep.json`."""
-    try:
-        import ray
-        from ray import tune
-    except ImportError as exc:  # the optional extra
-        raise RuntimeError("sweeps need Ray Tune: pip install 'softfinger[cluster]'") from exc
+    if not _ray_available():  # the optional extra
+        raise RuntimeError("sweeps need Ray Tune: pip install 'softfinger[cluster]'")
     root = Path(out).resolve()
     todo = trials(grid, seeds, base, algo, env_id)
     configs = [{"out": str(root / "runs" / t["name"]), "algo": algo, "env_id": env_id, **t} for t in todo]
@@ -126,28 +205,7 @@ def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFin
             if diff:
                 raise ValueError(f"{c['out']} holds another run (was vs now: {diff}); choose another --out")
     pending = [c for c in configs if not (Path(c["out"]) / "model.json").is_file()]
-    if pending:
-        started = False
-        if not ray.is_initialized():
-            ray.init(address=address, num_cpus=None if address else (max_concurrent or os.cpu_count()),
-                     include_dashboard=False, log_to_driver=True, configure_logging=False)
-            started = True
-        try:
-            tuner = tune.Tuner(
-                tune.with_resources(_run_trial, {"cpu": 1}),
-                param_space={"trial": tune.grid_search(pending)},
-                tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent,
-                                            trial_name_creator=lambda t: t.config["trial"]["name"],
-                                            trial_dirname_creator=lambda t: t.config["trial"]["name"]),
-                run_config=tune.RunConfig(storage_path=str(root / "ray"), name="tune", verbose=1),
-            )
-            grid_results = tuner.fit()
-            errors = [r.error for r in grid_results if r.error is not None]
-            if errors:
-                raise RuntimeError(f"{len(errors)} sweep trial(s) failed; the first: {errors[0]}")
-        finally:
-            if started:
-                ray.shutdown()
+    run_jobs("agents.sweep:_run_trial", pending, root=root, backend="ray", max_concurrent=max_concurrent, address=address)
     results = []
     for c in configs:
         meta = json.loads((Path(c["out"]) / "model.json").read_text())

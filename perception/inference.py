@@ -92,7 +92,7 @@ class BendingPerception:
         self.marker_scale_mm = float(metadata["marker_scale_mm"])
         crop = CropScale(crop_px=tuple(metadata.get("crop_px", CropScale().crop_px)),
                          output_px=(int(metadata["input_hw"][1]), int(metadata["input_hw"][0])))
-        self.preprocessor = preprocessor(self.method, crop)
+        self.preprocessor = preprocessor(self.method, crop, adaptive=bool(metadata.get("adaptive_colour", False)))
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike[str] = "default-B") -> BendingPerception:

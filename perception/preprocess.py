@@ -85,18 +85,36 @@ class MethodA:
 
 @dataclass(frozen=True)
 class MethodB:
-    """Paper method B: the boundary image of the colour regions; (1, 115, 224) float32 in {0, 1}."""
+    """Paper method B: the boundary image of the colour regions; (1, 115, 224) float32 in {0, 1}.
+
+    `adaptive=True` (past the paper, for every light): before the channel relations are
+    read, the cropped frame is smoothed (a 5x5 Gaussian, against sensor noise and JPEG
+    blocks, which make ratios of small values meaningless in the dark) and stretched so
+    that its 99th-percentile brightest channel reaches 255 (a per-frame gain: the
+    relations between channels are unchanged, the levels they are read at are not), and
+    pixels darker than a fifth of that are left unlabelled (the floor follows the frame's
+    brightness instead of staying at 6 grey levels)."""
 
     crop: CropScale = field(default_factory=CropScale)
     relation: ChannelRelation = field(default_factory=ChannelRelation)
     morphology_iterations: int = 2  # paper: 3x3 dilation and erosion, twice
+    adaptive: bool = False
     name: str = field(default="B", init=False)
     channels: int = field(default=1, init=False)
     normalisation: str = field(default="boundary pixels 1, others 0", init=False)
 
     def regions(self, image_rgb: np.ndarray) -> np.ndarray:
         """Label map (115, 224) uint8 of the cropped image after denoising each colour region."""
-        labels = self.relation.classify(self.crop(image_rgb))
+        img = self.crop(image_rgb)
+        if self.adaptive:
+            img = cv2.GaussianBlur(img, (5, 5), 0)
+            top = float(np.percentile(img.max(axis=2), 99))
+            gain = 255.0 / max(top, 1.0)
+            img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+            relation = ChannelRelation(self.relation.ratio, self.relation.dominance, max(self.relation.floor, 51))
+            labels = relation.classify(img)
+        else:
+            labels = self.relation.classify(img)
         kernel = np.ones((3, 3), np.uint8)
         clean = np.zeros_like(labels)
         for region in (RED, BLUE, YELLOW):
@@ -131,11 +149,14 @@ class MethodB:
 Method = MethodA | MethodB
 
 
-def preprocessor(method: str, crop: CropScale | None = None) -> Method:
-    """The preprocessing of method "A" or "B", with the paper's crop unless `crop` is given."""
+def preprocessor(method: str, crop: CropScale | None = None, adaptive: bool = False) -> Method:
+    """The preprocessing of method "A" or "B", with the paper's crop unless `crop` is given
+    (`adaptive`: method B's colour step that follows the frame's brightness)."""
     crop = crop or CropScale()
+    if adaptive and method != "B":
+        raise ValueError(f"adaptive colour regions are a method-B step, got method {method!r}")
     if method == "A":
         return MethodA(crop=crop)
     if method == "B":
-        return MethodB(crop=crop)
+        return MethodB(crop=crop, adaptive=adaptive)
     raise ValueError(f"method must be 'A' or 'B', got {method!r}")

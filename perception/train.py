@@ -61,6 +61,8 @@ class TrainConfig:
     # Method A only: each training batch's light varied per frame (Augmentation), so that the
     # network sees every pose under many lights, not only the one its sequence was lit by.
     augment: bool = False
+    # Method B only: the colour-region step adapts to each frame's brightness (MethodB.adaptive).
+    adaptive_colour: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -77,6 +79,8 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be > 0 and weight_decay >= 0, got {self.learning_rate!r}, {self.weight_decay!r}")
         if self.train_subset is not None and not (isinstance(self.train_subset, int) and self.train_subset > 0):
             raise ValueError(f"train_subset must be a positive integer or None, got {self.train_subset!r}")
+        if self.adaptive_colour and self.method != "B":
+            raise ValueError("adaptive_colour changes method B's colour regions: it applies to method B only")
         if self.augment and self.method != "A":
             raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
@@ -239,7 +243,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     val_idx = np.flatnonzero(ds.split == "test")
     if len(train_idx) == 0 or len(val_idx) == 0:
         raise ValueError(f"{ds.root}: needs both train and test samples, has {len(train_idx)} and {len(val_idx)}")
-    method = preprocessor(cfg.method)
+    method = preprocessor(cfg.method, adaptive=cfg.adaptive_colour)
     x = preprocess_all(ds, method, progress=progress)
     y_dir = ds.direction_index
     y_mk = markers / MARKER_SCALE_MM
@@ -341,6 +345,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     final = log_rows[-1]
     metadata = {
         "method": cfg.method,
+        "adaptive_colour": cfg.adaptive_colour,
         "input_channels": cfg.net.in_channels,
         "input_hw": list(cfg.net.input_hw),
         "crop_px": list(method.crop.crop_px),

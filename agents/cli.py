@@ -50,6 +50,8 @@ def _demo(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from agents.report import ReportConfig, run_report
 
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     cfg = ReportConfig(quick=args.quick, n_train=args.n, epochs=args.epochs, seed=args.seed, backend=args.backend,
                        max_concurrent=args.workers)
     path = run_report(args.out, cfg, progress=not args.no_progress)
@@ -334,7 +336,11 @@ def record_command(args: argparse.Namespace, argv: Sequence[str]) -> Path | None
     entry = {"command": args.command, "argv": list(argv),
              "options": {k: v for k, v in vars(args).items() if k not in ("func", "command")},
              "started": datetime.datetime.now().isoformat(timespec="seconds"), "versions": _versions()}
-    runs = json.loads(path.read_text())["runs"] if path.is_file() else []
+    try:
+        runs = list(json.loads(path.read_text()).get("runs", [])) if path.is_file() else []
+    except (ValueError, AttributeError):  # not ours, or cut short: keep it aside and start a new log
+        path.replace(path.with_name(path.name + ".unreadable"))
+        runs = []
     return atomic_write_json(path, {"runs": [*runs, json.loads(json.dumps(entry, default=str))]})
 
 

@@ -75,6 +75,8 @@ class DemoConfig:
         object.__setattr__(self, "segments", tuple(self.segments))
         if not self.segments or any(s not in TRAJECTORIES for s in self.segments):
             raise ValueError(f"segments must be Track trajectories {sorted(TRAJECTORIES)}, got {list(self.segments)!r}")
+        if len(set(self.segments)) != len(self.segments):
+            raise ValueError(f"segments must not repeat (each is one summary row), got {list(self.segments)!r}")
         if self.seconds is not None and not (math.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"seconds must be a positive number of seconds per segment (or None: 10 s), got {self.seconds!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
@@ -99,7 +101,8 @@ class DemoResult:
 
 # ---------------------------------------------------------------------- controllers
 def make_controller(name: str, table_path: str | os.PathLike[str] | None = None) -> tuple[Any, str]:
-    """(a controller with SB3's predict(), its label) for "closed-loop", "open-loop" or an SB3 policy."""
+    """(a controller with SB3's predict(), its label) for "closed-loop", "open-loop" or an
+    SB3 policy (`model.softfinger` then holds the env keywords and wrapper it was trained with)."""
     if name in SCRIPTED:
         from .benchmark import scripted_controller
         from .scripted import SteadyStateTable
@@ -191,7 +194,7 @@ class Composer:
             ("  mean so far", f"{s['tip_mean']:.2f} mm"),
             ("  RMS so far", f"{s['tip_rms']:.2f} mm"),
             ("sensor tip error", f"{s['sensor_err']:.2f} mm"),
-            ("  its own estimate", f"{s['sensor_unc']:.2f} mm"),
+            ("  its own estimate", "n/a" if not np.isfinite(s["sensor_unc"]) else f"{s['sensor_unc']:.2f} mm"),
         ]
         _text(panel, "tracking", (10, 22), 0.55)
         for k, (a, v) in enumerate(rows):
@@ -353,18 +356,35 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     from perception.inference import resolve_weights
 
     resolve_weights(cfg.weights)
-    if cfg.controller not in SCRIPTED:
-        from .training import resolve_agent
+    if cfg.controller not in SCRIPTED:  # an SB3 policy: load it and check it fits the demo first
+        controller, label = make_controller(cfg.controller)
+        # The policy sees the env it was trained on, less the randomisation.
+        meta = controller.softfinger
+        trained = {k: v for k, v in meta.get("env_kwargs", {}).items() if k != "randomize"}
+        if trained.get("obs_mode", "perception") != "perception":
+            raise ValueError(f"{cfg.controller} was trained on obs_mode={trained['obs_mode']!r}; the demo runs "
+                             "the sensor in the loop (obs_mode='perception')")
+        model_of = trained.get("perception_model", "loop-A")
+        if cfg.weights != model_of and resolve_weights(cfg.weights) != resolve_weights(model_of):
+            raise ValueError(f"{cfg.controller} was trained on the perception model {model_of!r}, not {cfg.weights!r}; "
+                             f"use --weights {model_of}")
+        env_kwargs: dict[str, Any] = {**trained, "obs_mode": "perception", "perception_model": cfg.weights}
+        from .evaluation import wrapper_from_spec
 
-        resolve_agent(cfg.controller)
+        wrap = wrapper_from_spec(meta.get("env_wrapper"))
+    else:
+        env_kwargs, wrap = {"obs_mode": "perception", "perception_model": cfg.weights}, None
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
-    table = cfg.table if cfg.table is not None else out / "steady_state_table.npz"
-    controller, label = make_controller(cfg.controller, table if cfg.controller in SCRIPTED else None)
+    if cfg.controller in SCRIPTED:
+        table = cfg.table if cfg.table is not None else out / "steady_state_table.npz"
+        controller, label = make_controller(cfg.controller, table)
 
     envs, steps = [], []
     for seg in cfg.segments:
-        env = gym.make(ENV_ID, trajectory=seg, obs_mode="perception", perception_model=cfg.weights)
+        env = gym.make(ENV_ID, trajectory=seg, **env_kwargs)
+        if wrap is not None:
+            env = wrap(env)
         n = env.spec.max_episode_steps if cfg.seconds is None else int(round(cfg.seconds / env.unwrapped.control_dt_s))
         envs.append(env)
         steps.append(max(1, n))
@@ -398,15 +418,18 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
             for i in range(n):
                 action, state = controller.predict(obs, state=state, episode_start=episode_start, deterministic=True)
                 episode_start = np.zeros(1, bool)
+                leg = u.path.leg(u.sim.time_s) if hasattr(u.path, "leg") else ""  # the leg this step's target is on
                 obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(4))
                 t_global += dt
                 tip_true = info["markers_true_mm"][2]
                 tip_pred = info["markers_pred_mm"][2]
                 sensor = float(np.linalg.norm(tip_pred - tip_true))
-                leg = u.path.leg(u.sim.time_s) if hasattr(u.path, "leg") else ""
+                # A model without an uncertainty head (default-A, default-B) has no estimate: NaN, shown as n/a.
+                unc = info.get("perception_uncertainty_mm")
+                unc_tip = float(unc[2]) if unc is not None else float("nan")
                 row = {"segment": seg, "leg": leg, "t_s": round(t_global, 4), "tip_error_mm": float(info["tip_error_mm"]),
                        "marker_error_mm": float(info["marker_error_mm"]), "sensor_tip_error_mm": sensor,
-                       "sensor_tip_uncertainty_mm": float(info["perception_uncertainty_mm"][2]),
+                       "sensor_tip_uncertainty_mm": unc_tip,
                        "direction_true": info["direction_true"], "direction_pred": info["direction_pred"]}
                 rows.append(row)
                 tip_sq.append(row["tip_error_mm"] ** 2)

@@ -219,7 +219,8 @@ def _latency(model: Any, images: np.ndarray) -> dict[str, float]:
 
 
 def curve_frames(n: int, camera: str, seed: int) -> dict[str, np.ndarray]:
-    """Fresh frames of the paper's bending ramps with the true backbone (20 stations) and markers."""
+    """Fresh frames of single-chamber bends (a pressure step held 0.3-1.5 s: moving and settled
+    shapes) with the true backbone (20 stations) and markers."""
     from softfinger_env import FingerSim
 
     rng = np.random.default_rng(seed)
@@ -288,11 +289,13 @@ def run_report(out: str | os.PathLike[str], config: ReportConfig | None = None, 
     data = datasets(r)
     todo = [{"name": k, "out": str((root / "data" / k).resolve()), **v} for k, v in data.items()
             if not (root / "data" / k / "dataset.json").is_file()]
+    work = {"datasets": [len(todo), len(data)]}
     say(f"collecting {len(todo)} of {len(data)} datasets")
     run_jobs("agents.report:collect_job", todo, root=root, backend=cfg.backend, max_concurrent=cfg.max_concurrent)
     plan = models(r)
     todo = [{"name": k, "out": str((root / "runs" / k).resolve()), "data_dir": str((root / "data" / v["data"]).resolve()),
              "seed": r["seed"], **v} for k, v in plan.items() if not (root / "runs" / k / "model.pt").is_file()]
+    work["models"] = [len(todo), len(plan)]
     say(f"training {len(todo)} of {len(plan)} models")
     run_jobs("agents.report:train_job", todo, root=root, backend=cfg.backend, max_concurrent=cfg.max_concurrent)
 
@@ -320,7 +323,7 @@ def run_report(out: str | os.PathLike[str], config: ReportConfig | None = None, 
     summary = {
         "config": r, "paper": PAPER, "results": results, "latency": latency,
         "curves": {k: {kk: vv for kk, vv in v.items() if kk != "pred"} for k, v in curve_err.items()},
-        "figures": figs, "wall_s": time.perf_counter() - started,
+        "figures": figs, "wall_s": time.perf_counter() - started, "work": work,
     }
     text = _markdown(summary)
     atomic_write_text(root / "report.md", text)
@@ -529,7 +532,9 @@ def _markdown(s: dict[str, Any]) -> str:
     add("Every figure is measured on fresh frames (sequences no training saw, seeds 10,000+). Errors are the distance "
         "between predicted and true marker (mm); markers at 40, 70 and 100 mm along the finger. The realistic camera is "
         "`SensorConfig.realistic()` (vignetting, auto-exposure, noise growing with the gain, white balance and its "
-        f"drift, MJPEG). Took {s['wall_s'] / 60:.1f} min.")
+        f"drift, MJPEG). This run collected {s['work']['datasets'][0]} of {s['work']['datasets'][1]} datasets and trained "
+        f"{s['work']['models'][0]} of {s['work']['models'][1]} models (the rest were there from an earlier, interrupted "
+        f"run) in {s['wall_s'] / 60:.1f} min.")
     add("")
     lams = r["lambdas"]
     add("## Fig. 5: accuracy against lambda (method A)")
@@ -614,7 +619,8 @@ def _markdown(s: dict[str, Any]) -> str:
     add("## Fig. 4(e): bend curves")
     add("")
     add(f"Paper: {PAPER['fig4e']}; it could not measure the whole backbone. Here: mean distance from the true backbone "
-        f"(20 stations) to the curve through the predicted dots, {r['curve_frames']} fresh frames of bending ramps. "
+        f"(20 stations) to the curve through the predicted dots, {r['curve_frames']} fresh frames of single-chamber "
+        "bends (pressure steps held 0.3-1.5 s). "
         f"![]({s['figures']['fig4e']})")
     add("")
     add("| model | Bezier (Eq. 6): mean / p95 (mm) | interpolating cubic | Bezier, true dots | interpolating, true dots |")

@@ -139,13 +139,22 @@ def run_jobs(fn: str, jobs: Sequence[dict[str, Any]], *, root: str | os.PathLike
 
     workers = max(1, min(max_concurrent or os.cpu_count() or 1, len(jobs)))
     failed: list[tuple[str, BaseException]] = []
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver")) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver"))
+    try:
         futures = {pool.submit(_local_job, fn, dict(job)): job["name"] for job in jobs}
         for fut in cf.as_completed(futures):
             try:
                 fut.result()
             except Exception as exc:  # keep the others running; report every failure at the end
                 failed.append((futures[fut], exc))
+    except BaseException:  # Ctrl-C: stop the queued jobs and the running ones, then let it through
+        running = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown forgets them
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in running:
+            proc.terminate()
+        raise
+    else:
+        pool.shutdown(wait=True)
     if failed:
         raise RuntimeError(f"{len(failed)} job(s) failed: " + "; ".join(f"{n}: {e!r}" for n, e in failed))
 

@@ -37,7 +37,8 @@ def main() -> None:
     env = gym.make("SoftFingerTrack-v0", trajectory=args.trajectory, render_mode="rgb_array")
     obs, info = env.reset(seed=args.seed)
     state, start, tip_errors = None, np.ones(1, bool), []
-    with imageio.get_writer(out / "tracking.mp4", fps=30, macro_block_size=16, ffmpeg_log_level="error") as video:
+    partial = out / ".tracking.partial.mp4"  # renamed once complete: an interrupted run leaves no cut video
+    with imageio.get_writer(partial, fps=30, macro_block_size=16, ffmpeg_log_level="error") as video:
         for _ in range(int(round(args.seconds * 30))):
             action, state = ctrl.predict(obs, state=state, episode_start=start)
             start = np.zeros(1, bool)
@@ -47,6 +48,7 @@ def main() -> None:
             if terminated or truncated:
                 break
     env.close()
+    partial.replace(out / "tracking.mp4")
     e = np.array(tip_errors)
     print(f"{args.trajectory}: {len(e)} steps, tip error mean {e.mean():.2f} mm, RMS {np.sqrt((e ** 2).mean()):.2f} mm; "
           f"wrote {out / 'tracking.mp4'}")

@@ -89,11 +89,9 @@ class MethodB:
 
     `adaptive=True` (past the paper, for every light): before the channel relations are
     read, the cropped frame is smoothed (a 5x5 Gaussian, against sensor noise and JPEG
-    blocks, which make ratios of small values meaningless in the dark) and stretched so
-    that its 99th-percentile brightest channel reaches 255 (a per-frame gain: the
-    relations between channels are unchanged, the levels they are read at are not), and
-    pixels darker than a fifth of that are left unlabelled (the floor follows the frame's
-    brightness instead of staying at 6 grey levels)."""
+    blocks, which make ratios of small values meaningless in the dark), and pixels darker
+    than a fifth of the frame's 99th-percentile brightest channel are left unlabelled (the
+    floor follows the frame's brightness instead of staying at 6 grey levels)."""
 
     crop: CropScale = field(default_factory=CropScale)
     relation: ChannelRelation = field(default_factory=ChannelRelation)
@@ -108,11 +106,11 @@ class MethodB:
         img = self.crop(image_rgb)
         if self.adaptive:
             img = cv2.GaussianBlur(img, (5, 5), 0)
+            # The ratio rules do not change with scale, so no gain is applied (it would clip the
+            # brightest pixels and change their ratios); only the floor follows the frame.
             top = float(np.percentile(img.max(axis=2), 99))
-            gain = 255.0 / max(top, 1.0)
-            img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
-            relation = ChannelRelation(self.relation.ratio, self.relation.dominance, max(self.relation.floor, 51))
-            labels = relation.classify(img)
+            floor = int(min(255, max(1, round(0.2 * top))))
+            labels = ChannelRelation(self.relation.ratio, self.relation.dominance, floor).classify(img)
         else:
             labels = self.relation.classify(img)
         kernel = np.ones((3, 3), np.uint8)

@@ -159,3 +159,21 @@ def test_the_stage_is_seen_by_no_sensor_camera():
             np.testing.assert_array_equal(img, labels[view])
         seen = sim.render_overview(320, 240).astype(int)  # the overview does see it: shaded magenta
         assert ((seen[..., 1] < 10) & (seen[..., 0] > 100) & (np.abs(seen[..., 0] - seen[..., 2]) < 5)).mean() > 0.5
+
+
+def test_a_model_without_an_uncertainty_head_runs_the_demo(tmp_path, table_path):
+    import math
+
+    result = run_demo(tmp_path / "b", DemoConfig(weights="default-B", seconds=0.2, segments=("circle",), gif_seconds=0,
+                                                 table=table_path), progress=False)
+    rows = list(csv.DictReader(result.files["steps"].open()))
+    assert len(rows) == 6 and all(math.isnan(float(r["sensor_tip_uncertainty_mm"])) for r in rows)
+    assert all(0 <= float(r["sensor_tip_error_mm"]) < 50 for r in rows)
+
+
+def test_a_policy_runs_in_the_env_it_was_trained_for_and_other_weights_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="trained on the perception model 'loop-A', not 'default-B'"):
+        run_demo(tmp_path / "s", DemoConfig(controller="sac-reach-perception", weights="default-B", seconds=0.2),
+                 progress=False)
+    with pytest.raises(ValueError, match="repeat"):
+        DemoConfig(segments=("circle", "circle"))

@@ -124,11 +124,11 @@ class FingerSim:
             raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
         self._rng = np.random.default_rng(seed)
         self._noise_rng = np.random.default_rng(self._rng.integers(2**63))
-        if self.sensor is not None:
-            self.sensor.reset(np.random.default_rng(self._rng.integers(2**63)))
         mujoco.mj_resetData(self.model, self.data)
         self.data.xfrc_applied[:] = 0.0
         self.lighting = LightingState.resolve(self.config.lighting, self._rng)
+        if self.sensor is not None:  # its own stream, derived from the seed: the light drawn is the ideal camera's
+            self.sensor.reset(np.random.default_rng(None if seed is None else [int(seed), 1]))
         mujoco.mj_forward(self.model, self.data)
 
     def close(self) -> None:
@@ -417,8 +417,8 @@ class FingerSim:
         h = cam.height_px if height is None else height
         self._set_lights("embedded")
         image = self.renderer.render(self.data, self._cam["embedded"], self._opt_embedded, w, h)
-        if self.sensor is not None:
-            return self.sensor.apply(image, self.time_s)
+        if self.sensor is not None:  # extra noise (camera_noise_std, randomisation) comes on top of the sensor's
+            return self._add_noise(self.sensor.apply(image, self.time_s))
         return self._add_noise(image)
 
     def render_embedded_cnn(self) -> np.ndarray:

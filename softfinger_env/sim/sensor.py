@@ -15,6 +15,7 @@ of the sensor's saturation at unity gain. `Sensor.apply(image, time_s)`:
    `awb_speed` a frame, times a slow random drift (a bounded random walk);
 5. MJPEG at `jpeg_quality`.
 
+The speeds are per frame at 30 Hz and scale with the simulated time between frames.
 The exposure and white-balance state advance once per simulated instant: rendering
 the same instant twice (the CNN view and the full frame, say) uses the same gains
 with fresh noise. `reset(rng)` starts them from unity with a new random stream.
@@ -28,6 +29,8 @@ import cv2
 import numpy as np
 
 from .config import SensorConfig
+
+RATE_HZ = 30.0  # the frame rate the loop speeds are stated at (paper §2: 30 fps)
 
 
 class Sensor:
@@ -59,17 +62,20 @@ class Sensor:
             return
         c = self.config
         first = self._time is None
+        # The speeds are per frame of a 30 Hz camera: frames further apart (a dataset keeping
+        # every 4th) move the loops by the same amount per second of simulated time.
+        frames = 1.0 if first else max((time_s - self._time) * RATE_HZ, 0.0)
         self._time = time_s
         mean = float(light.mean())
         lo, hi = c.gain_range
         want = min(max(c.ae_target / max(mean, 1e-6), lo), hi)
-        speed = 1.0 if first else c.ae_speed  # a camera switched on settles before its first frame
+        speed = 1.0 if first else 1.0 - (1.0 - c.ae_speed) ** frames  # settled before its first frame
         self.gain = math.exp((1 - speed) * math.log(self.gain) + speed * math.log(want))
         channel = light.reshape(-1, 3).mean(axis=0)
         grey = np.clip(channel.mean() / np.maximum(channel, 1e-6), 1 / c.awb_max_gain, c.awb_max_gain) ** c.awb_strength
-        aw = 1.0 if first else c.awb_speed
+        aw = 1.0 if first else 1.0 - (1.0 - c.awb_speed) ** frames
         self.wb = np.exp((1 - aw) * np.log(self.wb) + aw * np.log(grey))
-        step = self._rng.normal(0.0, c.wb_drift_std, 3)
+        step = self._rng.normal(0.0, c.wb_drift_std * np.sqrt(frames), 3)  # a random walk: std grows as sqrt(time)
         self.drift = np.clip(self.drift * np.exp(step), 1 / c.awb_max_gain, c.awb_max_gain)
 
     def apply(self, image: np.ndarray, time_s: float) -> np.ndarray:

@@ -533,8 +533,9 @@ def _markdown(s: dict[str, Any]) -> str:
         "between predicted and true marker (mm); markers at 40, 70 and 100 mm along the finger. The realistic camera is "
         "`SensorConfig.realistic()` (vignetting, auto-exposure, noise growing with the gain, white balance and its "
         f"drift, MJPEG). This run collected {s['work']['datasets'][0]} of {s['work']['datasets'][1]} datasets and trained "
-        f"{s['work']['models'][0]} of {s['work']['models'][1]} models (the rest were there from an earlier, interrupted "
-        f"run) in {s['wall_s'] / 60:.1f} min.")
+        f"{s['work']['models'][0]} of {s['work']['models'][1]} models in {s['wall_s'] / 60:.1f} min"
+        + (" (the others were kept from an earlier, interrupted run)."
+           if s["work"]["datasets"][0] < s["work"]["datasets"][1] or s["work"]["models"][0] < s["work"]["models"][1] else "."))
     add("")
     lams = r["lambdas"]
     add("## Fig. 5: accuracy against lambda (method A)")

@@ -32,6 +32,10 @@ DATASETS: dict[str, dict[str, object]] = {
     # (533 sequences): trained the same way on 8,000, the model's rollout error was 1.62 mm
     # (randomised) and 1.82 mm (nominal) against 1.20 and 1.19 mm (benchmarks/loop_dataset_size.py).
     "data_loop": {"mode": "loop", "n_samples": 24000},
+    # The paper's bending processes with the light drawn around each level in turn, through
+    # the realistic endoscope camera ("camera" picks the FingerConfig's sensor; the rest is
+    # CollectConfig): the report's every-level training set at the paper's size.
+    "data_every_level_realistic": {"n_samples": 2200, "seed": 1, "lighting": "every_level", "camera": "realistic"},
 }
 
 RECIPES: dict[str, Recipe] = {
@@ -42,7 +46,22 @@ RECIPES: dict[str, Recipe] = {
     # the light varied per training frame and the uncertainty head. 40 epochs (~47 min on
     # 2 cores): the same 860k samples seen as 120 epochs of the 8,000-frame dataset.
     "loop-A": Recipe("data_loop", {"method": "A", "epochs": 40, "uncertainty": True, "augment": True}),
+    # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
+    # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
+    "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),
 }
+
+
+def dataset_configs(name: str) -> tuple[object, object]:
+    """(CollectConfig, FingerConfig) of a recipe dataset."""
+    from softfinger_env import FingerConfig
+    from softfinger_env.datagen.collect import CollectConfig
+    from softfinger_env.sim.config import SensorConfig
+
+    spec = dict(DATASETS[name])
+    camera = spec.pop("camera", "ideal")
+    sensor = SensorConfig.realistic() if camera == "realistic" else SensorConfig()
+    return CollectConfig(**spec), FingerConfig().replace(embedded_camera={"sensor": sensor})  # type: ignore[arg-type]
 
 
 # Shipped agents (agents/policies/<name with _>.zip + .json): `softfinger train-agent --recipe NAME --out DIR`
@@ -62,7 +81,7 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
     """Collect and train the shipped models `names` (default: all) under `out`;
     returns name -> the run folder (load it with `BendingPerception.load(folder)`)."""
     from perception.train import TrainConfig, train
-    from softfinger_env.datagen.collect import CollectConfig, collect
+    from softfinger_env.datagen.collect import collect
 
     names = list(RECIPES) if names is None else list(names)
     unknown = [n for n in names if n not in RECIPES]
@@ -74,7 +93,8 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
     for name in names:
         recipe = RECIPES[name]
         if recipe.dataset not in data:
-            data[recipe.dataset] = collect(root / recipe.dataset, CollectConfig(**DATASETS[recipe.dataset]))  # type: ignore[arg-type]
+            collect_cfg, finger = dataset_configs(recipe.dataset)
+            data[recipe.dataset] = collect(root / recipe.dataset, collect_cfg, finger)  # type: ignore[arg-type]
         model = train(data[recipe.dataset], root / name, TrainConfig(**recipe.train))  # type: ignore[arg-type]
         runs[name] = model.parent
         say(f"{name}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from agents.cli import main
-from agents.recipes import DATASETS, RECIPES, reproduce
+from agents.recipes import DATASETS, RECIPES, dataset_configs, reproduce
 from perception.inference import SHIPPED, WEIGHTS_DIR
 from perception.train import TrainConfig, _with_defaults
 from softfinger_env.datagen.collect import CollectConfig
@@ -33,7 +33,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
     train.pop("num_threads")
     stored.pop("num_threads")
     assert stored == train
-    collect = CollectConfig(**DATASETS[recipe.dataset])
+    collect, _ = dataset_configs(recipe.dataset)
     want = _json(collect.to_dict())
     defaults = _json(CollectConfig().to_dict())
     got = {**defaults, **meta["dataset_collect_config"]}
@@ -41,7 +41,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
 
 
 def test_unknown_models_are_refused(tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A'\], got \['loop-C'\]"):
+    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A', 'every-level-A'\], got \['loop-C'\]"):
         reproduce(tmp_path, ["loop-C"])
     with pytest.raises(SystemExit):
         main(["reproduce-weights", "--out", str(tmp_path), "--models", "loop-C"])

@@ -64,3 +64,24 @@ def test_shipped_predictions_follow_the_frame_convention(fresh_frames):
     out = BendingPerception.load("default-B").predict(images[:40])
     tip_err = np.linalg.norm(out.markers_mm[:, 2] - markers[:40, 2], axis=1)
     assert np.median(tip_err) < 1.0
+
+
+@pytest.mark.parametrize("level", ["dark", "bright"])
+def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(level):
+    # benchmarks/every_level.py measured 0.27 mm (dark) and 0.18 mm (bright) on 220 fresh
+    # frames per level; 60 other fresh frames here, bound at about twice that.
+    from agents.report import _finger, metrics
+    from softfinger_env.datagen.collect import CollectConfig, simulate
+
+    samples = list(simulate(CollectConfig(n_samples=60, seed=30_000, lighting=level, test_fraction=0.0), _finger("realistic")))
+    model = BendingPerception.load("every-level-A")
+    probs, markers = model.forward(model.preprocess(np.stack([s.image for s in samples])))
+    truth = np.array([[[s.row[f"gt_m{k}{a}"] for a in "xyz"] for k in (1, 2, 3)] for s in samples])
+    m = metrics({"probs": probs, "markers": markers, "true": truth,
+                 "direction": np.array([s.row["direction_index"] for s in samples])})
+    assert m["marker_error_mean_mm"] <= 0.55, m["marker_error_mean_mm"]
+    assert m["direction_accuracy"] >= 0.97, m["direction_accuracy"]
+    # The paper-scale model trained in common light on the ideal camera does not hold there:
+    baseline = BendingPerception.load("default-A")
+    _, base_markers = baseline.forward(baseline.preprocess(np.stack([s.image for s in samples])))
+    assert np.linalg.norm(base_markers - truth, axis=-1).mean() > 2 * m["marker_error_mean_mm"]

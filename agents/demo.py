@@ -414,7 +414,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
             obs, info = env.reset(seed=cfg.seed + k)
             u = env.unwrapped
             state, episode_start = None, np.ones(1, bool)
-            tip_sq = []
+            seg_tip: list[float] = []  # this segment's tip errors, for the running mean and RMS
             for i in range(n):
                 action, state = controller.predict(obs, state=state, episode_start=episode_start, deterministic=True)
                 episode_start = np.zeros(1, bool)
@@ -432,16 +432,15 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
                        "sensor_tip_uncertainty_mm": unc_tip,
                        "direction_true": info["direction_true"], "direction_pred": info["direction_pred"]}
                 rows.append(row)
-                tip_sq.append(row["tip_error_mm"] ** 2)
+                seg_tip.append(row["tip_error_mm"])
                 hist["t"].append(t_global)
                 hist["tip_err"].append(row["tip_error_mm"])
                 hist["sensor_err"].append(sensor)
                 hist["tip_target"].append(info["target_markers_mm"][2][:2].copy())
                 hist["tip_true"].append(tip_true[:2].copy())
                 hist["tip_pred"].append(tip_pred[:2].copy())
-                seg_rows = [r["tip_error_mm"] for r in rows if r["segment"] == seg]
                 stats = {"segment": seg, "leg": leg, "t": t_global, "tip_err": row["tip_error_mm"],
-                         "tip_mean": float(np.mean(seg_rows)), "tip_rms": float(np.sqrt(np.mean(tip_sq))),
+                         "tip_mean": float(np.mean(seg_tip)), "tip_rms": float(np.sqrt(np.mean(np.square(seg_tip)))),
                          "sensor_err": sensor, "sensor_unc": row["sensor_tip_uncertainty_mm"]}
                 outside = u.render_outside(OUTSIDE_W, OUTSIDE_H, inset=False)
                 frame = composer.compose(outside, u.render_embedded(), obs["direction_probs"], info["direction_true"],

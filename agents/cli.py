@@ -84,7 +84,7 @@ def _train(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
-                      augment=args.augment)
+                      augment=args.augment, mirror=args.mirror, init_from=args.init_from)
     print(f"weights: {train(args.data, args.out, cfg)}")
     return 0
 
@@ -412,6 +412,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also learn a predicted error with each prediction (a head that leaves Eq. 5's training unchanged)")
     p.add_argument("--augment", action="store_true",
                    help="method A: vary each training frame's light (channel gains, ambient offset, sensor noise)")
+    p.add_argument("--mirror", action="store_true",
+                   help="mirror each training frame left-right and up-down at random, with its markers and direction "
+                        "(the finger is symmetric about both planes)")
+    p.add_argument("--init-from", default=None, metavar="WEIGHTS",
+                   help="fine-tune: start from these weights (a shipped name, a model.pt or a run folder) of the same network")
     p.set_defaults(func=_train)
 
     p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")

@@ -91,37 +91,46 @@ def simulate_test_frames(
     return np.stack(images), np.array(dirs, dtype=np.int64), np.array(markers, dtype=np.float64)
 
 
-def latency(model: BendingPerception, images: np.ndarray, repeats: int = 200, batch_size: int = 64) -> dict[str, float]:
-    """Preprocessing + CNN per 640x480 frame on one thread (median), and batched throughput."""
+def latency(model: BendingPerception, images: np.ndarray, repeats: int | None = 200, batch_size: int = 64,
+            batched: bool = True) -> dict[str, float | int]:
+    """Preprocessing and CNN time per 640x480 frame on one thread, each and together: median
+    and 5-95 % range (ms), over `repeats` frames (None: each of `images` once); with
+    `batched`, also the throughput of batches of `batch_size` on torch's threads."""
+    n = len(images) if repeats is None else repeats
+    if n < 1 or len(images) == 0:
+        raise ValueError(f"latency needs at least one frame and one repeat, got {len(images)} frames, repeats={repeats!r}")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        times = []
-        for i in range(repeats):
-            frame = images[i % len(images)][None]
+        model.forward(model.preprocess(images[:1]))  # warm-up
+        pre, cnn = [], []
+        for i in range(n):
             t0 = time.perf_counter()
-            model.forward(model.preprocess(frame))
-            times.append(time.perf_counter() - t0)
-        pre = []
-        for i in range(min(repeats, 100)):
-            t0 = time.perf_counter()
-            model.preprocess(images[i % len(images)][None])
-            pre.append(time.perf_counter() - t0)
+            x = model.preprocess(images[i % len(images)][None])
+            t1 = time.perf_counter()
+            model.forward(x)
+            cnn.append(time.perf_counter() - t1)
+            pre.append(t1 - t0)
     finally:
         torch.set_num_threads(threads)
-    batch = images[:batch_size]
-    model.forward(model.preprocess(batch))
-    t0 = time.perf_counter()
-    for _ in range(3):
+    out: dict[str, float | int] = {"frames": n}
+    for name, v in (("preprocess", pre), ("cnn", cnn), ("total", list(np.add(pre, cnn)))):
+        ms = 1e3 * np.asarray(v)
+        out[f"{name}_median_ms"] = float(statistics.median(ms))
+        out[f"{name}_p5_ms"], out[f"{name}_p95_ms"] = (float(x) for x in np.percentile(ms, [5, 95]))
+    # The names eval-perception's JSON has always had.
+    out["one_thread_ms_per_frame_median"] = out["total_median_ms"]
+    out["one_thread_preprocess_ms_median"] = out["preprocess_median_ms"]
+    if batched:
+        batch = images[:batch_size]
         model.forward(model.preprocess(batch))
-    per_frame_batched = (time.perf_counter() - t0) / (3 * len(batch))
-    return {
-        "one_thread_ms_per_frame_median": 1e3 * statistics.median(times),
-        "one_thread_preprocess_ms_median": 1e3 * statistics.median(pre),
-        "batched_frames_per_s": 1.0 / per_frame_batched,
-        "batch_size": len(batch),
-        "batched_threads": threads,
-    }
+        t0 = time.perf_counter()
+        for _ in range(3):
+            model.forward(model.preprocess(batch))
+        out["batched_frames_per_s"] = 3 * len(batch) / (time.perf_counter() - t0)
+        out["batch_size"] = len(batch)
+        out["batched_threads"] = threads
+    return out
 
 
 # ---------------------------------------------------------------- rollouts: the frames users' controllers make

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,31 +192,6 @@ def metrics(pred: dict[str, np.ndarray]) -> dict[str, Any]:
             "per_marker_std_mm": [float(v) for v in err.std(0)], "per_direction": per_dir, "confusion": conf.tolist()}
 
 
-def _latency(model: Any, images: np.ndarray) -> dict[str, float]:
-    """Preprocessing and CNN time per 640x480 frame, one thread: median and 5-95 % range (ms)."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        pre, cnn = [], []
-        for im in images:
-            t0 = time.perf_counter()
-            x = model.preprocess(im[None])
-            t1 = time.perf_counter()
-            model.forward(x)
-            cnn.append(time.perf_counter() - t1)
-            pre.append(t1 - t0)
-    finally:
-        torch.set_num_threads(threads)
-    out = {}
-    for name, v in (("preprocess", pre), ("cnn", cnn), ("total", list(np.add(pre, cnn)))):
-        ms = 1e3 * np.asarray(v)
-        out[f"{name}_median_ms"] = float(statistics.median(ms))
-        out[f"{name}_p5_ms"], out[f"{name}_p95_ms"] = (float(x) for x in np.percentile(ms, [5, 95]))
-    return out
-
-
 def curve_frames(n: int, camera: str, seed: int) -> dict[str, np.ndarray]:
     """Fresh frames of single-chamber bends (a pressure step held 0.3-1.5 s: moving and settled
     shapes) with the true backbone (20 stations) and markers."""
@@ -310,9 +284,11 @@ def run_report(out: str | os.PathLike[str], config: ReportConfig | None = None, 
     for m, t in tqdm(pairs, desc="evaluate", unit="pair", disable=not progress):
         preds[(m, t)] = p = _predict(loaded[m], tests[t])
         results.setdefault(m, {})[t] = metrics(p)
+    from agents.perception_eval import latency as perception_latency
+
     lat_images = np.stack([tests["common-ideal"].load_image(i % len(tests["common-ideal"]))
                            for i in range(r["latency_frames"])])
-    latency = {m: _latency(loaded[m], lat_images) for m in (A_PAPER, "B-ideal")}
+    latency = {m: perception_latency(loaded[m], lat_images, repeats=None, batched=False) for m in (A_PAPER, "B-ideal")}
     curves = {cam: curve_frames(r["curve_frames"], cam, TEST_SEED + 100) for cam in CAMERAS}
     curve_err = {"A-ideal": _curve_errors(loaded[A_PAPER], curves["ideal"]), "B-ideal": _curve_errors(loaded["B-ideal"], curves["ideal"]),
                  "A-realistic": _curve_errors(loaded["A-realistic"], curves["realistic"]),

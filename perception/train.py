@@ -63,6 +63,15 @@ class TrainConfig:
     augment: bool = False
     # Method B only: the colour-region step adapts to each frame's brightness (MethodB.adaptive).
     adaptive_colour: bool = False
+    # Both methods: each training frame mirrored left-right and up-down, each with
+    # probability 1/2, its markers and direction mirrored with it (`mirror_batch`). The
+    # finger, its chambers, light and cameras are symmetric about both planes: a frame of
+    # the left/right-swapped pressures equals the flipped frame to 0.02 grey levels
+    # (render check in tests/test_train_mirror.py), so every pose is also seen as its mirror images.
+    mirror: bool = False
+    # Start from these weights (a shipped name, a model.pt or a run folder) instead of a
+    # fresh initialisation: fine-tuning. The network's shape must be the same.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -81,6 +90,8 @@ class TrainConfig:
             raise ValueError(f"train_subset must be a positive integer or None, got {self.train_subset!r}")
         if self.adaptive_colour and self.method != "B":
             raise ValueError("adaptive_colour changes method B's colour regions: it applies to method B only")
+        if self.init_from is not None and not (isinstance(self.init_from, str) and self.init_from):
+            raise ValueError(f"init_from must be a shipped model name or a path, got {self.init_from!r}")
         if self.augment and self.method != "A":
             raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
@@ -121,6 +132,32 @@ class Augmentation:
         std = rng.uniform(*self.noise_std, size=(n, 1, 1, 1)).astype(np.float32)
         noise = rng.standard_normal(x.shape, dtype=np.float32) * std
         return np.clip(x * gain + offset + noise, 0.0, 1.0)
+
+
+# Direction indices under a left-right and an up-down mirror (DIRECTIONS: up, down, left, right;
+# -1, a straight finger, stays).
+_MIRROR_H = np.array([0, 1, 3, 2, -1])
+_MIRROR_V = np.array([1, 0, 2, 3, -1])
+
+
+def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, flip_h: np.ndarray,
+                 flip_v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mirror the frames where `flip_h` (left-right: image columns reversed, marker x negated,
+    left and right swapped) and `flip_v` (up-down: rows reversed, y negated, up and down
+    swapped) are set. `x` is compact (N, H, W[, 3]); `markers` (N, 3, 3) in the base frame
+    (x right, y down, as the camera sees it); `directions` (N,) indices. Returns copies."""
+    x, markers, directions = x.copy(), np.array(markers, copy=True), np.array(directions, copy=True)
+    flip_h, flip_v = np.asarray(flip_h, bool), np.asarray(flip_v, bool)
+    if not (len(flip_h) == len(flip_v) == len(x) == len(markers) == len(directions)):
+        raise ValueError(f"mirror_batch: {len(x)} frames, {len(markers)} markers, {len(directions)} directions, "
+                         f"{len(flip_h)} and {len(flip_v)} flags: expected one of each per frame")
+    x[flip_h] = x[flip_h][:, :, ::-1]
+    x[flip_v] = x[flip_v][:, ::-1]
+    markers[flip_h, :, 0] *= -1
+    markers[flip_v, :, 1] *= -1
+    directions[flip_h] = _MIRROR_H[directions[flip_h]]
+    directions[flip_v] = _MIRROR_V[directions[flip_v]]
+    return x, markers, directions
 
 
 def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
@@ -250,6 +287,9 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
 
     augment = Augmentation() if cfg.augment else None
     net = BendingNet(cfg.net)
+    init_sha = None
+    if cfg.init_from is not None:
+        net, init_sha = _initial_weights(cfg)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     total = cfg.epochs * steps_per_epoch
@@ -258,7 +298,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: (s + 1) / warmup if s < warmup else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup)))
     )
-    run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256}))
+    run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256,
+                                     **({"init_from_sha256": init_sha} if init_sha else {})}))
     log_rows: list[dict[str, float]] = []
     start_epoch = 0
     last = out / "last.pt"
@@ -293,12 +334,15 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         sums: dict[str, float] = {}
         for s in range(0, len(order), cfg.batch_size):
             b = order[s : s + cfg.batch_size]
-            xb = method.to_input(x[b])
+            xc, mk, dr = x[b], y_mk[b], y_dir[b]
+            if cfg.mirror:
+                xc, mk, dr = mirror_batch(xc, mk, dr, rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5)
+            xb = method.to_input(xc)
             if augment is not None:
                 xb = augment(xb, rng)
             logits, pred, log_var = net.forward_all(torch.from_numpy(xb))
-            target = torch.from_numpy(y_mk[b]).float()
-            loss, terms = multitask_loss(logits, pred, torch.from_numpy(y_dir[b]), target, cfg.loss)
+            target = torch.from_numpy(mk).float()
+            loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), target, cfg.loss)
             if log_var is not None:  # its gradient reaches the uncertainty head only
                 u = uncertainty_loss(log_var, pred, target)
                 loss = loss + u
@@ -358,12 +402,28 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "train_config": cfg.to_dict(),
         "dataset_sha256": ds.sha256,
         "dataset_collect_config": ds.info.get("collect_config"),
+        **({"init_from_sha256": init_sha} if init_sha else {}),
         "validation_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
         **({"novelty": novelty} if novelty else {}),
         "train_seconds_this_session": round(time.perf_counter() - t0, 1),
         "torch_version": torch.__version__,
     }
     return save_weights(net, metadata, out / "model.pt")
+
+
+def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
+    """The network of `cfg.init_from` (checked to be the shape `cfg` trains) and the sha256 of its file."""
+    import hashlib
+
+    from .checkpoint import load_weights
+    from .inference import resolve_weights
+
+    path = resolve_weights(str(cfg.init_from))
+    net, meta = load_weights(path)
+    if meta.get("method") != cfg.method or net.config.as_dict() != cfg.net.as_dict():
+        raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()}; "
+                         f"this run trains method {cfg.method} with {cfg.net.as_dict()}")
+    return net, hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _features(net: BendingNet, x: np.ndarray, method: Method) -> torch.Tensor:

@@ -203,3 +203,26 @@ def test_a_non_finite_cnn_output_stays_inside_the_observation_space_and_is_flagg
     np.testing.assert_array_equal(obs["markers"], np.array([0, 0, 0.4, 0, 1.2, 0.7, 0, 0, -1.2], np.float32))
     info = Perceiver.info(markers, probs, np.zeros((3, 3)), np.array([np.nan, 1.0, 1.0]))
     assert info["perception_plausible"] is False and np.isnan(info["markers_pred_mm"][0, 0])
+
+
+def test_latency_times_preprocessing_and_the_cnn_apart_and_together():
+    import time
+
+    from agents.perception_eval import latency
+
+    class Slow:  # preprocessing takes 2 ms a frame, the CNN 4 ms
+        def preprocess(self, frames):
+            time.sleep(0.002)
+            return frames
+
+        def forward(self, x):
+            time.sleep(0.004)
+
+    out = latency(Slow(), np.zeros((3, 4, 4, 3), np.uint8), repeats=7, batched=False)
+    assert out["frames"] == 7 and "batched_frames_per_s" not in out
+    assert 2.0 <= out["preprocess_median_ms"] < out["cnn_median_ms"] and out["cnn_median_ms"] >= 4.0
+    assert out["total_median_ms"] >= 6.0 and out["one_thread_ms_per_frame_median"] == out["total_median_ms"]
+    assert out["preprocess_p5_ms"] <= out["preprocess_median_ms"] <= out["preprocess_p95_ms"]
+    assert latency(Slow(), np.zeros((3, 4, 4, 3), np.uint8), repeats=None, batch_size=2)["frames"] == 3
+    with pytest.raises(ValueError, match="at least one frame"):
+        latency(Slow(), np.zeros((0, 4, 4, 3), np.uint8))

@@ -1,0 +1,96 @@
+"""Mirror augmentation and fine-tuning of the perception CNN (TrainConfig.mirror, init_from)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from perception.directions import DIRECTIONS
+from perception.preprocess import CropScale
+from perception.train import TrainConfig, mirror_batch, train
+
+from .conftest import settle
+from .test_datasets import small_dataset  # noqa: F401  (module fixture)
+
+
+def _view(sim, pressure):
+    settle(sim, pressure)
+    return sim.render_embedded(), sim.markers_mm().copy(), DIRECTIONS.index(sim.direction())
+
+
+@pytest.mark.parametrize("pressure", [[0, 0, 70, 0], [25, 0, 0, 80], [0, 60, 30, 0]])
+def test_the_finger_is_mirror_symmetric_so_a_mirrored_frame_is_the_mirrored_pose(sim, pressure):
+    up, down, left, right = pressure
+    frame, markers, direction = _view(sim, pressure)
+    h_frame, h_markers, h_dir = _view(sim, [up, down, right, left])  # left and right chambers swapped
+    v_frame, v_markers, v_dir = _view(sim, [down, up, left, right])  # up and down swapped
+    # The renders themselves: the swapped pressures give the flipped image (grey levels, 0-255).
+    assert np.abs(frame[:, ::-1].astype(float) - h_frame).mean() < 0.1
+    assert np.abs(frame[::-1].astype(float) - v_frame).mean() < 0.1
+    assert np.abs(frame.astype(float) - h_frame).mean() > 3  # not trivially equal
+    # mirror_batch on the CNN view gives the swapped pose's view, markers and direction.
+    crop = CropScale()
+    x = np.stack([crop(frame)] * 2)
+    mx, mm, md = mirror_batch(x, np.stack([markers] * 2), np.array([direction] * 2), [True, False], [False, True])
+    np.testing.assert_allclose(mm[0], h_markers, atol=1e-6)
+    np.testing.assert_allclose(mm[1], v_markers, atol=1e-6)
+    assert (md[0], md[1]) == (h_dir, v_dir)
+    assert np.abs(mx[0].astype(float) - crop(h_frame)).mean() < 0.2
+    # Up-down, the centred 329 of 480 rows sit one row off centre: within a grey level on average.
+    assert np.abs(mx[1].astype(float) - crop(v_frame)).mean() < 1.0
+
+
+def test_mirror_batch_flips_only_the_flagged_frames_of_both_methods_compact_forms():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 255, (3, 4, 5, 3), dtype=np.uint8)  # method A: (N, H, W, 3)
+    b = rng.integers(0, 2, (3, 4, 5), dtype=np.uint8)  # method B: (N, H, W)
+    mk = rng.normal(size=(3, 3, 3))
+    d = np.array([2, 0, -1])
+    fh, fv = np.array([True, False, True]), np.array([False, True, True])
+    for x in (a, b):
+        mx, mm, md = mirror_batch(x, mk, d, fh, fv)
+        assert np.array_equal(mx[0], x[0][:, ::-1]) and np.array_equal(mx[1], x[1][::-1])
+        assert np.array_equal(mx[2], x[2][::-1, ::-1])
+    np.testing.assert_array_equal(mm[:, :, 2], mk[:, :, 2])
+    np.testing.assert_array_equal(mm[:, :, 0], mk[:, :, 0] * np.array([[-1], [1], [-1]]))
+    np.testing.assert_array_equal(mm[:, :, 1], mk[:, :, 1] * np.array([[1], [-1], [-1]]))
+    assert md.tolist() == [3, 1, -1]  # left -> right, up -> down, straight stays
+    assert d.tolist() == [2, 0, -1] and not np.shares_memory(mx, a)  # the inputs are left as they were
+    with pytest.raises(ValueError, match="one of each per frame"):
+        mirror_batch(a, mk, d, [True], [False])
+
+
+def test_training_with_mirrors_is_seeded_and_learns_other_weights(tmp_path, small_dataset):  # noqa: F811
+    cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, mirror=True)
+    one = torch.load(train(small_dataset, tmp_path / "one", cfg, progress=False), weights_only=True)
+    two = torch.load(train(small_dataset, tmp_path / "two", cfg, progress=False), weights_only=True)
+    plain = torch.load(train(small_dataset, tmp_path / "plain", TrainConfig(method="B", epochs=1, batch_size=8,
+                                                                          num_threads=1), progress=False), weights_only=True)
+    for k in one:
+        torch.testing.assert_close(one[k], two[k])
+    assert not torch.equal(one["marker_head.weight"], plain["marker_head.weight"])
+
+
+def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_network(tmp_path, small_dataset):  # noqa: F811
+    import json
+
+    base = train(small_dataset, tmp_path / "base", TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1),
+                 progress=False)
+    # A step far too small to move anything: the fine-tuned weights are the ones it started from.
+    cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, learning_rate=1e-12, weight_decay=0.0,
+                      init_from=str(base))
+    tuned = train(small_dataset, tmp_path / "tuned", cfg, progress=False)
+    a, b = torch.load(base, weights_only=True), torch.load(tuned, weights_only=True)
+    for k in a:
+        if k not in ("feature_mean", "feature_precision", "novelty_scale", "marker_spread"):
+            torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0)
+    fresh = torch.load(train(small_dataset, tmp_path / "fresh", TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1,
+                                                                          learning_rate=1e-12, weight_decay=0.0),
+                             progress=False), weights_only=True)
+    assert not torch.allclose(fresh["marker_head.weight"], b["marker_head.weight"], atol=1e-3)
+    assert len(json.loads(tuned.with_suffix(".json").read_text())["init_from_sha256"]) == 64
+    with pytest.raises(ValueError, match="method-B network"):
+        train(small_dataset, tmp_path / "wrong", TrainConfig(method="A", epochs=1, init_from=str(base)), progress=False)
+    with pytest.raises(ValueError, match="init_from must be"):
+        TrainConfig(init_from="")

@@ -1,0 +1,76 @@
+"""Is a loop model short of data, of training, or of capacity? And does mirroring help?
+
+    python benchmarks/loop_fit.py --data data/loop --models loop-A runs/loop-A-mirror
+
+For each model: the mean marker error on 600 training and 600 held-out frames of the
+dataset it was trained on (equal errors: the network does not fit its own training
+frames, so more frames alone will not help), and on rollout frames of the environments
+(`agents.perception_eval.rollout_frames`, nominal and randomised) as it is, and averaged
+over the frame and its three mirror images (left-right, up-down, both; the finger is
+symmetric about both planes, so a mirrored frame is the mirrored pose: see
+`perception.train.mirror_batch`). Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from agents.perception_eval import rollout_frames
+from perception.dataset import load_dataset
+from perception.inference import BendingPerception
+
+
+def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
+    return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[1] for s in range(0, len(images), 64)])
+
+
+def mirrored(model: BendingPerception, images: np.ndarray) -> dict[str, np.ndarray]:
+    """Markers of each frame and of its mirror images, mapped back to the frame's own pose."""
+    out = {"as is": _markers(model, images)}
+    for name, (rows, cols) in {"left-right": (1, -1), "up-down": (-1, 1), "both": (-1, -1)}.items():
+        m = _markers(model, np.ascontiguousarray(images[:, ::rows, ::cols]))
+        m[..., 0] *= cols
+        m[..., 1] *= rows
+        out[name] = m
+    out["mean of the four"] = np.mean([out[k] for k in ("as is", "left-right", "up-down", "both")], axis=0)
+    return out
+
+
+def _summary(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    err = np.linalg.norm(pred - true, axis=-1)
+    return {"mean_mm": round(float(err.mean()), 3), "tip_mean_mm": round(float(err[:, 2].mean()), 3),
+            "tip_p95_mm": round(float(np.percentile(err[:, 2], 95)), 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, help="the dataset the models were trained on")
+    ap.add_argument("--models", nargs="+", default=["loop-A"])
+    ap.add_argument("--frames", type=int, default=600, help="training and held-out frames each")
+    ap.add_argument("--episodes", type=int, default=3, help="rollout episodes per policy and condition")
+    ap.add_argument("--seed", type=int, default=555)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ds = load_dataset(args.data)
+    rng = np.random.default_rng(args.seed)
+    split = {s: rng.choice(np.flatnonzero(ds.split == s), min(args.frames, int((ds.split == s).sum())), replace=False)
+             for s in ("train", "test")}
+    images = {s: np.stack([ds.load_image(int(i)) for i in idx]) for s, idx in split.items()}
+    rollouts = {name: rollout_frames(args.episodes, args.seed, randomize=r) for name, r in (("nominal", False), ("randomized", True))}
+    out: dict[str, object] = {"data": args.data, "dataset_sha256": ds.sha256, "seed": args.seed}
+    for w in args.models:
+        model = BendingPerception.load(w)
+        res: dict[str, object] = {s: _summary(_markers(model, images[s]), ds.markers_gt_mm[split[s]]) for s in split}
+        for name, fr in rollouts.items():
+            res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm)
+                                                               for k, v in mirrored(model, fr.images).items()}
+        out[str(w)] = res
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -420,9 +420,11 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
 
     path = resolve_weights(str(cfg.init_from))
     net, meta = load_weights(path)
-    if meta.get("method") != cfg.method or net.config.as_dict() != cfg.net.as_dict():
-        raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()}; "
-                         f"this run trains method {cfg.method} with {cfg.net.as_dict()}")
+    adaptive = bool(meta.get("adaptive_colour", False))
+    if meta.get("method") != cfg.method or net.config.as_dict() != cfg.net.as_dict() or adaptive != cfg.adaptive_colour:
+        raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()} "
+                         f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "
+                         f"(adaptive_colour {cfg.adaptive_colour})")
     return net, hashlib.sha256(path.read_bytes()).hexdigest()
 
 

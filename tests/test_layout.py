@@ -109,3 +109,18 @@ def test_every_python_block_of_the_readme_runs_as_written(index):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, f"README python block {index} failed:\n{code}\n{proc.stderr[-3000:]}"
+
+
+def test_every_benchmark_script_imports_and_documents_its_command(monkeypatch):
+    """Benchmarks are run by hand, not by CI: importing each (its `main` guarded) catches a
+    script left behind by a rename in the packages before a user does."""
+    import importlib.util
+
+    scripts = sorted((ROOT / "benchmarks").glob("*.py"))
+    assert len(scripts) >= 10
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # as `python benchmarks/x.py` has it
+    for path in scripts:
+        spec = importlib.util.spec_from_file_location(f"_bench_{path.stem}", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        assert module.__doc__ and f"python benchmarks/{path.name}" in module.__doc__, path.name

@@ -82,9 +82,12 @@ def _collect(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from perception.train import TrainConfig, train
 
+    from perception.model import NetConfig
+
+    net = NetConfig(**{k: v for k, v in (("channels", args.channels), ("hidden", args.hidden)) if v is not None})
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
-                      augment=args.augment, mirror=args.mirror, init_from=args.init_from)
+                      augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net)
     print(f"weights: {train(args.data, args.out, cfg)}")
     return 0
 
@@ -415,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror", action="store_true",
                    help="mirror each training frame left-right and up-down at random, with its markers and direction "
                         "(the finger is symmetric about both planes)")
+    p.add_argument("--channels", type=int, nargs="+", default=None, metavar="C",
+                   help="the network's convolutions, one stride-2 layer each (default: 16 32 64 64 96)")
+    p.add_argument("--hidden", type=int, default=None, help="the shared layer's width (default: 256)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="fine-tune: start from these weights (a shipped name, a model.pt or a run folder) of the same network")
     p.set_defaults(func=_train)

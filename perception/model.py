@@ -31,6 +31,14 @@ class NetConfig:
     # of the trunk and both paper heads). Off for the paper-scale models.
     uncertainty: bool = False
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "channels", tuple(self.channels))
+        object.__setattr__(self, "input_hw", tuple(self.input_hw))
+        if not (self.channels and all(isinstance(c, int) and c > 0 for c in self.channels)):
+            raise ValueError(f"channels must be one or more positive integers (one stride-2 convolution each), got {self.channels!r}")
+        if not (isinstance(self.hidden, int) and self.hidden > 0):
+            raise ValueError(f"hidden must be a positive integer, got {self.hidden!r}")
+
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
 

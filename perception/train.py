@@ -67,7 +67,7 @@ class TrainConfig:
     # probability 1/2, its markers and direction mirrored with it (`mirror_batch`). The
     # finger, its chambers, light and cameras are symmetric about both planes: a frame of
     # the left/right-swapped pressures equals the flipped frame to 0.02 grey levels
-    # (render check in tests/test_train_mirror.py), so every pose is also seen as its mirror images.
+    # (render check in tests/test_train_options.py), so every pose is also seen as its mirror images.
     mirror: bool = False
     # Start from these weights (a shipped name, a model.pt or a run folder) instead of a
     # fresh initialisation: fine-tuning. The network's shape must be the same.

@@ -1,4 +1,5 @@
-"""Mirror augmentation and fine-tuning of the perception CNN (TrainConfig.mirror, init_from)."""
+"""Training options past the paper: mirrored frames, fine-tuning, the network's width
+(TrainConfig.mirror, init_from, NetConfig)."""
 
 from __future__ import annotations
 
@@ -94,3 +95,18 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_network(t
         train(small_dataset, tmp_path / "wrong", TrainConfig(method="A", epochs=1, init_from=str(base)), progress=False)
     with pytest.raises(ValueError, match="init_from must be"):
         TrainConfig(init_from="")
+
+
+def test_a_network_of_another_width_trains_saves_and_loads(tmp_path, small_dataset):  # noqa: F811
+    from perception.inference import BendingPerception
+    from perception.model import NetConfig
+
+    cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, net=NetConfig(channels=[8, 16, 16], hidden=32))
+    model = BendingPerception.load(train(small_dataset, tmp_path / "narrow", cfg, progress=False))
+    assert model.net.config.channels == (8, 16, 16) and model.net.config.hidden == 32
+    assert model.net.marker_head.in_features == 32 and model.net.config.in_channels == 1
+    frame = np.zeros((480, 640, 3), np.uint8)
+    assert model.predict(frame).markers_mm.shape == (3, 3)
+    for bad in ({"channels": ()}, {"channels": (16, -1)}, {"hidden": 0}):
+        with pytest.raises(ValueError, match="channels must|hidden must"):
+            NetConfig(**bad)

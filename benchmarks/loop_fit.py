@@ -46,6 +46,22 @@ def _summary(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
             "tip_p95_mm": round(float(np.percentile(err[:, 2], 95)), 3)}
 
 
+def by_bend(pred: np.ndarray, true: np.ndarray, edges_mm: tuple[float, ...] = (0, 20, 40, 55, 80)) -> dict[str, object]:
+    """Errors by how far the true tip is from the straight finger's axis, for bends mostly
+    up/down and mostly left/right apart (the CNN's crop is the frame's full width but only
+    its centred 329 of 480 rows)."""
+    tip = true[:, 2]
+    r = np.hypot(tip[:, 0], tip[:, 1])
+    vertical = np.abs(tip[:, 1]) > np.abs(tip[:, 0])
+    out: dict[str, object] = {}
+    for name, side in (("up/down", vertical), ("left/right", ~vertical)):
+        for lo, hi in zip(edges_mm[:-1], edges_mm[1:]):
+            sel = side & (r >= lo) & (r < hi)
+            if sel.any():
+                out[f"{name}, {lo:g}-{hi:g} mm"] = {"frames": int(sel.sum()), **_summary(pred[sel], true[sel])}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="the dataset the models were trained on")
@@ -66,8 +82,9 @@ def main() -> None:
         model = BendingPerception.load(w)
         res: dict[str, object] = {s: _summary(_markers(model, images[s]), ds.markers_gt_mm[split[s]]) for s in split}
         for name, fr in rollouts.items():
-            res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm)
-                                                               for k, v in mirrored(model, fr.images).items()}
+            preds = mirrored(model, fr.images)
+            res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm) for k, v in preds.items()}
+            res[f"rollouts {name}, by the tip's distance from the axis"] = by_bend(preds["as is"], fr.markers_mm)
         out[str(w)] = res
     print(json.dumps(out, indent=1))
 

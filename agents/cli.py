@@ -80,9 +80,8 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from perception.train import TrainConfig, train
-
     from perception.model import NetConfig
+    from perception.train import TrainConfig, train
 
     net = NetConfig(**{k: v for k, v in (("channels", args.channels), ("hidden", args.hidden)) if v is not None})
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,

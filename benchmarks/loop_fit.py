@@ -22,6 +22,7 @@ import torch
 from agents.perception_eval import rollout_frames
 from perception.dataset import load_dataset
 from perception.inference import BendingPerception
+from perception.train import mirror_batch
 
 
 def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
@@ -29,13 +30,15 @@ def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
 
 
 def mirrored(model: BendingPerception, images: np.ndarray) -> dict[str, np.ndarray]:
-    """Markers of each frame and of its mirror images, mapped back to the frame's own pose."""
+    """Markers of each frame and of its mirror images, mapped back to the frame's own pose
+    (`mirror_batch` does both: a mirror is its own inverse)."""
+    n = len(images)
+    none = np.zeros(n, dtype=np.int64)
     out = {"as is": _markers(model, images)}
-    for name, (rows, cols) in {"left-right": (1, -1), "up-down": (-1, 1), "both": (-1, -1)}.items():
-        m = _markers(model, np.ascontiguousarray(images[:, ::rows, ::cols]))
-        m[..., 0] *= cols
-        m[..., 1] *= rows
-        out[name] = m
+    for name, (h, v) in {"left-right": (True, False), "up-down": (False, True), "both": (True, True)}.items():
+        fh, fv = np.full(n, h), np.full(n, v)
+        flipped, _, _ = mirror_batch(images, np.zeros((n, 3, 3)), none, fh, fv)
+        _, out[name], _ = mirror_batch(np.zeros((n, 1, 1), np.uint8), _markers(model, flipped), none, fh, fv)
     out["mean of the four"] = np.mean([out[k] for k in ("as is", "left-right", "up-down", "both")], axis=0)
     return out
 

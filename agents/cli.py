@@ -80,13 +80,14 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from perception.model import NetConfig
+    from perception.model import LossWeights, NetConfig
     from perception.train import TrainConfig, train
 
     net = NetConfig(**{k: v for k, v in (("channels", args.channels), ("hidden", args.hidden)) if v is not None})
+    loss = LossWeights(lam=args.lam)
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
-                      augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net)
+                      augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net, loss=loss)
     print(f"weights: {train(args.data, args.out, cfg)}")
     return 0
 
@@ -409,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=None, help="default: 100 for A, 200 for B")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=0.003)
+    p.add_argument("--lam", type=float, default=1.0,
+                   help="Eq. 5's lambda, the weight of the direction loss beside the markers' (default: the paper's 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uncertainty", action="store_true",
                    help="also learn a predicted error with each prediction (a head that leaves Eq. 5's training unchanged)")

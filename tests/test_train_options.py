@@ -110,3 +110,20 @@ def test_a_network_of_another_width_trains_saves_and_loads(tmp_path, small_datas
     for bad in ({"channels": ()}, {"channels": (16, -1)}, {"hidden": 0}):
         with pytest.raises(ValueError, match="channels must|hidden must"):
             NetConfig(**bad)
+
+
+def test_the_command_line_sets_the_network_and_lambda_and_refuses_a_negative_lambda(tmp_path, small_dataset, capsys):  # noqa: F811
+    import json
+
+    from agents.cli import main
+
+    argv = ["train-perception", "--data", str(small_dataset), "--method", "B", "--epochs", "1", "--batch-size", "8",
+            "--channels", "8", "16", "16", "--hidden", "32"]
+    assert main([*argv, "--lam", "0.1", "--out", str(tmp_path / "run")]) == 0
+    cfg = json.loads((tmp_path / "run" / "model.json").read_text())["train_config"]
+    assert cfg["loss"]["lam"] == 0.1 and cfg["loss"]["beta"] == [3.0, 5.0, 10.0]
+    assert cfg["net"]["channels"] == [8, 16, 16] and cfg["net"]["hidden"] == 32
+    capsys.readouterr()
+    assert main([*argv, "--lam", "-1", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "-1" in err and "lambda" in err and not (tmp_path / "bad" / "model.pt").exists()

@@ -45,6 +45,11 @@ LOOKAHEAD_STEPS = 3.0
 # mm against 0.51 / 0.63 mm at gain 0.15 ungated, 5 episodes each, look-ahead 3), and the
 # gate alone, which a moving target keeps shut, 1.22 / 1.49 mm (10 episodes).
 TRACK_LOOP = {"gain": 0.15, "moving_mm": None}
+# The damped closed loop's derivative gain (`ClosedLoopController.damping`): chosen on
+# Reach seeds 0-99 under randomisation, true markers, among 0, 1, 1.25, 1.5, 2 and 2.5
+# (63 / 91 / 96 / 96 / 92 / 85 % success), the largest that keeps the nominal finger and
+# stiffness 0.7 at 100 % (1.5: 75 % at stiffness 0.7).
+DAMPING = 1.25
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,7 @@ class ControllerSpec:
     path: str | None = None  # sb3: the agent (shipped name, run folder or .zip)
     env_wrapper: Any = None  # sb3: the wrapper it was trained through (rl-zoo3's env_wrapper)
     note: str = ""
+    controller_kwargs: Mapping[str, Any] = field(default_factory=dict)  # scripted: e.g. damping
 
 
 def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
@@ -69,6 +75,11 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
                        note="map + integral on the CNN's markers (loop-A)"),
         ControllerSpec("closed loop (true markers)", "closed_loop", {"obs_mode": "state"},
                        note="privileged reference: the simulator's markers"),
+        ControllerSpec("closed loop + damping (perceived)", "closed_loop", {"obs_mode": "perception"},
+                       note=f"the same plus damping {DAMPING} (derivative on the CNN's markers)",
+                       controller_kwargs={"damping": DAMPING}),
+        ControllerSpec("closed loop + damping (true markers)", "closed_loop", {"obs_mode": "state"},
+                       note=f"privileged reference plus damping {DAMPING}", controller_kwargs={"damping": DAMPING}),
     ]
     named = {p.stem.replace("_", "-"): str(p) for p in sorted(POLICIES_DIR.glob("*.zip"))}
     named.update(dict(agents or {}))
@@ -82,17 +93,20 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
     return specs
 
 
-def scripted_controller(kind: str, table: Any, env_id: str) -> Any:
+def scripted_controller(kind: str, table: Any, env_id: str, **closed_loop: Any) -> Any:
     """The benchmark's scripted controller of `kind` ("open_loop", "closed_loop") for a
-    task: look-ahead and the Track loop settings on moving targets."""
+    task: look-ahead and the Track loop settings on moving targets; `closed_loop`
+    keywords (e.g. `damping=DAMPING`) go to the closed loop on top of them."""
     from .scripted import ClosedLoopController, OpenLoopController
 
     track = env_id.startswith("SoftFingerTrack")
     lookahead = LOOKAHEAD_STEPS if track else 0.0
     if kind == "open_loop":
+        if closed_loop:
+            raise ValueError(f"the open loop takes no closed-loop keywords, got {sorted(closed_loop)}")
         return OpenLoopController(table, lookahead_steps=lookahead)
     if kind == "closed_loop":
-        return ClosedLoopController(table, lookahead_steps=lookahead, **(TRACK_LOOP if track else {}))
+        return ClosedLoopController(table, lookahead_steps=lookahead, **{**(TRACK_LOOP if track else {}), **closed_loop})
     raise ValueError(f"scripted controller kind must be open_loop or closed_loop, got {kind!r}")
 
 
@@ -101,7 +115,7 @@ def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
     from .training import load_agent
 
     if spec.kind in ("open_loop", "closed_loop"):
-        return scripted_controller(spec.kind, SteadyStateTable.load(table_path), env_id)
+        return scripted_controller(spec.kind, SteadyStateTable.load(table_path), env_id, **spec.controller_kwargs)
     if spec.kind == "sb3":
         return load_agent(spec.path)  # type: ignore[arg-type]
     raise ValueError(f"controller kind must be open_loop, closed_loop or sb3, got {spec.kind!r}")

@@ -205,7 +205,10 @@ def _eval_agent(args: argparse.Namespace) -> int:
         from agents.benchmark import scripted_controller
         from agents.scripted import SteadyStateTable
 
-        policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env)
+        if args.damping and args.agent != "closed-loop":
+            raise ValueError(f"--damping is the closed loop's (--agent closed-loop), got --agent {args.agent}")
+        policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env,
+                                     **({"damping": args.damping} if args.damping else {}))
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
     else:
         from agents.training import load_agent
@@ -498,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obs-mode", choices=OBS_MODES, default=None, help="scripted controllers: what they observe")
     p.add_argument("--env-kwarg", nargs="*", metavar="KEY=VALUE", help="extra environment keyword (values read as YAML)")
     p.add_argument("--table", default=None, help="scripted: steady-state table cache (.npz, built if missing)")
+    p.add_argument("--damping", type=float, default=0.0,
+                   help="closed-loop: derivative gain against the markers' motion (0: off; the benchmark's 1.25 "
+                        "stills a tip payload's swing)")
     _out(p, "folder for eval_agent.json and final_errors.png")
     p.set_defaults(func=_eval_agent)
 

@@ -184,14 +184,19 @@ class OpenLoopController:
             if not held:  # a held target keeps its inverse: Reach inverts once an episode
                 aim = target[i] + self.lookahead_steps * (target[i] - prev) if np.all(np.isfinite(prev)) else target[i]
                 state[i, _U] = self.table.invert(aim, u0=state[i, _U])
+            previous = state[i, _PREV_M].copy()
             self._feedback(obs, i, state[i])
             state[i, _PREV] = target[i]
-            u = np.clip(state[i, _U] + state[i, _D], -1.0, 1.0)
+            u = np.clip(state[i, _U] + state[i, _D] + self._damping(obs, i, state[i], previous), -1.0, 1.0)
             actions[i] = pressure_to_action(net_to_chambers(u, self.max_kpa), self.max_kpa)
         return (actions[0] if single else actions), state
 
     def _feedback(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray) -> None:
         """The open loop has none."""
+
+    def _damping(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray, previous: np.ndarray) -> np.ndarray | float:
+        """The open loop has none."""
+        return 0.0
 
     # One environment, no state to carry by hand.
     def reset(self, obs: dict[str, np.ndarray] | None = None) -> None:
@@ -231,13 +236,28 @@ class ClosedLoopController(OpenLoopController):
     uncertainty head): w = trust^2 / (trust^2 + s^2), s the predicted RMS error of the
     tip marker in mm. A frame the CNN says it cannot read moves the command little,
     so the loop holds what feedforward and the integral have reached; w = 1 without it.
-    A non-finite reading moves nothing."""
+    A non-finite reading moves nothing.
+
+    `damping` (0: off) adds a derivative term to the command, not to the integral:
+    command -= damping * J(u)^+ (markers - previous markers), the command that would
+    have made the markers' change over the last control step, against the motion. A
+    tip payload makes the finger a lightly damped pendulum (measured: 30 g swings at
+    2 Hz and still moves 2 mm after 3 s; without a payload it settles in 0.3 s), and
+    neither the integral nor the map damps it: under `randomize=True` (payload 0-50 g,
+    stiffness 0.7-1.3, pushes, light) the loop on true markers reaches 63 % of Reach
+    targets with damping 0 and 96 % with 1.25 (seeds 0-99); 1.25 keeps the nominal
+    finger and stiffness 0.7 and 1.3 at 100 % (40 seeds each), 1.5 already loses
+    stiffness 0.7 (75 %) and 2.0 the nominal finger (42 %). On perceived markers the
+    CNN's frame-to-frame error is differentiated too: see the README's benchmark."""
 
     uses_sensor = True
 
     def __init__(self, table: SteadyStateTable, gain: float = 0.4, trust_mm: float | None = None,
-                 lookahead_steps: float = 0.0, moving_mm: float | None = 0.66) -> None:
+                 lookahead_steps: float = 0.0, moving_mm: float | None = 0.66, damping: float = 0.0) -> None:
         super().__init__(table, lookahead_steps)
+        if not (np.isfinite(damping) and damping >= 0):
+            raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
+        self.damping = float(damping)
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
         if trust_mm is not None and not (np.isfinite(trust_mm) and trust_mm > 0):
@@ -272,3 +292,12 @@ class ClosedLoopController(OpenLoopController):
         u = np.clip(row[_U] + row[_D], -1.0, 1.0)
         du = np.linalg.lstsq(self.table.jacobian(u), error, rcond=None)[0]
         row[_D] = np.clip(row[_U] + row[_D] + self.gain * w * du, -1.0, 1.0) - row[_U]
+
+    def _damping(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray, previous: np.ndarray) -> np.ndarray | float:
+        if not self.damping:
+            return 0.0
+        markers = _batch(obs, "markers")[i]
+        if not (np.all(np.isfinite(previous)) and np.all(np.isfinite(markers))):
+            return 0.0
+        u = np.clip(row[_U] + row[_D], -1.0, 1.0)
+        return -self.damping * np.linalg.lstsq(self.table.jacobian(u), markers - previous, rcond=None)[0]

@@ -45,6 +45,52 @@ def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(tabl
         ClosedLoopController(table, gain=0.0)
 
 
+def test_damping_subtracts_the_command_of_the_markers_last_change_and_leaves_the_integral(table):
+    from agents.scripted import _D, _U
+    from softfinger_env.envs import pressure_to_action
+    from softfinger_env.sim.paths import net_to_chambers
+
+    target = table(np.array([0.3, -0.2]))
+    seen = [table(np.zeros(2)), table(np.array([0.1, -0.05]))]
+    plain, damped = ClosedLoopController(table), ClosedLoopController(table, damping=1.25)
+    out = {}
+    for name, c in (("plain", plain), ("damped", damped)):
+        state, actions = None, []
+        for m in seen:
+            a, state = c.predict({"target": target, "markers": m}, state)
+            actions.append(a)
+        out[name] = (actions, state)
+    # The first step has no previous markers: no damping; the integral is the same throughout.
+    np.testing.assert_array_equal(out["plain"][0][0], out["damped"][0][0])
+    np.testing.assert_array_equal(out["plain"][1], out["damped"][1])
+    row = out["plain"][1][0]
+    u = np.clip(row[_U] + row[_D], -1, 1)
+    du = np.linalg.lstsq(table.jacobian(u), seen[1] - seen[0], rcond=None)[0]
+    expected = pressure_to_action(net_to_chambers(np.clip(u - 1.25 * du, -1, 1), table.max_kpa), table.max_kpa)
+    np.testing.assert_allclose(out["damped"][0][1], expected, atol=1e-6)
+    assert np.abs(out["damped"][0][1] - out["plain"][0][1]).max() > 0.01
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="damping"):
+            ClosedLoopController(table, damping=bad)
+
+
+def test_damping_stills_the_swing_of_a_tip_payload_that_the_integral_alone_leaves(table):
+    final = {}
+    for damping in (0.0, 1.25):
+        ctrl = ClosedLoopController(table, damping=damping)
+        env = gym.make("SoftFingerReach-v0", obs_mode="state", tip_payload_g=40.0)
+        errs = []
+        for seed in (0, 1, 2, 3):
+            obs, _ = env.reset(seed=seed)
+            ctrl.reset(obs)
+            for _ in range(91):
+                obs, _, _, _, info = env.step(ctrl.act(obs))
+            errs.append(info["marker_error_mm"])
+        env.close()
+        final[damping] = np.array(errs)
+    assert final[1.25].mean() < 0.5 * final[0.0].mean() and final[1.25].max() < 2.0, final
+
+
 def test_the_uncertainty_weight_follows_the_predicted_tip_error(table):
     ctrl = ClosedLoopController(table, trust_mm=1.0)
     obs = {"target": table(np.array([0.3, -0.2])), "markers": table(np.zeros(2))}

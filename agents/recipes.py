@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 
 @dataclass(frozen=True)
@@ -20,7 +20,21 @@ class Recipe:
     """A shipped model: the dataset folder (under `--out`) it is trained on, and how."""
 
     dataset: str
-    train: dict[str, object]  # keyword arguments of perception.train.TrainConfig
+    # Keyword arguments of perception.train.TrainConfig; "net" and "loss" as dicts of
+    # NetConfig's and LossWeights' keywords (plain data: the command line's start loads no torch).
+    train: dict[str, Any]
+
+    def train_config(self) -> Any:
+        """The recipe's perception.train.TrainConfig."""
+        from perception.model import LossWeights, NetConfig
+        from perception.train import TrainConfig
+
+        kw = dict(self.train)
+        if "net" in kw:
+            kw["net"] = NetConfig(**kw["net"])
+        if "loss" in kw:
+            kw["loss"] = LossWeights(**kw["loss"])
+        return TrainConfig(**kw)
 
 
 # Datasets by folder name: keyword arguments of softfinger_env.datagen.collect.CollectConfig.
@@ -46,6 +60,14 @@ RECIPES: dict[str, Recipe] = {
     # the light varied per training frame and the uncertainty head. 40 epochs (~47 min on
     # 2 cores): the same 860k samples seen as 120 epochs of the 8,000-frame dataset.
     "loop-A": Recipe("data_loop", {"method": "A", "epochs": 40, "uncertainty": True, "augment": True}),
+    # loop-A's data and light with a deeper network (a sixth stride-2 convolution, wider
+    # late layers: 1.44 M weights against 0.81 M, 1.2x the training time) and Eq. 5's lambda
+    # at 0.1 (the report: marker error 0.10 mm at 0.1 against 0.14 at 1 on paper frames).
+    # 30 epochs, 51 min on 2 cores. Environment rollouts (eval-perception --rollouts,
+    # 2,440 frames): 0.90 mm randomised against loop-A's 1.20, 1.09 mm nominal against 1.19.
+    "loop-A2": Recipe("data_loop", {"method": "A", "epochs": 30, "uncertainty": True, "augment": True,
+                                    "net": {"channels": [16, 32, 64, 128, 160, 256], "hidden": 384},
+                                    "loss": {"lam": 0.1}}),
     # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
     # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
     "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),
@@ -80,7 +102,7 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
               say: Callable[[str], None] = print) -> dict[str, Path]:
     """Collect and train the shipped models `names` (default: all) under `out`;
     returns name -> the run folder (load it with `BendingPerception.load(folder)`)."""
-    from perception.train import TrainConfig, train
+    from perception.train import train
     from softfinger_env.datagen.collect import collect
 
     names = list(RECIPES) if names is None else list(names)
@@ -95,7 +117,7 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
         if recipe.dataset not in data:
             collect_cfg, finger = dataset_configs(recipe.dataset)
             data[recipe.dataset] = collect(root / recipe.dataset, collect_cfg, finger)  # type: ignore[arg-type]
-        model = train(data[recipe.dataset], root / name, TrainConfig(**recipe.train))  # type: ignore[arg-type]
+        model = train(data[recipe.dataset], root / name, recipe.train_config())
         runs[name] = model.parent
         say(f"{name}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
     return runs

@@ -29,7 +29,7 @@ from .model import BendingNet
 from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED = ("default-A", "default-B", "loop-A", "every-level-A")
+SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "every-level-A")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import pytest
 from agents.cli import main
 from agents.recipes import DATASETS, RECIPES, dataset_configs, reproduce
 from perception.inference import SHIPPED, WEIGHTS_DIR
-from perception.train import TrainConfig, _with_defaults
+from perception.train import _with_defaults
 from softfinger_env.datagen.collect import CollectConfig
 
 
@@ -26,7 +26,7 @@ def test_every_shipped_model_has_a_recipe_and_every_recipe_a_dataset():
 def test_shipped_weights_were_made_by_their_recipe(name):
     meta = json.loads((WEIGHTS_DIR / f"{name}.json").read_text())
     recipe = RECIPES[name]
-    train = _json(TrainConfig(**recipe.train).to_dict())
+    train = _json(recipe.train_config().to_dict())
     # Keys added after a model was made hold their defaults there (what the older code did).
     stored = _with_defaults({"train_config": meta["train_config"]})["train_config"]
     # Threads change the speed, not the recipe.
@@ -41,7 +41,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
 
 
 def test_unknown_models_are_refused(tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A', 'every-level-A'\], got \['loop-C'\]"):
+    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A', 'loop-A2', 'every-level-A'\], got \['loop-C'\]"):
         reproduce(tmp_path, ["loop-C"])
     with pytest.raises(SystemExit):
         main(["reproduce-weights", "--out", str(tmp_path), "--models", "loop-C"])

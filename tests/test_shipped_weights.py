@@ -85,3 +85,24 @@ def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(lev
     baseline = BendingPerception.load("default-A")
     _, base_markers = baseline.forward(baseline.preprocess(np.stack([s.image for s in samples])))
     assert np.linalg.norm(base_markers - truth, axis=-1).mean() > 2 * m["marker_error_mean_mm"]
+
+
+# Mean marker error bounds (mm) of the loop models on 244 frames of randomised environment
+# rollouts (2 episodes of each rollout policy, seed 30000, every 4th step). Measured:
+# loop-A 1.14 mm, loop-A2 1.04 mm; bounds about 25 % above, as for the paper models.
+LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30}
+
+
+@pytest.fixture(scope="module")
+def randomised_rollouts():
+    from agents.perception_eval import rollout_frames
+
+    return rollout_frames(2, seed=30_000, randomize=True, frame_stride=4)
+
+
+@pytest.mark.parametrize("name", sorted(LOOP_TARGETS_MM))
+def test_the_loop_models_meet_their_error_on_the_environments_randomised_rollouts(name, randomised_rollouts):
+    from agents.perception_eval import evaluate_rollouts
+
+    overall = evaluate_rollouts(BendingPerception.load(name), randomised_rollouts)["overall"]
+    assert overall["n"] == 244 and overall["mean_mm"] <= LOOP_TARGETS_MM[name], overall

@@ -61,7 +61,7 @@ RECIPES: dict[str, Recipe] = {
     # 2 cores): the same 860k samples seen as 120 epochs of the 8,000-frame dataset.
     "loop-A": Recipe("data_loop", {"method": "A", "epochs": 40, "uncertainty": True, "augment": True}),
     # loop-A's data and light with a deeper network (a sixth stride-2 convolution, wider
-    # late layers: 1.44 M weights against 0.81 M, 1.2x the training time) and Eq. 5's lambda
+    # late layers: 1.44 M weights against 0.81 M, 1.45x the time per epoch) and Eq. 5's lambda
     # at 0.1 (the report: marker error 0.10 mm at 0.1 against 0.14 at 1 on paper frames).
     # 30 epochs, 51 min on 2 cores. Environment rollouts (eval-perception --rollouts,
     # 2,440 frames): 0.90 mm randomised against loop-A's 1.20, 1.09 mm nominal against 1.19.

@@ -59,3 +59,49 @@ class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.command = np.clip(self.command + self.max_step * np.clip(a, -1.0, 1.0), -1.0, 1.0)
         obs, reward, terminated, truncated, info = self.env.step(self.command.astype(np.float32))
         return self._obs(obs), reward, terminated, truncated, info
+
+
+class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """The observation gains `markers_velocity` (9,): the observed markers' change since
+    the previous step times `scale` (observation units per step; 0 at reset), clipped to
+    [-1, 1]. The environments' observation holds positions only, so a policy cannot tell
+    a finger at rest from one swinging through the same pose: a tip payload makes the
+    finger a lightly damped 2 Hz pendulum (30 g: still 2 mm wide after 3 s), which only a
+    controller that sees the motion can damp (`ClosedLoopController(damping=...)`, the
+    scripted counterpart). The default scale 5 maps 20 mm a step (600 mm/s at 30 Hz) to 1.
+
+        env = MarkerVelocity(gym.make("SoftFingerReach-v0", randomize=True))
+
+    rl-zoo3's `env_wrapper: agents.wrappers.MarkerVelocity`, alone or in a list with
+    `RelativePressure`."""
+
+    def __init__(self, env: gym.Env, scale: float = 5.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, scale=scale)
+        gym.Wrapper.__init__(self, env)
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
+        space = env.observation_space
+        if not (isinstance(space, spaces.Dict) and "markers" in space.spaces):
+            raise ValueError(f"MarkerVelocity needs a Dict observation with 'markers', got {space!r}")
+        self.scale = float(scale)
+        shape = space.spaces["markers"].shape
+        self.observation_space = spaces.Dict({**space.spaces, "markers_velocity": spaces.Box(-1.0, 1.0, shape=shape, dtype=np.float32)})
+        self._previous: np.ndarray | None = None
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        markers = np.asarray(obs["markers"], np.float64)
+        if self._previous is None or not (np.all(np.isfinite(markers)) and np.all(np.isfinite(self._previous))):
+            velocity = np.zeros_like(markers)
+        else:
+            velocity = np.clip(self.scale * (markers - self._previous), -1.0, 1.0)
+        self._previous = markers.copy()
+        return {**obs, "markers_velocity": velocity.astype(np.float32)}
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._previous = None
+        return self._obs(obs), info
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._obs(obs), reward, terminated, truncated, info

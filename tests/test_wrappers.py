@@ -47,3 +47,30 @@ def test_the_wrapped_env_passes_gymnasiums_checker_and_builds_from_rl_zoo3s_spec
     assert wrapper_from_spec(None) is None
     with pytest.raises(ValueError, match="cannot be imported"):
         wrapper_from_spec("agents.wrappers.Nope")
+
+
+def test_marker_velocity_is_the_scaled_change_of_the_observed_markers_zero_at_reset():
+    from agents.wrappers import MarkerVelocity
+
+    env = MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="state", tip_payload_g=30.0), scale=10.0)
+    assert env.observation_space["markers_velocity"].shape == (9,)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs["markers_velocity"], np.zeros(9))
+    previous, seen = obs["markers"], []
+    for _ in range(30):
+        obs, *_ = env.step(np.array([1.0, -1.0, -1.0, -1.0], np.float32))
+        want = np.clip(10.0 * (obs["markers"].astype(np.float64) - previous), -1, 1)
+        np.testing.assert_allclose(obs["markers_velocity"], want, atol=1e-6)
+        assert env.observation_space.contains(obs)
+        seen.append(np.abs(obs["markers_velocity"]).max())
+        previous = obs["markers"].astype(np.float64)
+    assert max(seen) == 1.0 and min(seen[-5:]) > 0.0  # clipped in the step, the payload still swinging
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs["markers_velocity"], np.zeros(9))  # no change carried across episodes
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="scale"):
+            MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="state"), scale=bad)
+    with pytest.raises(ValueError, match="markers"):
+        MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="image"))
+    assert MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="state")).scale == 5.0
+    assert wrapper_from_spec({"agents.wrappers.MarkerVelocity": {"scale": 2.0}})(gym.make("SoftFingerReach-v0", obs_mode="state")).scale == 2.0

@@ -208,7 +208,8 @@ class OpenLoopController:
 
     @property
     def u(self) -> np.ndarray:
-        """The net command of the last `act` (one environment)."""
+        """The net command of the last `act` (one environment): feedforward plus integral, without
+        `ClosedLoopController`'s damping term, which acts on that step's output only."""
         s = getattr(self, "_state", None)
         return np.zeros(2) if s is None else np.clip(s[0, _U] + s[0, _D], -1.0, 1.0)
 

@@ -242,8 +242,9 @@ class ClosedLoopController(OpenLoopController):
     `damping` (0: off) adds a derivative term to the command, not to the integral:
     command -= damping * J(u)^+ (markers - previous markers), the command that would
     have made the markers' change over the last control step, against the motion. A
-    tip payload makes the finger a lightly damped pendulum (measured: 30 g swings at
-    2 Hz and still moves 2 mm after 3 s; without a payload it settles in 0.3 s), and
+    tip payload makes the finger a lightly damped pendulum (measured: 31 g swings at
+    2 Hz, still 2.3 mm wide 3 s after a step; without a payload the tip is within
+    0.1 mm of rest after 0.65 s), and
     neither the integral nor the map damps it: under `randomize=True` (payload 0-50 g,
     stiffness 0.7-1.3, pushes, light) the loop on true markers reaches 63 % of Reach
     targets with damping 0 and 96 % with 1.25 (seeds 0-99); 1.25 keeps the nominal

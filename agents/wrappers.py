@@ -66,7 +66,7 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
     the previous step times `scale` (observation units per step; 0 at reset), clipped to
     [-1, 1]. The environments' observation holds positions only, so a policy cannot tell
     a finger at rest from one swinging through the same pose: a tip payload makes the
-    finger a lightly damped 2 Hz pendulum (30 g: still 2 mm wide after 3 s), which only a
+    finger a lightly damped 2 Hz pendulum (31 g: still 2.3 mm wide 3 s after a step), which only a
     controller that sees the motion can damp (`ClosedLoopController(damping=...)`, the
     scripted counterpart). The default scale 5 maps 20 mm a step (600 mm/s at 30 Hz) to 1.
 

@@ -26,19 +26,23 @@ def test_the_table_holds_steady_states_and_inverts_them(table):
     assert j[6, 0] > 0.1 and j[7, 1] > 0.1
 
 
+def _final_errors(ctrl, seeds, **env_kwargs):
+    """Reach's final mean marker error (mm) of `ctrl` on ground truth, one per seed."""
+    env = gym.make("SoftFingerReach-v0", obs_mode="state", **env_kwargs)
+    errs = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        ctrl.reset(obs)
+        for _ in range(91):
+            obs, _, _, _, info = env.step(ctrl.act(obs))
+        errs.append(info["marker_error_mm"])
+    env.close()
+    return np.array(errs)
+
+
 def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(table):
-    results = {}
-    for name, ctrl in (("lookup", OpenLoopController(table)), ("integral", ClosedLoopController(table))):
-        env = gym.make("SoftFingerReach-v0", obs_mode="state", stiffness_scale=0.8)
-        errs = []
-        for seed in (0, 1, 2):
-            obs, _ = env.reset(seed=seed)
-            ctrl.reset(obs)
-            for _ in range(91):
-                obs, _, _, _, info = env.step(ctrl.act(obs))
-            errs.append(info["marker_error_mm"])
-        env.close()
-        results[name] = errs
+    results = {name: _final_errors(ctrl, (0, 1, 2), stiffness_scale=0.8)
+               for name, ctrl in (("lookup", OpenLoopController(table)), ("integral", ClosedLoopController(table)))}
     assert max(results["integral"]) < 0.1, results
     assert max(results["lookup"]) > 2.0, results  # a 20 % softer finger bends elsewhere
     with pytest.raises(ValueError, match="gain"):
@@ -75,19 +79,7 @@ def test_damping_subtracts_the_command_of_the_markers_last_change_and_leaves_the
 
 
 def test_damping_stills_the_swing_of_a_tip_payload_that_the_integral_alone_leaves(table):
-    final = {}
-    for damping in (0.0, 1.25):
-        ctrl = ClosedLoopController(table, damping=damping)
-        env = gym.make("SoftFingerReach-v0", obs_mode="state", tip_payload_g=40.0)
-        errs = []
-        for seed in (0, 1, 2, 3):
-            obs, _ = env.reset(seed=seed)
-            ctrl.reset(obs)
-            for _ in range(91):
-                obs, _, _, _, info = env.step(ctrl.act(obs))
-            errs.append(info["marker_error_mm"])
-        env.close()
-        final[damping] = np.array(errs)
+    final = {d: _final_errors(ClosedLoopController(table, damping=d), (0, 1, 2, 3), tip_payload_g=40.0) for d in (0.0, 1.25)}
     assert final[1.25].mean() < 0.5 * final[0.0].mean() and final[1.25].max() < 2.0, final
 
 

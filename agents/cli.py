@@ -201,12 +201,12 @@ def _eval_agent(args: argparse.Namespace) -> int:
 
     if args.condition not in CONDITIONS:
         raise ValueError(f"--condition must be one of {list(CONDITIONS)}, got {args.condition!r}")
+    if args.damping and args.agent != "closed-loop":
+        raise ValueError(f"--damping is the closed loop's (--agent closed-loop), got --agent {args.agent}")
     if args.agent in SCRIPTED:
         from agents.benchmark import scripted_controller
         from agents.scripted import SteadyStateTable
 
-        if args.damping and args.agent != "closed-loop":
-            raise ValueError(f"--damping is the closed loop's (--agent closed-loop), got --agent {args.agent}")
         policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env,
                                      **({"damping": args.damping} if args.damping else {}))
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}

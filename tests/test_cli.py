@@ -16,6 +16,8 @@ from agents.cli import main
     (["train-agent", "--out", "OUT/a", "--n-timesteps", "0"], "n_timesteps must be >= 1"),
     (["eval-agent", "--agent", "no-such-agent"], "no-such-agent"),
     (["eval-agent", "--agent", "open-loop", "--condition", "windy", "--table", "OUT/none.npz"], "windy"),
+    (["eval-agent", "--agent", "sac-reach-perception", "--damping", "1.25"], "--damping is the closed loop's"),
+    (["eval-agent", "--agent", "closed-loop", "--damping", "-1", "--table", "OUT/none.npz"], "damping must be"),
     (["sweep", "--out", "OUT/s", "--grid", "gamma=0.9"], "grid['gamma'] must be a non-empty list"),
     (["benchmark", "--out", "OUT/b", "--episodes", "0"], "episodes must be >= 1"),
 ])

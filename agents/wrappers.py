@@ -20,6 +20,7 @@ hyperparameter YAML); policies trained through it are evaluated through it
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -104,4 +105,80 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._obs(obs), reward, terminated, truncated, info
+
+
+_TABLES: dict[str, Any] = {}
+
+
+def _table(table: Any) -> Any:
+    """A `SteadyStateTable` as given, or the nominal finger's, loaded from the path
+    `table` (built and saved there if missing) or, for None, built once per process
+    (about 10 s)."""
+    from .scripted import SteadyStateTable
+
+    if isinstance(table, SteadyStateTable):
+        return table
+    if table is not None and not isinstance(table, (str, os.PathLike)):
+        raise ValueError(f"table must be a SteadyStateTable, a path or None, got {table!r}")
+    path = None if table is None else os.fspath(table)
+    key = str(path)
+    if key not in _TABLES:
+        _TABLES[key] = SteadyStateTable.cached(path)
+    return _TABLES[key]
+
+
+class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Residual policy learning: the action corrects a scripted controller's command
+    instead of replacing it. Each step the environment receives
+    clip(base + `scale` * a, -1, 1), `base` the command of
+    `agents.scripted.ClosedLoopController` (the calibrated map, the integral on the
+    observed markers and the derivative `damping`) acting on the same observation, so
+    a = 0 is that controller exactly. The observation gains `base_action` (4,): the
+    command the controller will send this step, before the correction.
+
+    The controller is what already works (the map is exact on the nominal finger, the
+    integral removes a payload's or a softer finger's error, the damping stills a
+    payload's swing); what it cannot do is learnt: where the perceived markers are
+    biased, the correction that the reward (the true marker error) asks for.
+
+        env = ResidualControl(gym.make("SoftFingerReach-v0", randomize=True))
+
+    rl-zoo3's `env_wrapper: agents.wrappers.ResidualControl` (or with keywords,
+    `{agents.wrappers.ResidualControl: {scale: 0.2}}`). `table`: the controller's
+    `SteadyStateTable`, or a cache file of it (None: built once per process)."""
+
+    def __init__(self, env: gym.Env, scale: float = 0.2, damping: float = 1.25, gain: float = 0.4,
+                 table: Any = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, scale=scale, damping=damping, gain=gain, table=table)
+        gym.Wrapper.__init__(self, env)
+        if not (np.isfinite(scale) and 0.0 < scale <= 2.0):
+            raise ValueError(f"scale must be in (0, 2] (action units), got {scale!r}")
+        space = env.observation_space
+        if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
+            raise ValueError(f"ResidualControl needs a Dict observation with 'markers' and 'target', got {space!r}")
+        from .scripted import ClosedLoopController
+
+        self.scale = float(scale)
+        self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.observation_space = spaces.Dict({**space.spaces, "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
+        self._base = -np.ones(4)
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        self._base = np.asarray(self.controller.act(obs), np.float64)
+        return {**obs, "base_action": self._base.astype(np.float32)}
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.controller.reset(obs)
+        return self._obs(obs), info
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action, np.float64)
+        if a.shape != (4,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 4 finite corrections of the controller's command, got {action!r}")
+        command = np.clip(self._base + self.scale * np.clip(a, -1.0, 1.0), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = self.env.step(command.astype(np.float32))
+        info["base_action"] = self._base.copy()
         return self._obs(obs), reward, terminated, truncated, info

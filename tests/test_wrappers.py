@@ -74,3 +74,43 @@ def test_marker_velocity_is_the_scaled_change_of_the_observed_markers_zero_at_re
         MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="image"))
     assert MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="state")).scale == 5.0
     assert wrapper_from_spec({"agents.wrappers.MarkerVelocity": {"scale": 2.0}})(gym.make("SoftFingerReach-v0", obs_mode="state")).scale == 2.0
+
+
+def test_residual_control_is_the_damped_closed_loop_at_zero_and_adds_the_scaled_correction():
+    from agents.scripted import ClosedLoopController, SteadyStateTable
+    from agents.wrappers import ResidualControl
+
+    table = SteadyStateTable.build(n=7)
+    kw = {"obs_mode": "state", "tip_payload_g": 30.0}
+    env = ResidualControl(gym.make("SoftFingerReach-v0", **kw), scale=0.3, damping=1.25, table=table)
+    ref, ctrl = gym.make("SoftFingerReach-v0", **kw), ClosedLoopController(table, damping=1.25)
+    obs, _ = env.reset(seed=3)
+    ref_obs, _ = ref.reset(seed=3)
+    ctrl.reset(ref_obs)
+    for _ in range(40):  # a = 0: the controller's commands exactly, step for step
+        want = ctrl.act(ref_obs)
+        np.testing.assert_allclose(obs["base_action"], want, atol=1e-6)
+        obs, _, _, _, info = env.step(np.zeros(4, np.float32))
+        ref_obs, _, _, _, ref_info = ref.step(want)
+        np.testing.assert_allclose(obs["markers"], ref_obs["markers"], atol=1e-6)
+    assert info["marker_error_mm"] == pytest.approx(ref_info["marker_error_mm"], abs=1e-9)
+    # A correction moves the command by scale * a (clipped to the action range).
+    a = np.array([1.0, -1.0, 0.5, 0.0], np.float32)
+    base = obs["base_action"].astype(np.float64)
+    env.step(a)
+    np.testing.assert_allclose(env.unwrapped._prev_action, np.clip(base + 0.3 * a, -1, 1), atol=1e-6)
+    assert env.observation_space.contains(obs)
+    env.close()
+    for bad in (0.0, -0.1, 2.5, float("nan")):
+        with pytest.raises(ValueError, match="scale"):
+            ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), scale=bad, table=table)
+    with pytest.raises(ValueError, match="markers"):
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="image"), table=table)
+    with pytest.raises(ValueError, match="table"):
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=3)
+    env = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="4 finite"):
+        env.step(np.full(4, np.nan))
+    with pytest.raises(ValueError, match="4 finite"):
+        env.step(np.zeros(3))

@@ -129,43 +129,70 @@ def _table(table: Any) -> Any:
 
 
 class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Residual policy learning: the action corrects a scripted controller's command
-    instead of replacing it. Each step the environment receives
-    clip(base + `scale` * a, -1, 1), `base` the command of
-    `agents.scripted.ClosedLoopController` (the calibrated map, the integral on the
-    observed markers and the derivative `damping`) acting on the same observation, so
-    a = 0 is that controller exactly. The observation gains `base_action` (4,): the
-    command the controller will send this step, before the correction.
+    """Residual policy learning on `agents.scripted.ClosedLoopController` (the calibrated
+    map, the integral on the observed markers and the derivative `damping`): the action
+    corrects what the controller does instead of replacing it, and a = 0 is the
+    controller exactly. Two ways to correct it (`mode`):
+
+    - `"command"`: the environment receives clip(base + `scale` * a, -1, 1), `base` the
+      controller's command (4,) for this step, which the observation gains as
+      `base_action`. The controller's integral sees only the observed markers, so it
+      removes any steady correction (measured: a constant a = (0.5, 0.5, -0.5, 0.5)
+      ends an episode 0.001 mm from the target, as a = 0 does): this mode shapes the
+      transients only, and cannot move where the loop settles.
+    - `"target"`: the action (9,) moves the target the controller aims at by
+      `target_mm` * a (mm, each marker coordinate), and the integral then drives the
+      observed markers there. Where the perceived markers are biased, this is the
+      correction the reward (the true marker error) asks for: aim off by the bias.
 
     The controller is what already works (the map is exact on the nominal finger, the
     integral removes a payload's or a softer finger's error, the damping stills a
-    payload's swing); what it cannot do is learnt: where the perceived markers are
-    biased, the correction that the reward (the true marker error) asks for.
+    payload's swing); the policy learns only what it gets wrong.
 
-        env = ResidualControl(gym.make("SoftFingerReach-v0", randomize=True))
+        env = ResidualControl(gym.make("SoftFingerReach-v0", randomize=True), mode="target")
 
     rl-zoo3's `env_wrapper: agents.wrappers.ResidualControl` (or with keywords,
-    `{agents.wrappers.ResidualControl: {scale: 0.2}}`). `table`: the controller's
-    `SteadyStateTable`, or a cache file of it (None: built once per process)."""
+    `{agents.wrappers.ResidualControl: {mode: target, table: runs/table.npz}}`). Wrap
+    the environment's own absolute action (not `RelativePressure`). `table`: the
+    controller's `SteadyStateTable`, or a cache file of it, which vector-env workers
+    share (None: built in each process, about 10 s)."""
 
-    def __init__(self, env: gym.Env, scale: float = 0.2, damping: float = 1.25, gain: float = 0.4,
-                 table: Any = None) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, scale=scale, damping=damping, gain=gain, table=table)
+    MODES = ("command", "target")
+
+    def __init__(self, env: gym.Env, mode: str = "command", scale: float = 0.2, target_mm: float = 5.0,
+                 damping: float = 1.25, gain: float = 0.4, table: Any = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, mode=mode, scale=scale, target_mm=target_mm, damping=damping,
+                                                 gain=gain, table=table)
         gym.Wrapper.__init__(self, env)
-        if not (np.isfinite(scale) and 0.0 < scale <= 2.0):
-            raise ValueError(f"scale must be in (0, 2] (action units), got {scale!r}")
+        if mode not in self.MODES:
+            raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")
+        for name, value, high, unit in (("scale", scale, 2.0, "action units"), ("target_mm", target_mm, 100.0, "mm")):
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and 0.0 < value <= high):
+                raise ValueError(f"{name} must be a number in (0, {high:g}] ({unit}), got {value!r}")
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
             raise ValueError(f"ResidualControl needs a Dict observation with 'markers' and 'target', got {space!r}")
+        if "command" in space.spaces or env.action_space != env.unwrapped.action_space:
+            raise ValueError("ResidualControl corrects the environment's own absolute command: wrap it inside "
+                             f"action wrappers such as RelativePressure, not outside them "
+                             f"(action space {env.action_space!r})")
         from .scripted import ClosedLoopController
 
-        self.scale = float(scale)
+        self.mode, self.scale, self.target_mm = mode, float(scale), float(target_mm)
         self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        self.observation_space = spaces.Dict({**space.spaces, "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
+        if mode == "command":
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+            self.observation_space = spaces.Dict({**space.spaces,
+                                                  "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
+        else:
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(9,), dtype=np.float32)
         self._base = -np.ones(4)
+        self._obs_in: dict[str, np.ndarray] = {}
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        self._obs_in = obs
+        if self.mode == "target":
+            return obs
         self._base = np.asarray(self.controller.act(obs), np.float64)
         return {**obs, "base_action": self._base.astype(np.float32)}
 
@@ -176,9 +203,19 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, np.float64)
-        if a.shape != (4,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be 4 finite corrections of the controller's command, got {action!r}")
-        command = np.clip(self._base + self.scale * np.clip(a, -1.0, 1.0), -1.0, 1.0)
+        n = self.action_space.shape[0]
+        if a.shape != (n,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be {n} finite corrections in [-1, 1] (mode {self.mode!r}), got {action!r}")
+        a = np.clip(a, -1.0, 1.0)
+        if self.mode == "command":
+            base = self._base
+            command = np.clip(base + self.scale * a, -1.0, 1.0)
+        else:
+            from perception.labels import MARKER_SCALE_MM
+
+            target = np.asarray(self._obs_in["target"], np.float64) + a * self.target_mm / MARKER_SCALE_MM
+            aim = {**self._obs_in, "target": target}
+            base = command = np.asarray(self.controller.act(aim), np.float64)
         obs, reward, terminated, truncated, info = self.env.step(command.astype(np.float32))
-        info["base_action"] = self._base.copy()
+        info["base_action"] = base.copy()
         return self._obs(obs), reward, terminated, truncated, info

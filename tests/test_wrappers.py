@@ -76,41 +76,89 @@ def test_marker_velocity_is_the_scaled_change_of_the_observed_markers_zero_at_re
     assert wrapper_from_spec({"agents.wrappers.MarkerVelocity": {"scale": 2.0}})(gym.make("SoftFingerReach-v0", obs_mode="state")).scale == 2.0
 
 
-def test_residual_control_is_the_damped_closed_loop_at_zero_and_adds_the_scaled_correction():
-    from agents.scripted import ClosedLoopController, SteadyStateTable
+def _closed_loop_pair(table, mode, gain, damping, **kw):
+    from agents.scripted import ClosedLoopController
+    from agents.wrappers import ResidualControl
+
+    env = ResidualControl(gym.make("SoftFingerReach-v0", **kw), mode=mode, scale=0.3, gain=gain, damping=damping, table=table)
+    return env, gym.make("SoftFingerReach-v0", **kw), ClosedLoopController(table, gain=gain, damping=damping)
+
+
+def test_residual_control_is_the_closed_loop_at_zero_in_every_episode_and_adds_the_scaled_correction():
+    from agents.scripted import SteadyStateTable
     from agents.wrappers import ResidualControl
 
     table = SteadyStateTable.build(n=7)
     kw = {"obs_mode": "state", "tip_payload_g": 30.0}
-    env = ResidualControl(gym.make("SoftFingerReach-v0", **kw), scale=0.3, damping=1.25, table=table)
-    ref, ctrl = gym.make("SoftFingerReach-v0", **kw), ClosedLoopController(table, damping=1.25)
-    obs, _ = env.reset(seed=3)
-    ref_obs, _ = ref.reset(seed=3)
-    ctrl.reset(ref_obs)
-    for _ in range(40):  # a = 0: the controller's commands exactly, step for step
-        want = ctrl.act(ref_obs)
-        np.testing.assert_allclose(obs["base_action"], want, atol=1e-6)
-        obs, _, _, _, info = env.step(np.zeros(4, np.float32))
-        ref_obs, _, _, _, ref_info = ref.step(want)
-        np.testing.assert_allclose(obs["markers"], ref_obs["markers"], atol=1e-6)
-    assert info["marker_error_mm"] == pytest.approx(ref_info["marker_error_mm"], abs=1e-9)
+    env, ref, ctrl = _closed_loop_pair(table, "command", gain=0.3, damping=0.8, **kw)  # not the defaults
+    for seed in (3, 4):  # the second episode starts the controller afresh, as a new controller would
+        obs, _ = env.reset(seed=seed)
+        ref_obs, _ = ref.reset(seed=seed)
+        ctrl.reset(ref_obs)
+        for _ in range(40):  # a = 0: the controller's commands exactly, step for step
+            want = ctrl.act(ref_obs)
+            np.testing.assert_allclose(obs["base_action"], want, atol=1e-6)
+            obs, _, _, _, info = env.step(np.zeros(4, np.float32))
+            np.testing.assert_allclose(info["base_action"], want, atol=1e-6)
+            ref_obs, _, _, _, ref_info = ref.step(want)
+            np.testing.assert_allclose(obs["markers"], ref_obs["markers"], atol=1e-6)
+            assert env.observation_space.contains(obs)
+        assert info["marker_error_mm"] == pytest.approx(ref_info["marker_error_mm"], abs=1e-9)
     # A correction moves the command by scale * a (clipped to the action range).
     a = np.array([1.0, -1.0, 0.5, 0.0], np.float32)
     base = obs["base_action"].astype(np.float64)
     env.step(a)
     np.testing.assert_allclose(env.unwrapped._prev_action, np.clip(base + 0.3 * a, -1, 1), atol=1e-6)
-    assert env.observation_space.contains(obs)
     env.close()
-    for bad in (0.0, -0.1, 2.5, float("nan")):
+    for bad in (0.0, -0.1, 2.5, float("nan"), "0.2"):
         with pytest.raises(ValueError, match="scale"):
             ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), scale=bad, table=table)
+    with pytest.raises(ValueError, match="target_mm"):
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), mode="target", target_mm=0.0, table=table)
+    with pytest.raises(ValueError, match="mode"):
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), mode="offset", table=table)
     with pytest.raises(ValueError, match="markers"):
         ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="image"), table=table)
     with pytest.raises(ValueError, match="table"):
         ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=3)
+    with pytest.raises(ValueError, match="RelativePressure"):  # a relative action would read the absolute command
+        ResidualControl(RelativePressure(gym.make("SoftFingerReach-v0", obs_mode="state")), table=table)
     env = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table)
     env.reset(seed=0)
     with pytest.raises(ValueError, match="4 finite"):
         env.step(np.full(4, np.nan))
     with pytest.raises(ValueError, match="4 finite"):
         env.step(np.zeros(3))
+
+
+def test_residual_control_on_the_target_moves_where_the_loop_settles(tmp_path):
+    from agents.scripted import SteadyStateTable
+
+    table = SteadyStateTable.build(n=7)
+    env, ref, ctrl = _closed_loop_pair(table, "target", gain=0.4, damping=1.25, obs_mode="state")
+    assert env.action_space.shape == (9,) and "base_action" not in env.observation_space.spaces
+    obs, _ = env.reset(seed=5)
+    ref_obs, _ = ref.reset(seed=5)
+    ctrl.reset(ref_obs)
+    for _ in range(30):  # a = 0: the controller exactly
+        want = ctrl.act(ref_obs)
+        obs, _, _, _, info = env.step(np.zeros(9, np.float32))
+        np.testing.assert_allclose(info["base_action"], want, atol=1e-6)
+        ref_obs, *_ = ref.step(want)
+        np.testing.assert_allclose(obs["markers"], ref_obs["markers"], atol=1e-6)
+    # Aiming every marker 5 mm * 0.6 = 3 mm towards +x settles the finger off the target
+    # towards +x, where the integral of the command mode would have removed any offset.
+    a = np.tile([0.6, 0.0, 0.0], 3).astype(np.float32)
+    for _ in range(60):
+        obs, _, _, _, info = env.step(a)
+    offset_mm = (obs["markers"] - obs["target"]).reshape(3, 3) * 100.0
+    assert offset_mm[2, 0] > 1.0 and info["marker_error_mm"] > 1.0, offset_mm
+    with pytest.raises(ValueError, match="9 finite"):
+        env.step(np.zeros(4, np.float32))
+    # rl-zoo3's spec with keywords builds it, the table from a shared cache file.
+    path = tmp_path / "table.npz"
+    table.save(path)
+    spec = {"agents.wrappers.ResidualControl": {"mode": "target", "target_mm": 2.0, "table": str(path)}}
+    wrapped = wrapper_from_spec(spec)(gym.make("SoftFingerReach-v0", obs_mode="state"))
+    assert wrapped.mode == "target" and wrapped.target_mm == 2.0
+    np.testing.assert_array_equal(wrapped.controller.table.markers, table.markers)

@@ -162,3 +162,12 @@ def test_residual_control_on_the_target_moves_where_the_loop_settles(tmp_path):
     wrapped = wrapper_from_spec(spec)(gym.make("SoftFingerReach-v0", obs_mode="state"))
     assert wrapped.mode == "target" and wrapped.target_mm == 2.0
     np.testing.assert_array_equal(wrapped.controller.table.markers, table.markers)
+    # Evaluation steps a policy through it with the wrapper's 9 actions, not the env's 4.
+    from agents.evaluation import run_episodes
+
+    class Zero:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros(9, np.float32), state
+
+    (rec,) = run_episodes(Zero(), "SoftFingerReach-v0", {"obs_mode": "state"}, seeds=[0], env_wrapper=spec)
+    assert rec["marker_error_mm"] < 0.5  # the controller alone reaches a nominal target

@@ -117,7 +117,8 @@ def run_episodes(
             while not done:
                 action, state = policy.predict(obs, state=state, episode_start=start, deterministic=deterministic)
                 start = np.zeros((1,), bool)
-                obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(env.action_space.shape))
+                action = np.asarray(action, np.float32).reshape(env.action_space.shape)
+                obs, _, terminated, truncated, info = env.step(action)
                 done = terminated or truncated
                 tip.append(info["tip_error_mm"])
                 if "perception_error_mm" in info:

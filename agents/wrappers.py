@@ -20,12 +20,25 @@ hyperparameter YAML); policies trained through it are evaluated through it
 
 from __future__ import annotations
 
+import numbers
 import os
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from perception.labels import MARKER_SCALE_MM
+
+
+def _positive(name: str, value: Any, high: float | None = None, unit: str = "") -> float:
+    """`value` as a float in (0, `high`] (no upper bound for None), or a ValueError that
+    names it and the range (a string, a bool or NaN included)."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and bool(np.isfinite(value)) and value > 0
+    if not ok or (high is not None and value > high):
+        want = "a finite number > 0" if high is None else f"in (0, {high:g}]"
+        raise ValueError(f"{name} must be {want}{f' ({unit})' if unit else ''}, got {value!r}")
+    return float(value)
 
 
 class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -34,11 +47,9 @@ class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, max_step: float = 0.1) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, max_step=max_step)
         gym.Wrapper.__init__(self, env)
-        if not (np.isfinite(max_step) and 0.0 < max_step <= 2.0):
-            raise ValueError(f"max_step must be in (0, 2] (action units per step), got {max_step!r}")
         if not isinstance(env.observation_space, spaces.Dict):
             raise ValueError(f"RelativePressure needs a Dict observation space, got {env.observation_space!r}")
-        self.max_step = float(max_step)
+        self.max_step = _positive("max_step", max_step, 2.0, "action units per step")
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({**env.observation_space.spaces,
                                               "command": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
@@ -79,14 +90,13 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, scale: float = 5.0) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, scale=scale)
         gym.Wrapper.__init__(self, env)
-        if not (np.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
+        self.scale = _positive("scale", scale)
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and "markers" in space.spaces):
             raise ValueError(f"MarkerVelocity needs a Dict observation with 'markers', got {space!r}")
-        self.scale = float(scale)
         shape = space.spaces["markers"].shape
-        self.observation_space = spaces.Dict({**space.spaces, "markers_velocity": spaces.Box(-1.0, 1.0, shape=shape, dtype=np.float32)})
+        velocity = spaces.Box(-1.0, 1.0, shape=shape, dtype=np.float32)
+        self.observation_space = spaces.Dict({**space.spaces, "markers_velocity": velocity})
         self._previous: np.ndarray | None = None
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -166,9 +176,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")
-        for name, value, high, unit in (("scale", scale, 2.0, "action units"), ("target_mm", target_mm, 100.0, "mm")):
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and 0.0 < value <= high):
-                raise ValueError(f"{name} must be a number in (0, {high:g}] ({unit}), got {value!r}")
+        self.scale = _positive("scale", scale, 2.0, "action units")
+        self.target_mm = _positive("target_mm", target_mm, 100.0, "mm")
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
             raise ValueError(f"ResidualControl needs a Dict observation with 'markers' and 'target', got {space!r}")
@@ -178,7 +187,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              f"(action space {env.action_space!r})")
         from .scripted import ClosedLoopController
 
-        self.mode, self.scale, self.target_mm = mode, float(scale), float(target_mm)
+        self.mode = mode
         self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping)
         if mode == "command":
             self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
@@ -187,7 +196,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             self.action_space = spaces.Box(-1.0, 1.0, shape=(9,), dtype=np.float32)
         self._base = -np.ones(4)
-        self._obs_in: dict[str, np.ndarray] = {}
+        self._obs_in: dict[str, np.ndarray] | None = None  # the last observation; None until reset
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._obs_in = obs
@@ -202,6 +211,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(obs), info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._obs_in is None:
+            raise RuntimeError("ResidualControl: call reset() before step()")
         a = np.asarray(action, np.float64)
         n = self.action_space.shape[0]
         if a.shape != (n,) or not np.all(np.isfinite(a)):
@@ -211,8 +222,6 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
             base = self._base
             command = np.clip(base + self.scale * a, -1.0, 1.0)
         else:
-            from perception.labels import MARKER_SCALE_MM
-
             target = np.asarray(self._obs_in["target"], np.float64) + a * self.target_mm / MARKER_SCALE_MM
             aim = {**self._obs_in, "target": target}
             base = command = np.asarray(self.controller.act(aim), np.float64)

@@ -67,7 +67,7 @@ def test_marker_velocity_is_the_scaled_change_of_the_observed_markers_zero_at_re
     assert max(seen) == 1.0 and min(seen[-5:]) > 0.0  # clipped in the step, the payload still swinging
     obs, _ = env.reset(seed=1)
     np.testing.assert_array_equal(obs["markers_velocity"], np.zeros(9))  # no change carried across episodes
-    for bad in (0.0, -1.0, float("nan")):
+    for bad in (0.0, -1.0, float("nan"), "5", True):
         with pytest.raises(ValueError, match="scale"):
             MarkerVelocity(gym.make("SoftFingerReach-v0", obs_mode="state"), scale=bad)
     with pytest.raises(ValueError, match="markers"):
@@ -124,6 +124,8 @@ def test_residual_control_is_the_closed_loop_at_zero_in_every_episode_and_adds_t
     with pytest.raises(ValueError, match="RelativePressure"):  # a relative action would read the absolute command
         ResidualControl(RelativePressure(gym.make("SoftFingerReach-v0", obs_mode="state")), table=table)
     env = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(4, np.float32))
     env.reset(seed=0)
     with pytest.raises(ValueError, match="4 finite"):
         env.step(np.full(4, np.nan))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import platform
 import sys
 from pathlib import Path
@@ -203,12 +204,21 @@ def _eval_agent(args: argparse.Namespace) -> int:
         raise ValueError(f"--condition must be one of {list(CONDITIONS)}, got {args.condition!r}")
     if args.damping and args.agent != "closed-loop":
         raise ValueError(f"--damping is the closed loop's (--agent closed-loop), got --agent {args.agent}")
+    if args.uncertainty_floor_mm is not None and args.agent != "closed-loop":
+        raise ValueError(f"--uncertainty-floor-mm is the closed loop's (--agent closed-loop), got --agent {args.agent}")
+    if args.uncertainty_floor_mm is not None and not (math.isfinite(args.uncertainty_floor_mm)
+                                                      and args.uncertainty_floor_mm >= 0):
+        raise ValueError("--uncertainty-floor-mm must be a finite number >= 0 (0: equal marker weights), "
+                         f"got {args.uncertainty_floor_mm!r}")
     if args.agent in SCRIPTED:
         from agents.benchmark import scripted_controller
         from agents.scripted import SteadyStateTable
 
+        closed: dict[str, object] = {"damping": args.damping} if args.damping else {}
+        if args.uncertainty_floor_mm is not None:
+            closed["uncertainty_floor_mm"] = args.uncertainty_floor_mm or None
         policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env,
-                                     **({"damping": args.damping} if args.damping else {}))
+                                     **closed)
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
     else:
         from agents.training import load_agent
@@ -226,6 +236,9 @@ def _eval_agent(args: argparse.Namespace) -> int:
     records = run_episodes(policy, args.env, kw, seeds=seeds, env_wrapper=wrapper)
     out = {"agent": args.agent, "env_id": args.env, "condition": args.condition, "env_kwargs": kw,
            "seeds": [args.seed_from, args.seed_from + args.episodes], **summarize(records)}
+    if args.agent == "closed-loop":  # what the scripted loop ran with, so two runs can be told apart
+        out["controller"] = {"damping": policy.damping, "uncertainty_floor_mm": policy.uncertainty_floor_mm,
+                             "gain": policy.gain, "lookahead_steps": policy.lookahead_steps}
     print(json.dumps(out, indent=2, default=str))
     if args.out:
         from agents.evaluation import plot_final_errors
@@ -504,6 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--damping", type=float, default=0.0,
                    help="closed-loop: derivative gain against the markers' motion (0: off; the benchmark's 1.25 "
                         "stills a tip payload's swing)")
+    p.add_argument("--uncertainty-floor-mm", type=float, default=None,
+                   help="closed-loop: weigh each marker by floor^2 / (floor^2 + its predicted error^2) "
+                        "(default: the controller's 0.25 mm; 0: equal weights)")
     _out(p, "folder for eval_agent.json and final_errors.png")
     p.set_defaults(func=_eval_agent)
 

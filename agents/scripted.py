@@ -239,6 +239,19 @@ class ClosedLoopController(OpenLoopController):
     so the loop holds what feedforward and the integral have reached; w = 1 without it.
     A non-finite reading moves nothing.
 
+    The least squares of the integral and of the damping term weighs each marker
+    (`row_weights`): `marker_weights` (default equal) and, where the observation predicts
+    each marker's error (perception models with an uncertainty head), by
+    floor^2 / (floor^2 + s_k^2), s_k marker k's predicted RMS error in mm and floor
+    `uncertainty_floor_mm` (None: equal weights). Where the tip section leaves the
+    camera's sight at large bends the CNN's tip estimate is the most wrong and its
+    predicted error the largest (README, Perception); weighed down, the markers it reads
+    well set where the loop settles. Chosen on Reach seeds 300000-300029 with loop-A, all
+    seven benchmark conditions (benchmarks/marker_weights.py): summed success 466 %
+    with equal weights, 537 / 537 / 526 % at floors 0.1 / 0.25 / 0.5 mm (nominal 70 ->
+    87 %, stiffness -30 % 40 -> 53 %, push 63 -> 80 % at 0.25). True markers (no
+    uncertainty entry) keep equal weights.
+
     `damping` (0: off) adds a derivative term to the command, not to the integral:
     command -= damping * J(u)^+ (markers - previous markers), the command that would
     have made the markers' change over the last control step, against the motion. A
@@ -255,8 +268,21 @@ class ClosedLoopController(OpenLoopController):
     uses_sensor = True
 
     def __init__(self, table: SteadyStateTable, gain: float = 0.4, trust_mm: float | None = None,
-                 lookahead_steps: float = 0.0, moving_mm: float | None = 0.66, damping: float = 0.0) -> None:
+                 lookahead_steps: float = 0.0, moving_mm: float | None = 0.66, damping: float = 0.0,
+                 marker_weights: tuple[float, float, float] | None = None,
+                 uncertainty_floor_mm: float | None = 0.25) -> None:
         super().__init__(table, lookahead_steps)
+        if marker_weights is None:
+            marker_weights = (1.0, 1.0, 1.0)
+        mw = np.asarray(marker_weights, np.float64)
+        if mw.shape != (3,) or not np.all(np.isfinite(mw)) or np.any(mw < 0) or not np.any(mw > 0):
+            raise ValueError(f"marker_weights must be three finite numbers >= 0, not all 0, got {marker_weights!r}")
+        self.marker_weights = tuple(float(v) for v in mw)
+        if uncertainty_floor_mm is not None and not (isinstance(uncertainty_floor_mm, (int, float, np.floating))
+                                                     and not isinstance(uncertainty_floor_mm, bool)
+                                                     and np.isfinite(uncertainty_floor_mm) and uncertainty_floor_mm > 0):
+            raise ValueError(f"uncertainty_floor_mm must be a finite number > 0 or None, got {uncertainty_floor_mm!r}")
+        self.uncertainty_floor_mm = None if uncertainty_floor_mm is None else float(uncertainty_floor_mm)
         if not (np.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
         self.damping = float(damping)
@@ -277,6 +303,30 @@ class ClosedLoopController(OpenLoopController):
         s = float(_batch(obs, "uncertainty")[i, -1]) * MARKER_SCALE_MM
         return self.trust_mm**2 / (self.trust_mm**2 + s**2)
 
+    def row_weights(self, obs: dict[str, np.ndarray], i: int = 0) -> np.ndarray:
+        """The least squares' weight of each of the 9 marker coordinates: `marker_weights`,
+        and with `uncertainty_floor_mm` each marker's multiplied by floor^2 / (floor^2 + s^2),
+        s its predicted RMS error in mm (where the observation has an uncertainty entry;
+        NaN everywhere if any s is not finite, and the step then moves nothing). Only the
+        weights' ratios matter: equal uncertainties give the unweighted least squares."""
+        w = np.asarray(self.marker_weights, np.float64)
+        if self.uncertainty_floor_mm is not None and "uncertainty" in obs:
+            s = _batch(obs, "uncertainty")[i] * MARKER_SCALE_MM
+            if s.shape != (3,):
+                raise ValueError(f"obs['uncertainty'] must hold one value per marker (3,), got {s.shape}")
+            if not np.all(np.isfinite(s)):
+                return np.full(9, np.nan)
+            w = w * self.uncertainty_floor_mm**2 / (self.uncertainty_floor_mm**2 + s**2)
+        return np.repeat(w, 3)
+
+    def _solve(self, obs: dict[str, np.ndarray], i: int, u: np.ndarray, markers_change: np.ndarray) -> np.ndarray:
+        """The command change (2,) whose markers' change best matches `markers_change`
+        (9,), by least squares on the map's Jacobian at u with `row_weights`."""
+        r = np.sqrt(self.row_weights(obs, i))
+        if not np.all(np.isfinite(r)):
+            return np.zeros(2)
+        return np.linalg.lstsq(self.table.jacobian(u) * r[:, None], markers_change * r, rcond=None)[0]
+
     def settle_weight(self, markers: np.ndarray, previous: np.ndarray) -> float:
         """The gate 1 / (1 + (s / moving_mm)^2) of markers (9,) after `previous` (9,; NaN: none yet)."""
         if self.moving_mm is None or not np.all(np.isfinite(previous)) or not np.all(np.isfinite(markers)):
@@ -292,7 +342,7 @@ class ClosedLoopController(OpenLoopController):
         if not (np.all(np.isfinite(error)) and np.isfinite(w)):
             return
         u = np.clip(row[_U] + row[_D], -1.0, 1.0)
-        du = np.linalg.lstsq(self.table.jacobian(u), error, rcond=None)[0]
+        du = self._solve(obs, i, u, error)
         row[_D] = np.clip(row[_U] + row[_D] + self.gain * w * du, -1.0, 1.0) - row[_U]
 
     def _damping(self, obs: dict[str, np.ndarray], i: int, row: np.ndarray, previous: np.ndarray) -> np.ndarray | float:
@@ -302,4 +352,4 @@ class ClosedLoopController(OpenLoopController):
         if not (np.all(np.isfinite(previous)) and np.all(np.isfinite(markers))):
             return 0.0
         u = np.clip(row[_U] + row[_D], -1.0, 1.0)
-        return -self.damping * np.linalg.lstsq(self.table.jacobian(u), markers - previous, rcond=None)[0]
+        return -self.damping * self._solve(obs, i, u, markers - previous)

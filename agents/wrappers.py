@@ -165,14 +165,17 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     `{agents.wrappers.ResidualControl: {mode: target, table: runs/table.npz}}`). Wrap
     the environment's own absolute action (not `RelativePressure`). `table`: the
     controller's `SteadyStateTable`, or a cache file of it, which vector-env workers
-    share (None: built in each process, about 10 s)."""
+    share (None: built in each process, about 10 s). `uncertainty_floor_mm`: the
+    controller's per-marker weighting (`ClosedLoopController`; None: equal weights, the
+    controller of 0.8.0's residual runs)."""
 
     MODES = ("command", "target")
 
     def __init__(self, env: gym.Env, mode: str = "command", scale: float = 0.2, target_mm: float = 5.0,
-                 damping: float = 1.25, gain: float = 0.4, table: Any = None) -> None:
+                 damping: float = 1.25, gain: float = 0.4, table: Any = None,
+                 uncertainty_floor_mm: float | None = 0.25) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, mode=mode, scale=scale, target_mm=target_mm, damping=damping,
-                                                 gain=gain, table=table)
+                                                 gain=gain, table=table, uncertainty_floor_mm=uncertainty_floor_mm)
         gym.Wrapper.__init__(self, env)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")
@@ -188,7 +191,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         from .scripted import ClosedLoopController
 
         self.mode = mode
-        self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping)
+        self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping,
+                                               uncertainty_floor_mm=uncertainty_floor_mm)
         if mode == "command":
             self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
             self.observation_space = spaces.Dict({**space.spaces,

@@ -5,8 +5,9 @@ and on perceived markers, nominal and with a softer finger.
     python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
 
 Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
-feedback), the table plus an integral term on the observed markers, and for models that
-predict their own error the integral weighted by it (`--trust-mm`). Observations:
+feedback), the table plus an integral term on the observed markers (by default each
+marker weighed by the CNN's predicted error; also with equal weights), and for models
+that predict their own error the integral's step weighted by the tip's (`--trust-mm`). Observations:
 `obs_mode="state"` (true markers) and `obs_mode="perception"` (the CNN's). Success is
 `info["is_success"]` (mean marker error <= 2 mm) at the episode's last step. Prints
 JSON: success rate, final error median and max, the perception error along the
@@ -82,10 +83,14 @@ def main() -> None:
         }
         for m in args.models:
             kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}
+            # The controller's default weighs each marker by the CNN's predicted error
+            # (models with an uncertainty head); equal weights as the reference.
             results[cond][f"lookup + integral, perceived ({m})"] = run(kw, ClosedLoopController(table), args.episodes)
+            results[cond][f"lookup + integral, equal marker weights, perceived ({m})"] = run(
+                kw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes)
             if args.trust_mm and Perceiver(m).has_uncertainty:
                 results[cond][f"lookup + uncertainty-weighted integral (trust {args.trust_mm} mm), perceived ({m})"] = run(
-                    kw, ClosedLoopController(table, trust_mm=args.trust_mm), args.episodes)
+                    kw, ClosedLoopController(table, trust_mm=args.trust_mm, uncertainty_floor_mm=None), args.episodes)
         print(json.dumps({cond: results[cond]}), flush=True)
     print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
 

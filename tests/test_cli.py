@@ -18,6 +18,10 @@ from agents.cli import main
     (["eval-agent", "--agent", "open-loop", "--condition", "windy", "--table", "OUT/none.npz"], "windy"),
     (["eval-agent", "--agent", "sac-reach-perception", "--damping", "1.25"], "--damping is the closed loop's"),
     (["eval-agent", "--agent", "closed-loop", "--damping", "-1", "--table", "OUT/none.npz"], "damping must be"),
+    (["eval-agent", "--agent", "open-loop", "--uncertainty-floor-mm", "0.25"], "--uncertainty-floor-mm is the closed loop's"),
+    (["eval-agent", "--agent", "closed-loop", "--uncertainty-floor-mm", "-1"], "--uncertainty-floor-mm must be a finite"),
+    (["eval-agent", "--agent", "closed-loop", "--uncertainty-floor-mm", "nan"], "--uncertainty-floor-mm must be a finite"),
+    (["eval-agent", "--agent", "closed-loop", "--uncertainty-floor-mm", "inf"], "--uncertainty-floor-mm must be a finite"),
     (["sweep", "--out", "OUT/s", "--grid", "gamma=0.9"], "grid['gamma'] must be a non-empty list"),
     (["benchmark", "--out", "OUT/b", "--episodes", "0"], "episodes must be >= 1"),
 ])
@@ -27,6 +31,23 @@ def test_user_errors_are_one_line_on_stderr_with_exit_status_2(argv, match, tmp_
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "error:" in err and match in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("flag, floor", [([], 0.25), (["--uncertainty-floor-mm", "0"], None),
+                                         (["--uncertainty-floor-mm", "0.5"], 0.5)])
+def test_eval_agent_gives_the_closed_loop_its_floor_and_records_it(flag, floor, tmp_path, capsys):
+    import json
+
+    from agents.scripted import SteadyStateTable
+
+    table = tmp_path / "table.npz"
+    SteadyStateTable.build(n=5).save(table)
+    out = tmp_path / "eval"
+    argv = ["eval-agent", "--agent", "closed-loop", "--obs-mode", "state", "--n", "1", "--damping", "1.25",
+            "--table", str(table), "--out", str(out), *flag]
+    assert main(argv) == 0
+    ran = json.loads((out / "eval_agent.json").read_text())["controller"]
+    assert ran["uncertainty_floor_mm"] == floor and ran["damping"] == 1.25
 
 
 def test_debug_shows_the_traceback(tmp_path):

@@ -103,6 +103,74 @@ def test_the_uncertainty_weight_follows_the_predicted_tip_error(table):
             ClosedLoopController(table, trust_mm=bad)
 
 
+def test_per_marker_weights_solve_a_weighted_least_squares(table):
+    """marker_weights and uncertainty_floor_mm weigh the rows of the feedback's least
+    squares (the integral's and the damping term's): a tip reading the CNN says it
+    reads far worse than the other markers barely moves the command."""
+    u_true = np.array([0.3, -0.2])
+    target = table(u_true)
+    markers = table(np.zeros(2))
+    markers_bad_tip = markers.copy()
+    markers_bad_tip[6:] += 0.05  # the tip read 5 mm off in x, y and z
+    obs = {"target": target, "markers": markers_bad_tip}
+    ff = table.invert(target)
+    j = table.jacobian(np.clip(ff, -1, 1))
+    error = target - markers_bad_tip
+
+    def step(ctrl, o):
+        ctrl.reset()
+        ctrl.act(o)
+        return (ctrl.u - ff) / ctrl.gain
+
+    # Markers 1 and 2 only: the least squares of their six rows, the tip ignored.
+    only12 = ClosedLoopController(table, marker_weights=(1, 1, 0), uncertainty_floor_mm=None)
+    np.testing.assert_allclose(step(only12, obs), np.linalg.lstsq(j[:6], error[:6], rcond=None)[0], rtol=1e-9)
+    assert only12.row_weights(obs).tolist() == [1.0] * 6 + [0.0] * 3
+    # Weighted by the predicted error: floor 0.25 mm, markers 1 and 2 read to 0.25 mm,
+    # the tip to 5 mm -> weights 1/2, 1/2 and 0.0025 / (0.0625 + 25) = 0.0024938.
+    unc = {**obs, "uncertainty": np.array([0.0025, 0.0025, 0.05])}
+    weighted = ClosedLoopController(table)  # the default floor, 0.25 mm
+    assert weighted.uncertainty_floor_mm == 0.25
+    w = weighted.row_weights(unc)
+    np.testing.assert_allclose(w, np.repeat([0.5, 0.5, 0.0625 / 25.0625], 3), rtol=1e-9)
+    r = np.sqrt(w)
+    np.testing.assert_allclose(step(weighted, unc), np.linalg.lstsq(j * r[:, None], error * r, rcond=None)[0], rtol=1e-9)
+    # Its step is nearer the tip-free one than the plain loop's, which the bad tip pulls away.
+    plain = ClosedLoopController(table, uncertainty_floor_mm=None)
+    ref = step(only12, obs)
+    assert np.linalg.norm(step(weighted, unc) - ref) < 0.1 * np.linalg.norm(step(plain, unc) - ref)
+    # No uncertainty entry (true markers): marker_weights alone, here the plain loop.
+    assert weighted.row_weights(obs).tolist() == [1.0] * 9
+    np.testing.assert_allclose(step(weighted, obs), step(plain, obs), rtol=1e-12)
+    # Only the ratios count: equal uncertainties give the unweighted step.
+    same = {**obs, "uncertainty": np.full(3, 0.01)}
+    np.testing.assert_allclose(step(weighted, same), step(plain, obs), rtol=1e-9)
+    # A non-finite uncertainty moves nothing.
+    for bad_unc in ([np.nan, 0.01, 0.01], [0.01, np.inf, 0.01]):
+        assert np.allclose(step(weighted, {**obs, "uncertainty": np.array(bad_unc)}), 0.0)
+    with pytest.raises(ValueError, match="one value per marker"):
+        weighted.row_weights({**obs, "uncertainty": np.zeros(9)})
+    # The damping term solves the same weighted least squares, on the markers' change.
+    damped = ClosedLoopController(table, damping=1.25)
+    damped.reset()
+    first = {**unc, "markers": markers}
+    damped.act(first)
+    d_before = damped._state[0, 2:4].copy()
+    a = damped.act(unc)  # the markers moved by the bad tip's 5 mm
+    u_int = np.clip(ff + damped._state[0, 2:4], -1, 1)
+    move = np.linalg.lstsq(table.jacobian(u_int) * r[:, None], (markers_bad_tip - markers) * r, rcond=None)[0]
+    from agents.scripted import net_to_chambers, pressure_to_action
+    want = pressure_to_action(net_to_chambers(np.clip(u_int - 1.25 * move, -1, 1), table.max_kpa), table.max_kpa)
+    np.testing.assert_allclose(a, want, atol=1e-6)
+    assert not np.allclose(d_before, damped._state[0, 2:4])
+    for bad in ((1, 1), (0, 0, 0), (1, -1, 1), (1, float("inf"), 1)):
+        with pytest.raises(ValueError, match="marker_weights"):
+            ClosedLoopController(table, marker_weights=bad)
+    for bad in (0.0, -0.5, float("nan"), float("inf"), "0.25", True):
+        with pytest.raises(ValueError, match="uncertainty_floor_mm"):
+            ClosedLoopController(table, uncertainty_floor_mm=bad)
+
+
 def test_predict_is_sb3s_interface_batched_and_reset_by_episode_start(table):
     ctrl = ClosedLoopController(table, lookahead_steps=2.0)
     rng = np.random.default_rng(0)

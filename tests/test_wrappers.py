@@ -123,7 +123,13 @@ def test_residual_control_is_the_closed_loop_at_zero_in_every_episode_and_adds_t
         ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=3)
     with pytest.raises(ValueError, match="RelativePressure"):  # a relative action would read the absolute command
         ResidualControl(RelativePressure(gym.make("SoftFingerReach-v0", obs_mode="state")), table=table)
+    with pytest.raises(ValueError, match="uncertainty_floor_mm"):
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table, uncertainty_floor_mm=0.0)
+    # The controller's per-marker weighting passes through and is recorded for the spec.
+    equal = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table, uncertainty_floor_mm=None)
+    assert equal.controller.uncertainty_floor_mm is None and equal._saved_kwargs["uncertainty_floor_mm"] is None
     env = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table)
+    assert env.controller.uncertainty_floor_mm == 0.25
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(4, np.float32))
     env.reset(seed=0)

@@ -1,0 +1,77 @@
+"""How the closed loop's per-marker weighting was chosen: Reach success of
+`ClosedLoopController` on perceived markers for each `uncertainty_floor_mm`, in every
+benchmark condition, on seeds that neither the benchmark (100,000+) nor training's
+held-out evaluations (200,000+) use.
+
+    python benchmarks/marker_weights.py --out runs/marker-weights            # 30 seeds a cell, 2 workers
+    python benchmarks/marker_weights.py --floors 0 0.25 --episodes 10 --out runs/mw
+
+Floor 0 is the equal-weights loop. Prints a table (success % per condition and the sum
+over conditions) and writes `marker_weights.json` into `--out`; finished cells are kept
+in `--out/cells` and not run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from agents.evaluation import CONDITIONS
+from perception.files import atomic_write_json
+
+SEEDS_FROM = 300_000  # selection seeds: held out from the benchmark's and training's
+
+
+def _cell(job: dict) -> dict:
+    import torch
+
+    from agents.evaluation import run_episodes, summarize
+    from agents.scripted import ClosedLoopController, SteadyStateTable
+
+    torch.set_num_threads(1)
+    ctrl = ClosedLoopController(SteadyStateTable.load(job["table"]), uncertainty_floor_mm=job["floor"] or None)
+    kw = {"obs_mode": "perception", "perception_model": job["model"], **CONDITIONS[job["condition"]]}
+    return summarize(run_episodes(ctrl, "SoftFingerReach-v0", kw, seeds=range(SEEDS_FROM, SEEDS_FROM + job["episodes"])))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--floors", type=float, nargs="+", default=[0.0, 0.1, 0.25, 0.5], help="mm; 0: equal weights")
+    ap.add_argument("--model", default="loop-A")
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    if args.episodes < 1 or args.workers < 1 or any(not f >= 0 for f in args.floors):
+        raise SystemExit(f"--episodes and --workers must be >= 1 and --floors >= 0, got {args.episodes}, "
+                         f"{args.workers}, {args.floors}")
+    from agents.scripted import SteadyStateTable
+
+    out = Path(args.out)
+    cells = out / "cells"
+    cells.mkdir(parents=True, exist_ok=True)
+    table = str(out / "table.npz")
+    SteadyStateTable.cached(table)
+    jobs = {f"{args.model}_floor{f:g}_{c}_{args.episodes}": {"floor": f, "condition": c, "model": args.model,
+                                                           "episodes": args.episodes, "table": table}
+            for f in args.floors for c in CONDITIONS}
+    todo = {k: j for k, j in jobs.items() if not (cells / f"{k}.json").exists()}
+    with ProcessPoolExecutor(args.workers) as pool:
+        for key, summary in zip(todo, pool.map(_cell, todo.values())):
+            atomic_write_json(cells / f"{key}.json", summary)
+    results = {k: json.loads((cells / f"{k}.json").read_text()) for k in jobs}
+    rows = {}
+    print("| floor (mm) | " + " | ".join(CONDITIONS) + " | sum |")
+    print("|---" * (len(CONDITIONS) + 2) + "|")
+    for f in args.floors:
+        succ = {c: round(100 * results[f"{args.model}_floor{f:g}_{c}_{args.episodes}"]["success_rate"]) for c in CONDITIONS}
+        rows[f"{f:g}"] = {**succ, "sum": sum(succ.values())}
+        print(f"| {f:g} | " + " | ".join(f"{v} %" for v in succ.values()) + f" | {sum(succ.values())} |")
+    atomic_write_json(out / "marker_weights.json", {"model": args.model, "episodes": args.episodes, "seeds_from": SEEDS_FROM,
+                                                     "success_percent": rows, "cells": results})
+
+
+if __name__ == "__main__":
+    main()

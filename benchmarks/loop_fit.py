@@ -8,7 +8,9 @@ frames, so more frames alone will not help), and on rollout frames of the enviro
 (`agents.perception_eval.rollout_frames`, nominal and randomised) as it is, and averaged
 over the frame and its three mirror images (left-right, up-down, both; the finger is
 symmetric about both planes, so a mirrored frame is the mirrored pose: see
-`perception.train.mirror_batch`). Prints JSON.
+`perception.train.mirror_batch`). Errors are also split by the tip's distance from the
+axis and by whether the yellow tip section is in sight in the CNN's view (at large
+bends the blue section hides it from the camera at the base). Prints JSON.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import torch
 
 from agents.perception_eval import rollout_frames
+from perception.colour import YELLOW, ChannelRelation
 from perception.dataset import load_dataset
 from perception.inference import BendingPerception
 from perception.train import mirror_batch
@@ -27,6 +30,11 @@ from perception.train import mirror_batch
 
 def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
     return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[1] for s in range(0, len(images), 64)])
+
+
+def _uncertainty(model: BendingPerception, images: np.ndarray) -> np.ndarray:
+    """The model's predicted RMS error of each marker (N, 3) mm (NaN without the head)."""
+    return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[2] for s in range(0, len(images), 64)])
 
 
 def mirrored(model: BendingPerception, images: np.ndarray) -> dict[str, np.ndarray]:
@@ -65,6 +73,29 @@ def by_bend(pred: np.ndarray, true: np.ndarray, edges_mm: tuple[float, ...] = (0
     return out
 
 
+# Yellow pixels (paper colour rule) in the 224x115 CNN view below which the tip section
+# counts as out of sight: 20 of 25,760, a sliver (the straight finger shows 270, a full bend of one chamber 0).
+TIP_IN_SIGHT_PX = 20
+
+
+def by_tip_sight(pred: np.ndarray, true: np.ndarray, views: np.ndarray, unc: np.ndarray | None = None) -> dict[str, object]:
+    """Errors of frames whose CNN view (N, 115, 224, 3) shows the yellow tip section and of
+    those that do not, with the share of the summed marker error each holds, and with
+    `unc` (N, 3) the model's mean predicted error of each marker there."""
+    rule = ChannelRelation()
+    seen = np.array([(rule.classify(v) == YELLOW).sum() >= TIP_IN_SIGHT_PX for v in views])
+    err = np.linalg.norm(pred - true, axis=-1).mean(1)
+    out: dict[str, object] = {}
+    for name, sel in (("tip section in sight", seen), ("tip section out of sight", ~seen)):
+        if sel.any():
+            out[name] = {"frames": int(sel.sum()), "share_of_frames": round(float(sel.mean()), 3),
+                         "share_of_error": round(float(err[sel].sum() / err.sum()), 3), **_summary(pred[sel], true[sel])}
+            if unc is not None:
+                out[name]["actual_error_per_marker_mm"] = np.linalg.norm(pred[sel] - true[sel], axis=-1).mean(0).round(3).tolist()
+                out[name]["predicted_error_per_marker_mm"] = np.nanmean(unc[sel], axis=0).round(3).tolist()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="the dataset the models were trained on")
@@ -83,11 +114,19 @@ def main() -> None:
     out: dict[str, object] = {"data": args.data, "dataset_sha256": ds.sha256, "seed": args.seed}
     for w in args.models:
         model = BendingPerception.load(w)
-        res: dict[str, object] = {s: _summary(_markers(model, images[s]), ds.markers_gt_mm[split[s]]) for s in split}
+        res: dict[str, object] = {}
+        for s in split:
+            pred = _markers(model, images[s])
+            res[s] = _summary(pred, ds.markers_gt_mm[split[s]])
+            views = np.stack([model.preprocessor.crop(im) for im in images[s]])
+            res[f"{s}, by the tip section's sight"] = by_tip_sight(pred, ds.markers_gt_mm[split[s]], views,
+                                                                   _uncertainty(model, images[s]))
         for name, fr in rollouts.items():
             preds = mirrored(model, fr.images)
             res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm) for k, v in preds.items()}
             res[f"rollouts {name}, by the tip's distance from the axis"] = by_bend(preds["as is"], fr.markers_mm)
+            res[f"rollouts {name}, by the tip section's sight"] = by_tip_sight(preds["as is"], fr.markers_mm, fr.images,
+                                                                               _uncertainty(model, fr.images))
         out[str(w)] = res
     print(json.dumps(out, indent=1))
 

@@ -32,8 +32,10 @@ def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
     return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[1] for s in range(0, len(images), 64)])
 
 
-def _uncertainty(model: BendingPerception, images: np.ndarray) -> np.ndarray:
-    """The model's predicted RMS error of each marker (N, 3) mm (NaN without the head)."""
+def _uncertainty(model: BendingPerception, images: np.ndarray) -> np.ndarray | None:
+    """The model's predicted RMS error of each marker (N, 3) mm (None without the head)."""
+    if not model.has_uncertainty:
+        return None
     return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[2] for s in range(0, len(images), 64)])
 
 

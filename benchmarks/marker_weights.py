@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from concurrent.futures import ProcessPoolExecutor
+import math
+import re
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from agents.evaluation import CONDITIONS
@@ -44,8 +46,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    if args.episodes < 1 or args.workers < 1 or any(not f >= 0 for f in args.floors):
-        raise SystemExit(f"--episodes and --workers must be >= 1 and --floors >= 0, got {args.episodes}, "
+    if args.episodes < 1 or args.workers < 1 or any(not (math.isfinite(f) and f >= 0) for f in args.floors):
+        raise SystemExit(f"--episodes and --workers must be >= 1 and --floors finite and >= 0, got {args.episodes}, "
                          f"{args.workers}, {args.floors}")
     from agents.scripted import SteadyStateTable
 
@@ -54,19 +56,25 @@ def main() -> None:
     cells.mkdir(parents=True, exist_ok=True)
     table = str(out / "table.npz")
     SteadyStateTable.cached(table)
-    jobs = {f"{args.model}_floor{f:g}_{c}_{args.episodes}": {"floor": f, "condition": c, "model": args.model,
-                                                           "episodes": args.episodes, "table": table}
-            for f in args.floors for c in CONDITIONS}
+    model_slug = re.sub(r"[^A-Za-z0-9.-]+", "_", args.model).strip("_")  # a path stays inside cells/
+    floors = sorted({abs(f) for f in args.floors})
+
+    def key(f: float, c: str) -> str:
+        return f"{model_slug}_floor{f!r}_{c}_{args.episodes}"
+
+    jobs = {key(f, c): {"floor": f, "condition": c, "model": args.model, "episodes": args.episodes, "table": table}
+            for f in floors for c in CONDITIONS}
     todo = {k: j for k, j in jobs.items() if not (cells / f"{k}.json").exists()}
-    with ProcessPoolExecutor(args.workers) as pool:
-        for key, summary in zip(todo, pool.map(_cell, todo.values())):
-            atomic_write_json(cells / f"{key}.json", summary)
+    with ProcessPoolExecutor(args.workers) as pool:  # each cell saved as it finishes: a killed run resumes
+        futures = {pool.submit(_cell, j): k for k, j in todo.items()}
+        for fut in as_completed(futures):
+            atomic_write_json(cells / f"{futures[fut]}.json", fut.result())
     results = {k: json.loads((cells / f"{k}.json").read_text()) for k in jobs}
     rows = {}
     print("| floor (mm) | " + " | ".join(CONDITIONS) + " | sum |")
     print("|---" * (len(CONDITIONS) + 2) + "|")
-    for f in args.floors:
-        succ = {c: round(100 * results[f"{args.model}_floor{f:g}_{c}_{args.episodes}"]["success_rate"]) for c in CONDITIONS}
+    for f in floors:
+        succ = {c: round(100 * results[key(f, c)]["success_rate"]) for c in CONDITIONS}
         rows[f"{f:g}"] = {**succ, "sum": sum(succ.values())}
         print(f"| {f:g} | " + " | ".join(f"{v} %" for v in succ.values()) + f" | {sum(succ.values())} |")
     atomic_write_json(out / "marker_weights.json", {"model": args.model, "episodes": args.episodes, "seeds_from": SEEDS_FROM,

@@ -1,0 +1,35 @@
+"""Benchmark scripts' own computations, checked on inputs whose answer is known."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_loop_fit_splits_the_error_by_whether_the_tip_section_is_in_sight(monkeypatch):
+    """benchmarks/loop_fit.py's split: frames whose CNN view shows >= 20 yellow pixels
+    (the paper's colour rule) against the others, with each group's share of the error."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    loop_fit = importlib.import_module("loop_fit")
+    views = np.zeros((3, 115, 224, 3), np.uint8)
+    views[...] = (150, 20, 20)  # red chamber wall everywhere
+    views[0, 50:60, 100:110] = (220, 200, 20)  # 100 yellow pixels: in sight
+    views[1, 50:54, 100:105] = (220, 200, 20)  # 20: just in sight
+    views[2, 50:53, 100:106] = (220, 200, 20)  # 18: out of sight
+    true = np.zeros((3, 3, 3))
+    pred = true.copy()
+    pred[0, :, 0] = 1.0  # 1 mm off at each marker
+    pred[1, :, 0] = 1.0
+    pred[2, :, 0] = 4.0  # 4 mm
+    unc = np.array([[0.5, 0.5, 1.0], [0.5, 0.5, 3.0], [1.0, 2.0, 8.0]])
+    out = loop_fit.by_tip_sight(pred, true, views, unc)
+    seen, hidden = out["tip section in sight"], out["tip section out of sight"]
+    assert (seen["frames"], hidden["frames"]) == (2, 1)
+    assert seen["share_of_error"] == round(2 / 6, 3) and hidden["share_of_error"] == round(4 / 6, 3)
+    assert seen["mean_mm"] == 1.0 and hidden["mean_mm"] == 4.0
+    assert seen["predicted_error_per_marker_mm"] == [0.5, 0.5, 2.0] and hidden["predicted_error_per_marker_mm"] == [1.0, 2.0, 8.0]
+    assert "predicted_error_per_marker_mm" not in loop_fit.by_tip_sight(pred, true, views)["tip section in sight"]

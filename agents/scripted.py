@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import positive
 from perception.files import atomic_write_bytes
 from perception.labels import MARKER_SCALE_MM
 from softfinger_env.envs import pressure_to_action
@@ -278,11 +279,8 @@ class ClosedLoopController(OpenLoopController):
         if mw.shape != (3,) or not np.all(np.isfinite(mw)) or np.any(mw < 0) or not np.any(mw > 0):
             raise ValueError(f"marker_weights must be three finite numbers >= 0, not all 0, got {marker_weights!r}")
         self.marker_weights = tuple(float(v) for v in mw)
-        if uncertainty_floor_mm is not None and not (isinstance(uncertainty_floor_mm, (int, float, np.floating))
-                                                     and not isinstance(uncertainty_floor_mm, bool)
-                                                     and np.isfinite(uncertainty_floor_mm) and uncertainty_floor_mm > 0):
-            raise ValueError(f"uncertainty_floor_mm must be a finite number > 0 or None, got {uncertainty_floor_mm!r}")
-        self.uncertainty_floor_mm = None if uncertainty_floor_mm is None else float(uncertainty_floor_mm)
+        self.uncertainty_floor_mm = (None if uncertainty_floor_mm is None
+                                     else positive("uncertainty_floor_mm", uncertainty_floor_mm, unit="mm; None: equal weights"))
         if not (np.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
         self.damping = float(damping)

@@ -20,7 +20,6 @@ hyperparameter YAML); policies trained through it are evaluated through it
 
 from __future__ import annotations
 
-import numbers
 import os
 from typing import Any
 
@@ -30,15 +29,7 @@ from gymnasium import spaces
 
 from perception.labels import MARKER_SCALE_MM
 
-
-def _positive(name: str, value: Any, high: float | None = None, unit: str = "") -> float:
-    """`value` as a float in (0, `high`] (no upper bound for None), or a ValueError that
-    names it and the range (a string, a bool or NaN included)."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and bool(np.isfinite(value)) and value > 0
-    if not ok or (high is not None and value > high):
-        want = "a finite number > 0" if high is None else f"in (0, {high:g}]"
-        raise ValueError(f"{name} must be {want}{f' ({unit})' if unit else ''}, got {value!r}")
-    return float(value)
+from .checks import positive
 
 
 class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -49,7 +40,7 @@ class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         if not isinstance(env.observation_space, spaces.Dict):
             raise ValueError(f"RelativePressure needs a Dict observation space, got {env.observation_space!r}")
-        self.max_step = _positive("max_step", max_step, 2.0, "action units per step")
+        self.max_step = positive("max_step", max_step, 2.0, "action units per step")
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({**env.observation_space.spaces,
                                               "command": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
@@ -90,7 +81,7 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, scale: float = 5.0) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, scale=scale)
         gym.Wrapper.__init__(self, env)
-        self.scale = _positive("scale", scale)
+        self.scale = positive("scale", scale)
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and "markers" in space.spaces):
             raise ValueError(f"MarkerVelocity needs a Dict observation with 'markers', got {space!r}")
@@ -179,8 +170,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")
-        self.scale = _positive("scale", scale, 2.0, "action units")
-        self.target_mm = _positive("target_mm", target_mm, 100.0, "mm")
+        self.scale = positive("scale", scale, 2.0, "action units")
+        self.target_mm = positive("target_mm", target_mm, 100.0, "mm")
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
             raise ValueError(f"ResidualControl needs a Dict observation with 'markers' and 'target', got {space!r}")

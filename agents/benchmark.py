@@ -121,8 +121,11 @@ def _build(spec: ControllerSpec, table_path: str, env_id: str) -> Any:
     raise ValueError(f"controller kind must be open_loop, closed_loop or sb3, got {spec.kind!r}")
 
 
-def _cell(job: dict[str, Any]) -> dict[str, Any]:
-    """One controller x condition (x trajectory): run in a worker process."""
+def run_cell(job: dict[str, Any]) -> dict[str, Any]:
+    """One controller x condition (x trajectory), {"summary": ...} (and with `record_paths`
+    the first episode's tip paths): run in a worker process. `job` holds `spec` (a
+    ControllerSpec's fields), `table` (its path), `env_id`, `condition_kwargs`, `episodes`
+    and `seed_from`, optionally `task_kwargs` and `record_paths`."""
     import torch
 
     torch.set_num_threads(1)
@@ -187,7 +190,7 @@ def run_benchmark(out: str | os.PathLike[str], episodes: int = 100, conditions: 
     ctx = mp.get_context("forkserver")
     failed: list[tuple[str, BaseException]] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(_cell, job): job for job in todo}
+        futures = {pool.submit(run_cell, job): job for job in todo}
         for i, fut in enumerate(cf.as_completed(futures), 1):
             job = futures[fut]
             try:

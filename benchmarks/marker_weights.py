@@ -20,22 +20,11 @@ import re
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from agents.benchmark import ControllerSpec, run_cell
 from agents.evaluation import CONDITIONS
 from perception.files import atomic_write_json
 
 SEEDS_FROM = 300_000  # selection seeds: held out from the benchmark's and training's
-
-
-def _cell(job: dict) -> dict:
-    import torch
-
-    from agents.evaluation import run_episodes, summarize
-    from agents.scripted import ClosedLoopController, SteadyStateTable
-
-    torch.set_num_threads(1)
-    ctrl = ClosedLoopController(SteadyStateTable.load(job["table"]), uncertainty_floor_mm=job["floor"] or None)
-    kw = {"obs_mode": "perception", "perception_model": job["model"], **CONDITIONS[job["condition"]]}
-    return summarize(run_episodes(ctrl, "SoftFingerReach-v0", kw, seeds=range(SEEDS_FROM, SEEDS_FROM + job["episodes"])))
 
 
 def main() -> None:
@@ -62,13 +51,18 @@ def main() -> None:
     def key(f: float, c: str) -> str:
         return f"{model_slug}_floor{f!r}_{c}_{args.episodes}"
 
-    jobs = {key(f, c): {"floor": f, "condition": c, "model": args.model, "episodes": args.episodes, "table": table}
-            for f in floors for c in CONDITIONS}
+    def job(f: float, c: str) -> dict:  # the benchmark's cell, on the selection seeds
+        spec = ControllerSpec(f"floor {f:g}", "closed_loop", {"obs_mode": "perception", "perception_model": args.model},
+                              controller_kwargs={"uncertainty_floor_mm": f or None})
+        return {"spec": spec.__dict__, "table": table, "env_id": "SoftFingerReach-v0", "condition_kwargs": CONDITIONS[c],
+                "episodes": args.episodes, "seed_from": SEEDS_FROM}
+
+    jobs = {key(f, c): job(f, c) for f in floors for c in CONDITIONS}
     todo = {k: j for k, j in jobs.items() if not (cells / f"{k}.json").exists()}
     with ProcessPoolExecutor(args.workers) as pool:  # each cell saved as it finishes: a killed run resumes
-        futures = {pool.submit(_cell, j): k for k, j in todo.items()}
+        futures = {pool.submit(run_cell, j): k for k, j in todo.items()}
         for fut in as_completed(futures):
-            atomic_write_json(cells / f"{futures[fut]}.json", fut.result())
+            atomic_write_json(cells / f"{futures[fut]}.json", fut.result()["summary"])
     results = {k: json.loads((cells / f"{k}.json").read_text()) for k in jobs}
     rows = {}
     print("| floor (mm) | " + " | ".join(CONDITIONS) + " | sum |")

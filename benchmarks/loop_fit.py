@@ -28,23 +28,25 @@ from perception.inference import BendingPerception
 from perception.train import mirror_batch
 
 
+def _forward(model: BendingPerception, images: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The markers (N, 3, 3) mm and the predicted RMS error of each (N, 3) mm (None without
+    the head), from one forward pass."""
+    outs = [model.forward_full(model.preprocess(images[s : s + 64])) for s in range(0, len(images), 64)]
+    markers = np.concatenate([o[1] for o in outs])
+    return markers, (np.concatenate([o[2] for o in outs]) if model.has_uncertainty else None)
+
+
 def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
-    return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[1] for s in range(0, len(images), 64)])
+    return _forward(model, images)[0]
 
 
-def _uncertainty(model: BendingPerception, images: np.ndarray) -> np.ndarray | None:
-    """The model's predicted RMS error of each marker (N, 3) mm (None without the head)."""
-    if not model.has_uncertainty:
-        return None
-    return np.concatenate([model.forward_full(model.preprocess(images[s : s + 64]))[2] for s in range(0, len(images), 64)])
-
-
-def mirrored(model: BendingPerception, images: np.ndarray) -> dict[str, np.ndarray]:
+def mirrored(model: BendingPerception, images: np.ndarray, as_is: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Markers of each frame and of its mirror images, mapped back to the frame's own pose
-    (`mirror_batch` does both: a mirror is its own inverse)."""
+    (`mirror_batch` does both: a mirror is its own inverse); `as_is`: the frames' own
+    markers where already computed."""
     n = len(images)
     none = np.zeros(n, dtype=np.int64)
-    out = {"as is": _markers(model, images)}
+    out = {"as is": _markers(model, images) if as_is is None else as_is}
     for name, (h, v) in {"left-right": (True, False), "up-down": (False, True), "both": (True, True)}.items():
         fh, fv = np.full(n, h), np.full(n, v)
         flipped, _, _ = mirror_batch(images, np.zeros((n, 3, 3)), none, fh, fv)
@@ -86,14 +88,15 @@ def by_tip_sight(pred: np.ndarray, true: np.ndarray, views: np.ndarray, unc: np.
     `unc` (N, 3) the model's mean predicted error of each marker there."""
     rule = ChannelRelation()
     seen = np.array([(rule.classify(v) == YELLOW).sum() >= TIP_IN_SIGHT_PX for v in views])
-    err = np.linalg.norm(pred - true, axis=-1).mean(1)
+    per_marker = np.linalg.norm(pred - true, axis=-1)
+    err = per_marker.mean(1)
     out: dict[str, object] = {}
     for name, sel in (("tip section in sight", seen), ("tip section out of sight", ~seen)):
         if sel.any():
             out[name] = {"frames": int(sel.sum()), "share_of_frames": round(float(sel.mean()), 3),
                          "share_of_error": round(float(err[sel].sum() / err.sum()), 3), **_summary(pred[sel], true[sel])}
             if unc is not None:
-                out[name]["actual_error_per_marker_mm"] = np.linalg.norm(pred[sel] - true[sel], axis=-1).mean(0).round(3).tolist()
+                out[name]["actual_error_per_marker_mm"] = per_marker[sel].mean(0).round(3).tolist()
                 out[name]["predicted_error_per_marker_mm"] = np.nanmean(unc[sel], axis=0).round(3).tolist()
     return out
 
@@ -118,17 +121,16 @@ def main() -> None:
         model = BendingPerception.load(w)
         res: dict[str, object] = {}
         for s in split:
-            pred = _markers(model, images[s])
+            pred, unc = _forward(model, images[s])
             res[s] = _summary(pred, ds.markers_gt_mm[split[s]])
             views = np.stack([model.preprocessor.crop(im) for im in images[s]])
-            res[f"{s}, by the tip section's sight"] = by_tip_sight(pred, ds.markers_gt_mm[split[s]], views,
-                                                                   _uncertainty(model, images[s]))
+            res[f"{s}, by the tip section's sight"] = by_tip_sight(pred, ds.markers_gt_mm[split[s]], views, unc)
         for name, fr in rollouts.items():
-            preds = mirrored(model, fr.images)
+            as_is, unc = _forward(model, fr.images)
+            preds = mirrored(model, fr.images, as_is)
             res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm) for k, v in preds.items()}
-            res[f"rollouts {name}, by the tip's distance from the axis"] = by_bend(preds["as is"], fr.markers_mm)
-            res[f"rollouts {name}, by the tip section's sight"] = by_tip_sight(preds["as is"], fr.markers_mm, fr.images,
-                                                                               _uncertainty(model, fr.images))
+            res[f"rollouts {name}, by the tip's distance from the axis"] = by_bend(as_is, fr.markers_mm)
+            res[f"rollouts {name}, by the tip section's sight"] = by_tip_sight(as_is, fr.markers_mm, fr.images, unc)
         out[str(w)] = res
     print(json.dumps(out, indent=1))
 

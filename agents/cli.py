@@ -220,6 +220,9 @@ def _eval_agent(args: argparse.Namespace) -> int:
         policy = scripted_controller(args.agent.replace("-", "_"), SteadyStateTable.cached(args.table), args.env,
                                      **closed)
         kw: dict[str, object] = {"obs_mode": args.obs_mode or ("state" if args.agent == "open-loop" else "perception")}
+        if args.uncertainty_floor_mm and kw["obs_mode"] != "perception":
+            print(f"note: --uncertainty-floor-mm weighs the CNN's markers by their predicted error; "
+                  f"obs_mode {kw['obs_mode']!r} has none, so the markers are weighed equally", file=sys.stderr)
     else:
         from agents.training import load_agent
 

@@ -48,6 +48,8 @@ def test_eval_agent_gives_the_closed_loop_its_floor_and_records_it(flag, floor, 
     assert main(argv) == 0
     ran = json.loads((out / "eval_agent.json").read_text())["controller"]
     assert ran["uncertainty_floor_mm"] == floor and ran["damping"] == 1.25
+    # True markers carry no predicted error: a floor asked for there is said to do nothing.
+    assert ("weighed equally" in capsys.readouterr().err) == (flag[-1:] == ["0.5"])
 
 
 def test_debug_shows_the_traceback(tmp_path):

@@ -30,10 +30,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
-from .checks import positive
+from .checks import non_negative, positive
 from perception.files import atomic_write_bytes
 from perception.labels import MARKER_SCALE_MM
 from softfinger_env.envs import pressure_to_action
@@ -74,15 +75,39 @@ class SteadyStateTable:
         np.savez(buf, grid=self.grid, markers=self.markers, max_kpa=np.float64(self.max_kpa))
         return atomic_write_bytes(path, buf.getvalue())
 
+    def to_dict(self) -> dict[str, object]:
+        """The table as JSON types (what `from_dict` reads back exactly): how a wrapper
+        records it in `env.spec`, which must be JSON."""
+        return {"grid": self.grid.tolist(), "markers": self.markers.tolist(), "max_kpa": float(self.max_kpa)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, object]) -> SteadyStateTable:
+        """`to_dict`'s inverse, checked as `load` checks a file."""
+        try:
+            grid = np.asarray(d["grid"], np.float64)
+            markers = np.asarray(d["markers"], np.float64)
+            max_kpa = float(d["max_kpa"])  # type: ignore[arg-type]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a steady-state table: expected grid, markers and max_kpa ({exc})") from exc
+        return cls._checked(grid, markers, max_kpa, "table dict")
+
+    @classmethod
+    def _checked(cls, grid: np.ndarray, markers: np.ndarray, max_kpa: float, where: str) -> SteadyStateTable:
+        n = len(grid)
+        if grid.ndim != 1 or n < 2 or markers.shape != (n, n, 9):
+            raise ValueError(f"{where}: not a steady-state table (grid {grid.shape}, markers {markers.shape}; "
+                             "expected (n,) and (n, n, 9))")
+        if not (np.all(np.isfinite(grid)) and np.all(np.isfinite(markers)) and np.all(np.diff(grid) > 0)):
+            raise ValueError(f"{where}: a steady-state table needs a finite increasing grid and finite markers")
+        if not (np.isfinite(max_kpa) and max_kpa > 0):
+            raise ValueError(f"{where}: max_kpa must be a finite number > 0 (kPa), got {max_kpa!r}")
+        return cls(grid, markers, max_kpa)
+
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> SteadyStateTable:
         with np.load(Path(path)) as z:
             grid, markers, max_kpa = z["grid"], z["markers"], float(z["max_kpa"])
-        n = len(grid)
-        if grid.ndim != 1 or n < 2 or markers.shape != (n, n, 9):
-            raise ValueError(f"{path}: not a steady-state table (grid {grid.shape}, markers {markers.shape}; "
-                             "expected (n,) and (n, n, 9))")
-        return cls(grid, markers, max_kpa)
+        return cls._checked(grid, markers, max_kpa, str(path))
 
     @classmethod
     def cached(cls, path: str | os.PathLike[str] | None, finger: FingerConfig | None = None) -> SteadyStateTable:
@@ -156,10 +181,8 @@ class OpenLoopController:
     uses_sensor = False
 
     def __init__(self, table: SteadyStateTable, lookahead_steps: float = 0.0) -> None:
-        if not (np.isfinite(lookahead_steps) and lookahead_steps >= 0):
-            raise ValueError(f"lookahead_steps must be a finite number >= 0, got {lookahead_steps!r}")
+        self.lookahead_steps = non_negative("lookahead_steps", lookahead_steps, "control steps")
         self.table, self.max_kpa = table, table.max_kpa
-        self.lookahead_steps = float(lookahead_steps)
 
     def initial_state(self, n: int = 1) -> np.ndarray:
         state = np.zeros((n, STATE_SIZE))
@@ -281,18 +304,10 @@ class ClosedLoopController(OpenLoopController):
         self.marker_weights = tuple(float(v) for v in mw)
         self.uncertainty_floor_mm = (None if uncertainty_floor_mm is None
                                      else positive("uncertainty_floor_mm", uncertainty_floor_mm, unit="mm; None: equal weights"))
-        if not (np.isfinite(damping) and damping >= 0):
-            raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
-        self.damping = float(damping)
-        if not 0.0 < gain <= 1.0:
-            raise ValueError(f"gain must be in (0, 1], got {gain!r}")
-        if trust_mm is not None and not (np.isfinite(trust_mm) and trust_mm > 0):
-            raise ValueError(f"trust_mm must be a finite number > 0 or None, got {trust_mm!r}")
-        if moving_mm is not None and not (np.isfinite(moving_mm) and moving_mm > 0):
-            raise ValueError(f"moving_mm must be a finite number > 0 or None, got {moving_mm!r}")
-        self.gain = gain
-        self.trust_mm = trust_mm
-        self.moving_mm = moving_mm
+        self.damping = non_negative("damping", damping)
+        self.gain = positive("gain", gain, 1.0)
+        self.trust_mm = None if trust_mm is None else positive("trust_mm", trust_mm, unit="mm; None: off")
+        self.moving_mm = None if moving_mm is None else positive("moving_mm", moving_mm, unit="mm a step; None: off")
 
     def weight(self, obs: dict[str, np.ndarray], i: int = 0) -> float:
         """The weight w of this step's correction (1 without `trust_mm` or an uncertainty entry)."""

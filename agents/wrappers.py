@@ -21,7 +21,7 @@ hyperparameter YAML); policies trained through it are evaluated through it
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -120,13 +120,27 @@ def _table(table: Any) -> Any:
 
     if isinstance(table, SteadyStateTable):
         return table
+    if isinstance(table, Mapping):
+        return SteadyStateTable.from_dict(table)
     if table is not None and not isinstance(table, (str, os.PathLike)):
-        raise ValueError(f"table must be a SteadyStateTable, a path or None, got {table!r}")
+        raise ValueError(f"table must be a SteadyStateTable, its to_dict(), a path or None, got {table!r}")
     path = None if table is None else os.fspath(table)
     key = str(path)
     if key not in _TABLES:
         _TABLES[key] = SteadyStateTable.cached(path)
     return _TABLES[key]
+
+
+def _spec_table(table: Any) -> Any:
+    """`table` as `env.spec` records it, in JSON types (`EnvSpec.to_json`): a path as a
+    string, a table object as its `to_dict()`, from which `_table` rebuilds it exactly."""
+    from .scripted import SteadyStateTable
+
+    if isinstance(table, SteadyStateTable):
+        return table.to_dict()
+    if isinstance(table, os.PathLike):
+        return os.fspath(table)
+    return table
 
 
 class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -155,7 +169,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     rl-zoo3's `env_wrapper: agents.wrappers.ResidualControl` (or with keywords,
     `{agents.wrappers.ResidualControl: {mode: target, table: runs/table.npz}}`). Wrap
     the environment's own absolute action (not `RelativePressure`). `table`: the
-    controller's `SteadyStateTable`, or a cache file of it, which vector-env workers
+    controller's `SteadyStateTable` (or its `to_dict()`, as `env.spec` records it), or a
+    cache file of it, which vector-env workers
     share (None: built in each process, about 10 s). `uncertainty_floor_mm`: the
     controller's per-marker weighting (`ClosedLoopController`; None: equal weights, the
     controller of 0.8.0's residual runs)."""
@@ -166,7 +181,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
                  damping: float = 1.25, gain: float = 0.4, table: Any = None,
                  uncertainty_floor_mm: float | None = 0.25) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, mode=mode, scale=scale, target_mm=target_mm, damping=damping,
-                                                 gain=gain, table=table, uncertainty_floor_mm=uncertainty_floor_mm)
+                                                 gain=gain, table=_spec_table(table),
+                                                 uncertainty_floor_mm=uncertainty_floor_mm)
         gym.Wrapper.__init__(self, env)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")

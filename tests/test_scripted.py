@@ -45,8 +45,9 @@ def test_integral_term_reaches_where_the_table_alone_misses_a_softer_finger(tabl
                for name, ctrl in (("lookup", OpenLoopController(table)), ("integral", ClosedLoopController(table)))}
     assert max(results["integral"]) < 0.1, results
     assert max(results["lookup"]) > 2.0, results  # a 20 % softer finger bends elsewhere
-    with pytest.raises(ValueError, match="gain"):
-        ClosedLoopController(table, gain=0.0)
+    for bad in (0.0, 1.5, float("nan"), "0.4", True):  # a string or bool: a ValueError naming it, not a TypeError
+        with pytest.raises(ValueError, match="gain"):
+            ClosedLoopController(table, gain=bad)
 
 
 def test_damping_subtracts_the_command_of_the_markers_last_change_and_leaves_the_integral(table):
@@ -73,7 +74,7 @@ def test_damping_subtracts_the_command_of_the_markers_last_change_and_leaves_the
     expected = pressure_to_action(net_to_chambers(np.clip(u - 1.25 * du, -1, 1), table.max_kpa), table.max_kpa)
     np.testing.assert_allclose(out["damped"][0][1], expected, atol=1e-6)
     assert np.abs(out["damped"][0][1] - out["plain"][0][1]).max() > 0.01
-    for bad in (-0.1, float("nan"), float("inf")):
+    for bad in (-0.1, float("nan"), float("inf"), "1.25", None):
         with pytest.raises(ValueError, match="damping"):
             ClosedLoopController(table, damping=bad)
 
@@ -98,7 +99,7 @@ def test_the_uncertainty_weight_follows_the_predicted_tip_error(table):
         c.act({**obs, "uncertainty": np.array([0.0, 0.0, 0.03], np.float32)})
     np.testing.assert_allclose(damped.u - feedforward, 0.1 * (full.u - feedforward), rtol=1e-5, atol=1e-12)
     assert np.linalg.norm(full.u - feedforward) > 0.01
-    for bad in (0.0, -1.0, float("nan")):
+    for bad in (0.0, -1.0, float("nan"), "1"):
         with pytest.raises(ValueError, match="trust_mm"):
             ClosedLoopController(table, trust_mm=bad)
 
@@ -196,8 +197,9 @@ def test_predict_is_sb3s_interface_batched_and_reset_by_episode_start(table):
     a_ol, _ = ol.predict(batch)
     a_ol2, _ = ol.predict({**batch, "markers": batch["markers"] + 0.1})
     np.testing.assert_array_equal(a_ol, a_ol2)
-    with pytest.raises(ValueError, match="lookahead_steps"):
-        OpenLoopController(table, lookahead_steps=-1.0)
+    for bad in (-1.0, float("inf"), "3"):
+        with pytest.raises(ValueError, match="lookahead_steps"):
+            OpenLoopController(table, lookahead_steps=bad)
 
 
 def test_look_ahead_follows_a_moving_target_closer(table):
@@ -233,5 +235,6 @@ def test_the_settling_gate_keeps_a_fast_integral_stable_under_a_payload(table):
         errors[name] = errs
     assert max(errors["gated"]) < 2.0, errors
     assert max(errors["ungated"]) > 5.0, errors  # the same gain without the gate overshoots
-    with pytest.raises(ValueError, match="moving_mm"):
-        ClosedLoopController(table, moving_mm=0.0)
+    for bad in (0.0, float("nan"), "0.66"):
+        with pytest.raises(ValueError, match="moving_mm"):
+            ClosedLoopController(table, moving_mm=bad)

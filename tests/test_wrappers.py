@@ -130,6 +130,22 @@ def test_residual_control_is_the_closed_loop_at_zero_in_every_episode_and_adds_t
     assert equal.controller.uncertainty_floor_mm is None and equal._saved_kwargs["uncertainty_floor_mm"] is None
     env = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table)
     assert env.controller.uncertainty_floor_mm == 0.25
+    # A table object is recorded as JSON (env.spec.to_json() raised json's TypeError on it),
+    # and the spec rebuilds the very table, not the default one.
+    spec = gym.envs.registration.EnvSpec.from_json(env.spec.to_json())
+    (rec,) = [w for w in spec.additional_wrappers if w.name == "ResidualControl"]
+    again = SteadyStateTable.from_dict(rec.kwargs["table"])
+    np.testing.assert_array_equal(again.markers, table.markers)
+    np.testing.assert_array_equal(again.grid, table.grid)
+    rebuilt = gym.make(spec)
+    np.testing.assert_array_equal(rebuilt.controller.table.markers, table.markers)
+    rebuilt.close()
+    broken = table.to_dict()
+    broken["markers"] = broken["markers"][:-1]
+    with pytest.raises(ValueError, match="not a steady-state table"):
+        SteadyStateTable.from_dict(broken)
+    with pytest.raises(ValueError, match="max_kpa"):
+        SteadyStateTable.from_dict({**table.to_dict(), "max_kpa": float("nan")})
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(4, np.float32))
     env.reset(seed=0)

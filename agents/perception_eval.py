@@ -247,11 +247,12 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
     tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
     pred, unc, nov, ok = [], [], [], []
     for s in range(0, len(frames.images), batch_size):
-        probs, markers, u, n = model.forward_full(model.preprocess(frames.images[s : s + batch_size]))
+        batch = frames.images[s : s + batch_size]
+        probs, markers, u, n = model.forward_full(model.preprocess(batch))
         pred.append(markers)
         unc.append(u)
         nov.append(n)
-        ok.append(plausible(markers, probs))
+        ok.append(plausible(markers, probs, n, batch))
     err = np.linalg.norm(np.concatenate(pred) - frames.markers_mm, axis=-1)
     predicted = np.concatenate(unc)
     flagged = ~np.concatenate(ok)

@@ -31,33 +31,33 @@ class VecPerceived(VecEnvWrapper):
         self.perceiver = Perceiver(perception_model, perception_threads)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
 
-    def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self.perceiver.perceive_batch(obs)
 
     def _unc(self, unc: np.ndarray, i: int) -> np.ndarray | None:
         return unc[i] if self.perceiver.has_uncertainty else None
 
     def reset(self) -> dict[str, np.ndarray]:
-        obs, _, _, _ = self._perceive(self.venv.reset())
+        obs, *_ = self._perceive(self.venv.reset())
         return obs
 
     def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
         obs, rewards, dones, infos = self.venv.step_wait()
-        obs, markers, probs, unc = self._perceive(obs)
+        obs, markers, probs, unc, ok = self._perceive(obs)
         for i, info in enumerate(infos):
             if "markers_true_mm" in info and not dones[i]:
-                info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i)))
+                info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i), bool(ok[i])))
         # After an episode ends, obs is the next episode's first; the info belongs to the
         # last step, whose frame is terminal_observation["image"]: perceive those together.
         ended = [i for i in range(len(infos)) if dones[i] and "terminal_observation" in infos[i]]
         if ended:
             last = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
-            last_obs, last_markers, last_probs, last_unc = self._perceive(last)
+            last_obs, last_markers, last_probs, last_unc, last_ok = self._perceive(last)
             for j, i in enumerate(ended):
                 infos[i]["terminal_observation"] = {k: v[j] for k, v in last_obs.items()}
                 if "markers_true_mm" in infos[i]:
                     infos[i].update(Perceiver.info(last_markers[j], last_probs[j], infos[i]["markers_true_mm"],
-                                                   self._unc(last_unc, j)))
+                                                   self._unc(last_unc, j), bool(last_ok[j])))
         return obs, rewards, dones, infos
 
 

@@ -58,15 +58,46 @@ SEGMENT_ARC_MM = np.array([40.0, 30.0, 30.0])
 PLAUSIBILITY_MARGIN_MM = 5.0
 
 
-def plausible(markers_mm: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
+# Frames a model with the uncertainty head cannot read: a novelty (the frame's features'
+# Mahalanobis distance from the training frames', 1 = their 99th percentile) above this.
+# Measured on loop-A (/tmp probe, 1,440 CNN views of random-step rollouts, nominal,
+# randomised, dark and bright, seeds 500000+): novelty at most 1.19; the same frames with
+# their channels swapped (BGR, GBR, BRG), grey, inverted, white or uniform noise exceed
+# 1.5 on 72-100 % of frames (BGR 87 %). Mirrored frames are the mirrored finger's
+# (tests/test_train_options.py) and are read, rightly.
+NOVELTY_LIMIT = 1.5
+# A frame with no structure (each channel's standard deviation over the frame below this,
+# grey levels): a dead, covered or saturated camera. The darkest light's frames measure
+# 2.5 (max over channels; random-step rollouts), a black or white frame 0.
+BLANK_STD = 1.0
+
+
+def blank(images: np.ndarray) -> np.ndarray:
+    """(N,) True where a frame (N, H, W, 3) holds no structure (`BLANK_STD`), judged on
+    every 8th row and column (a blank frame is blank there too; 64 times cheaper)."""
+    arr = np.asarray(images)[:, ::8, ::8]
+    flat = arr.reshape(len(arr), -1, arr.shape[-1]).astype(np.float32)
+    return flat.std(axis=1).max(axis=1) < BLANK_STD
+
+
+def plausible(markers_mm: np.ndarray, probabilities: np.ndarray, novelty: np.ndarray | None = None,
+              images: np.ndarray | None = None) -> np.ndarray:
     """(N,) True where the markers could be the finger's: finite, and each within its arc
-    length (+ PLAUSIBILITY_MARGIN_MM) of the previous marker."""
+    length (+ PLAUSIBILITY_MARGIN_MM) of the previous marker; and, where given, the
+    frame's `novelty` at most NOVELTY_LIMIT (NaN, a model without the head: not judged)
+    and the frame (`images`) not `blank`."""
     m = np.asarray(markers_mm, dtype=np.float64)
     pts = np.concatenate([np.zeros((len(m), 1, 3)), m], axis=1)
     gaps = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
     finite = np.isfinite(m).all(axis=(1, 2)) & np.isfinite(probabilities).all(axis=1)
     with np.errstate(invalid="ignore"):
-        return finite & np.all(gaps <= SEGMENT_ARC_MM + PLAUSIBILITY_MARGIN_MM, axis=1)
+        ok = finite & np.all(gaps <= SEGMENT_ARC_MM + PLAUSIBILITY_MARGIN_MM, axis=1)
+    if novelty is not None:
+        nov = np.asarray(novelty, dtype=np.float64).reshape(len(m))
+        ok &= ~(nov > NOVELTY_LIMIT)  # NaN compares False: not judged
+    if images is not None:
+        ok &= ~blank(images)
+    return ok
 
 
 def resolve_weights(name_or_path: str | os.PathLike[str]) -> Path:
@@ -148,7 +179,8 @@ class BendingPerception:
         frames or the 224x115 CNN view. Frames of another size are refused unless `resize`
         scales them to 640x480 first (on purpose: a camera of another size or aspect is
         not the one the model was trained on). `plausible` flags outputs that cannot be
-        the finger's."""
+        the finger's and frames the model cannot read (`plausible()`: a blank frame, or
+        features unlike the training frames' for a model with the uncertainty head)."""
         arr = np.asarray(images)
         single = arr.ndim == 3
         if single:
@@ -168,7 +200,7 @@ class BendingPerception:
         points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
         curve = bezier_curve(points, curve_points)
         names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]
-        ok = plausible(markers, probs)
+        ok = plausible(markers, probs, nov, arr)
         if single:
             return PerceptionOutput(names[0], probs[0], markers[0], curve[0], bool(ok[0]), unc[0], float(nov[0]))
         return PerceptionOutput(names, probs, markers, curve, ok, unc, nov)

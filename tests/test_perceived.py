@@ -205,6 +205,40 @@ def test_a_non_finite_cnn_output_stays_inside_the_observation_space_and_is_flagg
     assert info["perception_plausible"] is False and np.isnan(info["markers_pred_mm"][0, 0])
 
 
+def test_a_frame_the_cnn_cannot_read_is_flagged_in_info_on_every_path(monkeypatch):
+    """A dead camera (a black view) gives markers that fit the finger, so only the frame
+    itself can flag it: single env, Gymnasium vector env and SB3 VecEnv all say so."""
+    from agents.vec_env import make_perceived_sb3_vec
+    from softfinger_env.envs.perceived import make_perceived_vec
+    from softfinger_env.sim.finger import FingerSim
+
+    p = Perceiver("loop-A")
+    view = gym.make("SoftFingerReach-v0", obs_mode="image")
+    obs, _ = view.reset(seed=0)
+    view.close()
+    ok = p(np.stack([obs["image"], np.zeros_like(obs["image"])]))[3]
+    assert ok.tolist() == [True, False]
+    monkeypatch.setattr(FingerSim, "render_embedded_cnn", lambda self: np.zeros((115, 224, 3), np.uint8))
+    env = gym.make("SoftFingerReach-v0")
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(4, np.float32))
+    assert info["perception_plausible"] is False
+    env.close()
+    venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2, vectorization_mode="sync")
+    venv.reset(seed=0)
+    _, _, _, _, info = venv.step(np.zeros((2, 4), np.float32))
+    assert info["perception_plausible"].tolist() == [False, False]
+    venv.close()
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    sb3 = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=2, vec_env_cls=DummyVecEnv)
+    sb3.reset()
+    sb3.step_async(np.zeros((2, 4), np.float32))
+    _, _, _, infos = sb3.step_wait()
+    assert [i["perception_plausible"] for i in infos] == [False, False]
+    sb3.close()
+
+
 def test_latency_times_preprocessing_and_the_cnn_apart_and_together():
     import time
 

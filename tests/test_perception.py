@@ -235,6 +235,21 @@ def test_frames_of_another_size_are_refused_unless_resized_and_implausible_outpu
     assert plausible(np.full((1, 3, 3), np.nan), np.full((1, 4), 0.25)).tolist() == [False]
     assert plausible(np.array([[[0, 0, 40.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [True]
     assert plausible(np.array([[[0, 0, 46.0], [0, 0, 70.0], [0, 0, 100.0]]]), np.full((1, 4), 0.25)).tolist() == [False]
+    # A frame the model cannot read: features unlike its training frames' (novelty above
+    # the limit; NaN, a model without the head, is not judged), or a blank frame.
+    from perception.inference import NOVELTY_LIMIT
+
+    straight = np.tile(np.array([[[0, 0, 40.0], [0, 0, 70.0], [0, 0, 100.0]]]), (3, 1, 1))
+    nov = np.array([NOVELTY_LIMIT, NOVELTY_LIMIT + 0.01, np.nan])
+    assert plausible(straight, np.full((3, 4), 0.25), nov).tolist() == [True, False, True]
+    views = np.zeros((3, 115, 224, 3), np.uint8)
+    views[1] = 255
+    views[2] = (np.arange(224) // 20).astype(np.uint8)[None, :, None]  # a dim staircase: structure, however faint
+    assert plausible(straight, np.full((3, 4), 0.25), images=views).tolist() == [False, False, True]
+    loop = BendingPerception.load("loop-A")
+    flags = loop.predict(np.stack([frame, frame[..., ::-1].copy(), np.zeros_like(frame), noise])).plausible
+    assert flags.tolist() == [True, False, False, False]  # BGR and noise by novelty, black as blank
+    assert model.predict(np.zeros_like(frame)).plausible is False  # blank for a model without the head too
 
 
 def test_method_b_boundaries_of_the_reference_frames_are_the_stored_ones():

@@ -92,15 +92,15 @@ def _perception_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
 def _perception_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
     p = env._perceiver
     assert p is not None
-    markers, probs, unc = p(env.sim.render_embedded_cnn()[None])
-    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None)
+    markers, probs, unc, ok = p(env.sim.render_embedded_cnn()[None])
+    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None, bool(ok[0]))
     return p.observation(markers[0], probs[0], unc[0])
 
 
 def _perception_info(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, Any]:
     assert env._perceived is not None
-    markers, probs, unc = env._perceived
-    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc)
+    markers, probs, unc, ok = env._perceived
+    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc, ok)
 
 
 # Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
@@ -354,7 +354,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._boundary = MethodB()
         # The CNN is loaded only where it is used.
         self._perceiver = Perceiver(perception_model, perception_threads) if obs_mode == "perception" else None
-        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({

@@ -100,14 +100,20 @@ class Perceiver:
         """The `BendingPerception` (loaded once per process)."""
         return _load(self.path)
 
-    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Markers (N, 3, 3) mm, direction probabilities (N, 4) and each marker's predicted
-        RMS error (N, 3) mm (NaN for a model without an uncertainty head) of a batch of
-        CNN views (N, 115, 224, 3) uint8 (or full 640x480 frames)."""
+    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Markers (N, 3, 3) mm, direction probabilities (N, 4), each marker's predicted
+        RMS error (N, 3) mm (NaN for a model without an uncertainty head) and whether the
+        output is plausible (N,) bool (`perception.inference.plausible`: the markers fit
+        the finger, the frame is not blank and, for a model with the head, not unlike its
+        training frames) of a batch of CNN views (N, 115, 224, 3) uint8 (or full 640x480
+        frames)."""
+        from perception.inference import plausible
+
         m = self.model
+        images = np.asarray(images)
         with _torch_threads(self.num_threads):
-            probs, markers, unc = m.forward_all(m.preprocess(np.asarray(images)))
-        return markers.astype(np.float64), probs.astype(np.float32), unc
+            probs, markers, unc, nov = m.forward_full(m.preprocess(images))
+        return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images)
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
         """The observation space of `rendered` (an `obs_mode="image"` space) once perceived:
@@ -122,13 +128,13 @@ class Perceiver:
         keep = {k: v for k, v in rendered.spaces.items() if k != "image"}
         return spaces.Dict({**keep, **self.spaces()})
 
-    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm,
-        probabilities (N, 4), predicted errors (N, 3) mm)."""
-        markers, probs, unc = self(obs["image"])
+        probabilities (N, 4), predicted errors (N, 3) mm, plausible (N,))."""
+        markers, probs, unc, ok = self(obs["image"])
         out = {k: v for k, v in obs.items() if k != "image"}
         out.update(self.observation(markers, probs, unc))
-        return out, markers, probs, unc
+        return out, markers, probs, unc, ok
 
     def observation(self, markers_mm: np.ndarray, probs: np.ndarray, uncertainty_mm: np.ndarray) -> dict[str, np.ndarray]:
         """Observation entries of one prediction ((3, 3), (4,), (3,)) or a batch ((N, 3, 3), (N, 4), (N, 3))."""
@@ -149,15 +155,18 @@ class Perceiver:
 
     @staticmethod
     def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray,
-             uncertainty_mm: np.ndarray | None = None) -> dict[str, Any]:
-        """Info entries of one prediction, measured against the true markers (3, 3) mm."""
+             uncertainty_mm: np.ndarray | None = None, plausible_: bool | None = None) -> dict[str, Any]:
+        """Info entries of one prediction, measured against the true markers (3, 3) mm.
+        `plausible_`: the flag `__call__` gave (None: judged from the markers alone)."""
         from perception.inference import plausible
 
+        if plausible_ is None:
+            plausible_ = bool(plausible(markers_mm[None], np.asarray(probs)[None])[0])
         out = {
             "markers_pred_mm": np.array(markers_mm, dtype=np.float64),
             "direction_pred": DIRECTIONS[int(np.argmax(probs))],
             "perception_error_mm": float(np.linalg.norm(markers_mm - markers_true_mm, axis=-1).mean()),
-            "perception_plausible": bool(plausible(markers_mm[None], np.asarray(probs)[None])[0]),
+            "perception_plausible": bool(plausible_),
         }
         if uncertainty_mm is not None:  # a model with the uncertainty head: always present
             out["perception_uncertainty_mm"] = np.array(uncertainty_mm, dtype=np.float64)
@@ -186,7 +195,7 @@ class PerceivedVectorEnv(VectorWrapper):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        out, markers, probs, unc = self.perceiver.perceive_batch(obs)
+        out, markers, probs, unc, ok = self.perceiver.perceive_batch(obs)
         info = dict(info)
         if self.perceiver.has_uncertainty:
             info["perception_uncertainty_mm"] = unc
@@ -195,9 +204,7 @@ class PerceivedVectorEnv(VectorWrapper):
         info["direction_pred"] = np.array([DIRECTIONS[i] for i in probs.argmax(axis=1)], dtype=object)
         if true is not None:
             info["perception_error_mm"] = np.linalg.norm(markers - np.asarray(true, dtype=np.float64), axis=-1).mean(axis=1)
-        from perception.inference import plausible
-
-        info["perception_plausible"] = plausible(markers, probs)
+        info["perception_plausible"] = ok
         for key in PERCEPTION_INFO_KEYS:
             if key in info:
                 info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)

@@ -36,10 +36,14 @@ from .evaluation import BENCHMARK_SEEDS_FROM, CONDITIONS, run_episodes, summariz
 
 TRACK_TRAJECTORIES = ("circle", "sweep")
 # Look-ahead of the scripted controllers on moving targets, in control steps: the valve
-# (50 ms) and the finger's settling put the tip ~3 steps (0.1 s) behind its command
-# (best of 0-6 on 5 circle and 5 sweep episodes, seeds 0-4, true markers: 0.51 and 0.63 mm RMS;
-# `python benchmarks/lookahead.py --episodes 5`, benchmarks/results/lookahead.json).
-LOOKAHEAD_STEPS = 3.0
+# (50 ms) and the finger's settling put the tip 2-3 steps (0.07-0.1 s) behind its command.
+# Chosen among 2, 2.25, 2.5, 2.75 and 3 on 10 circle and 10 sweep episodes, selection
+# seeds 300,000+, for the open loop and the closed loop on true and on perceived markers
+# (`python benchmarks/lookahead.py`, benchmarks/results/lookahead.json): 2.5 is the best of
+# the five in five of the six (the perceived sweep: 0.89 mm RMS at 2.75, 0.91 at 2.5) and
+# in their sum (3.81 mm; 4.11 at 2.75, 5.47 at 3). 0.9.0's 3, the best integer of 0-6 on
+# true markers and 5 episodes, tracked the perceived circle at 0.98 mm where 2.5 gives 0.78.
+LOOKAHEAD_STEPS = 2.5
 # The closed loop on moving targets: Reach's default (gain 0.4, settling-gated) integrates
 # the lag of a moving finger and tracks worse (true markers, circle / sweep RMS 1.01 / 1.34
 # mm against 0.51 / 0.63 mm at gain 0.15 ungated, 5 episodes each, look-ahead 3), and the
@@ -171,8 +175,11 @@ def run_benchmark(out: str | os.PathLike[str], episodes: int = 100, conditions: 
                          "condition_kwargs": {}, "task_kwargs": {"trajectory": traj}, "episodes": track_episodes,
                          "seed_from": BENCHMARK_SEEDS_FROM, "record_paths": True})
     cells_dir = root / "cells"
+    # The scripted controllers' Track settings too: cells measured with another look-ahead
+    # must not be mixed with new ones.
     config = {"episodes": episodes, "track_episodes": track_episodes, "conditions": conditions,
-              "controllers": [s.__dict__ | {"env_kwargs": dict(s.env_kwargs)} for s in controllers]}
+              "controllers": [s.__dict__ | {"env_kwargs": dict(s.env_kwargs)} for s in controllers],
+              "track_settings": {"lookahead_steps": LOOKAHEAD_STEPS, **TRACK_LOOP}}
     cfg_path = root / "benchmark_config.json"
     if cfg_path.is_file() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
         raise ValueError(f"{root} holds a benchmark with another configuration ({cfg_path}); choose another --out")
@@ -210,7 +217,8 @@ def run_benchmark(out: str | os.PathLike[str], episodes: int = 100, conditions: 
     report = _tables(results, controllers, conditions, config)
     atomic_write_json(root / "benchmark.json", {"config": config, "results": {k: v["summary"] for k, v in results.items()}})
     atomic_write_text(root / "benchmark.md", report)
-    _plot_success(results, controllers, conditions, root / "success.png")
+    if conditions:
+        _plot_success(results, controllers, conditions, root / "success.png")
     for traj in TRACK_TRAJECTORIES:
         _plot_track(results, controllers, traj, root / f"track_{traj}.png")
     say(f"wrote {root / 'benchmark.md'}")
@@ -233,14 +241,18 @@ def _tables(results: Mapping[str, Any], controllers: Sequence[ControllerSpec], c
     def reach(name: str, cond: str) -> dict[str, Any]:
         return results[f"reach|{name}|{cond}"]["summary"]
 
-    lines = ["# Benchmark: Reach success (mean marker error <= 2 mm at the end) / median final marker error", "",
-             f"{config['episodes']} episodes a cell, held-out seeds {BENCHMARK_SEEDS_FROM}+.", ""]
-    lines += _table(controllers, conditions, lambda n, c: f"{100 * reach(n, c)['success_rate']:.0f} % / "
-                                                          f"{reach(n, c)['marker_error_median_mm']:.2f} mm")
-    lines += ["", "## Reach: mean final marker / tip / shape error (mm)", ""]
-    lines += _table(controllers, conditions, lambda n, c: " / ".join(
-        f"{reach(n, c)[k]:.2f}" for k in ("marker_error_mean_mm", "tip_error_mean_mm", "shape_error_mean_mm")))
-    lines += ["", f"## Track: RMS tip error over the episode (mm), {config['track_episodes']} episodes each", ""]
+    if conditions:
+        lines = ["# Benchmark: Reach success (mean marker error <= 2 mm at the end) / median final marker error", "",
+                 f"{config['episodes']} episodes a cell, held-out seeds {BENCHMARK_SEEDS_FROM}+.", ""]
+        lines += _table(controllers, conditions, lambda n, c: f"{100 * reach(n, c)['success_rate']:.0f} % / "
+                                                              f"{reach(n, c)['marker_error_median_mm']:.2f} mm")
+        lines += ["", "## Reach: mean final marker / tip / shape error (mm)", ""]
+        lines += _table(controllers, conditions, lambda n, c: " / ".join(
+            f"{reach(n, c)[k]:.2f}" for k in ("marker_error_mean_mm", "tip_error_mean_mm", "shape_error_mean_mm")))
+        lines += [""]
+    else:  # Track cells only
+        lines = [f"# Benchmark: Track only, held-out seeds {BENCHMARK_SEEDS_FROM}+", ""]
+    lines += [f"## Track: RMS tip error over the episode (mm), {config['track_episodes']} episodes each", ""]
     lines += _table(controllers, TRACK_TRAJECTORIES,
                     lambda n, t: f"{results[f'track|{n}|{t}']['summary']['tip_rms_mm']:.2f}")
     lines += ["", "## Controllers", ""] + [f"- **{s.name}**: {s.note}" for s in controllers]

@@ -11,7 +11,7 @@ from agents.training import train_agent
 
 
 @pytest.mark.slow
-def test_the_benchmark_runs_end_to_end_and_resumes(tmp_path):
+def test_the_benchmark_runs_end_to_end_and_resumes(tmp_path, monkeypatch):
     agent = train_agent(tmp_path / "agent", "sac", obs_mode="state", n_timesteps=100, eval_freq=100, eval_episodes=1,
                         progress_bar=False, say=lambda s: None,
                         overrides={"learning_starts": 50, "batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"})
@@ -41,5 +41,25 @@ def test_the_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert "already measured" in said[0] and again.keys() == results.keys()
     with pytest.raises(ValueError, match="another configuration"):
         run_benchmark(out, episodes=2, conditions=["nominal"], controllers=controllers, track_episodes=1)
+    # Track cells measured with another look-ahead are not mixed with new ones.
+    import agents.benchmark as bm
+
+    monkeypatch.setattr(bm, "LOOKAHEAD_STEPS", bm.LOOKAHEAD_STEPS + 0.5)
+    with pytest.raises(ValueError, match="another configuration"):
+        run_benchmark(out, episodes=1, conditions=["nominal", "payload_20g"], controllers=controllers,
+                      track_episodes=1, say=said.append)
     with pytest.raises(ValueError, match="unknown conditions"):
         run_benchmark(tmp_path / "b2", conditions=["windy"], controllers=controllers)
+
+
+def test_track_cells_alone_give_the_track_table_and_plots(tmp_path):
+    """No Reach conditions: only the Track cells, a Track table, no Reach tables or plot."""
+    out = tmp_path / "track"
+    results = run_benchmark(out, episodes=1, conditions=[], controllers=[ControllerSpec("open loop", "open_loop", {"obs_mode": "state"})],
+                            track_episodes=1, say=lambda s: None)
+    assert sorted(results) == ["track|open loop|circle", "track|open loop|sweep"]
+    md = (out / "benchmark.md").read_text()
+    assert md.startswith("# Benchmark: Track only") and "Reach" not in md
+    rms = json.loads((out / "benchmark.json").read_text())["results"]["track|open loop|circle"]["tip_rms_mm"]
+    assert f"| open loop | {rms:.2f} |" in md and 0 < rms < 2.0  # the look-ahead map follows the nominal circle
+    assert not (out / "success.png").exists() and (out / "track_circle.png").stat().st_size > 1000

@@ -396,3 +396,37 @@ def test_star_goes_out_to_the_four_directions_then_the_diagonals():
     assert [path.leg((2 * k + 1) * path.leg_s) for k in (0, 5)] == ["up", "down-right"]
     np.testing.assert_allclose(path(2 * path.leg_s * 3), 0.0, atol=1e-9)  # back at rest between legs
     assert 0.6 <= a <= 1.0
+
+
+def test_an_env_that_rendered_steps_on_from_another_thread():
+    """EGL lets a context be current in one thread at a time: an env stepped in a second
+    thread after it had rendered in the first got EGL_BAD_ACCESS. Now each draw releases
+    it, and the frames are those of a single-threaded run."""
+    import threading
+
+    def run(env, steps):
+        return [env.step(np.full(4, 0.5, np.float32))[0]["image"] for _ in range(steps)]
+
+    ref = gym.make("SoftFingerReach-v0", obs_mode="image")
+    ref.reset(seed=3)
+    want = run(ref, 4)
+    ref.close()
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    env.reset(seed=3)
+    got = run(env, 2)  # rendered in this thread
+    out: dict = {}
+
+    def worker():
+        try:
+            out["frames"] = run(env, 2)
+        except Exception as exc:  # the assertion below shows it
+            out["error"] = exc
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(timeout=60)
+    assert "error" not in out, out.get("error")
+    for a, b in zip(want, got + out["frames"]):
+        np.testing.assert_array_equal(a, b)
+    env.step(np.zeros(4, np.float32))  # and back in this thread
+    env.close()

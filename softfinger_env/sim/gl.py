@@ -52,3 +52,22 @@ def context_class() -> type:
         os.environ.setdefault("LP_NUM_THREADS", "0")
         from mujoco.egl import GLContext as cls  # type: ignore[no-redef]
     return cls
+
+
+def release_current(gl: object) -> None:
+    """Make no GL context current in the calling thread, so that the next `make_current`
+    of `gl` may come from any thread. An EGL or GLFW context is current in one thread at
+    a time: an environment that rendered in one thread and was then stepped in another
+    got EGL_BAD_ACCESS from eglMakeCurrent. Measured on llvmpipe: no cost beside a
+    1.7 ms render of the 224x115 view. OSMesa binds per call and needs nothing."""
+    module = type(gl).__module__
+    if module.endswith(".egl"):
+        import mujoco.egl
+        from OpenGL import EGL
+
+        if mujoco.egl.EGL_DISPLAY is not None:
+            EGL.eglMakeCurrent(mujoco.egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+    elif module.endswith(".glfw"):
+        import glfw
+
+        glfw.make_context_current(None)

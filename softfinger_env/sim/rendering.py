@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from .config import LIGHTING_LEVELS, LightingConfig, LightingRandomization
-from .gl import GL_PACKAGES_HINT, context_class
+from .gl import GL_PACKAGES_HINT, context_class, release_current
 from .mjcf import GROUP_INNER, GROUP_MARKERS, GROUP_OUTER, GROUP_STAGE
 
 # Endoscope LED (diffuse) and light reaching the lumen from outside through the
@@ -146,6 +147,10 @@ class OffscreenRenderer:
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._buffers: dict[tuple[int, int], np.ndarray] = {}
         self._closed = False
+        # One thread at a time draws (MuJoCo's GL context is not thread-safe), and each
+        # draw releases the context, so an env may be stepped from another thread later.
+        self._lock = threading.RLock()
+        release_current(self._gl)
 
     def check_size(self, width: int, height: int) -> None:
         if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer))):
@@ -169,14 +174,18 @@ class OffscreenRenderer:
     def draw(self, width: int, height: int) -> np.ndarray:
         """Rasterise the current scene at width x height; returns a new (H, W, 3) uint8 array."""
         self.check_size(width, height)
-        self._gl.make_current()
-        rect = mujoco.MjrRect(0, 0, int(width), int(height))
-        mujoco.mjr_render(rect, self.scene, self._ctx)
-        buf = self._buffers.get((height, width))
-        if buf is None:
-            buf = self._buffers[(height, width)] = np.empty((height, width, 3), dtype=np.uint8)
-        mujoco.mjr_readPixels(buf, None, rect, self._ctx)
-        return np.ascontiguousarray(buf[::-1])  # GL rows run bottom-up
+        with self._lock:
+            self._gl.make_current()
+            try:
+                rect = mujoco.MjrRect(0, 0, int(width), int(height))
+                mujoco.mjr_render(rect, self.scene, self._ctx)
+                buf = self._buffers.get((height, width))
+                if buf is None:
+                    buf = self._buffers[(height, width)] = np.empty((height, width, 3), dtype=np.uint8)
+                mujoco.mjr_readPixels(buf, None, rect, self._ctx)
+                return np.ascontiguousarray(buf[::-1])  # GL rows run bottom-up
+            finally:
+                release_current(self._gl)
 
     def render(
         self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption, width: int, height: int
@@ -188,8 +197,9 @@ class OffscreenRenderer:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._gl.make_current()
-            self._ctx.free()
-        finally:
-            self._gl.free()
+        with self._lock:
+            try:
+                self._gl.make_current()
+                self._ctx.free()
+            finally:
+                self._gl.free()

@@ -97,8 +97,12 @@ class SteadyStateTable:
         if grid.ndim != 1 or n < 2 or markers.shape != (n, n, 9):
             raise ValueError(f"{where}: not a steady-state table (grid {grid.shape}, markers {markers.shape}; "
                              "expected (n,) and (n, n, 9))")
-        if not (np.all(np.isfinite(grid)) and np.all(np.isfinite(markers)) and np.all(np.diff(grid) > 0)):
-            raise ValueError(f"{where}: a steady-state table needs a finite increasing grid and finite markers")
+        if not (np.all(np.isfinite(grid)) and np.all(np.diff(grid) > 0)):
+            raise ValueError(f"{where}: a steady-state table needs a finite increasing grid, got {grid.tolist()}")
+        if not np.all(np.isfinite(markers)):
+            bad = np.argwhere(~np.isfinite(markers))[0].tolist()
+            raise ValueError(f"{where}: a steady-state table needs finite markers, got {markers[tuple(bad)]} at "
+                             f"[iy, ix, k] = {bad}")
         if not (np.isfinite(max_kpa) and max_kpa > 0):
             raise ValueError(f"{where}: max_kpa must be a finite number > 0 (kPa), got {max_kpa!r}")
         return cls(grid, markers, max_kpa)
@@ -298,10 +302,16 @@ class ClosedLoopController(OpenLoopController):
         super().__init__(table, lookahead_steps)
         if marker_weights is None:
             marker_weights = (1.0, 1.0, 1.0)
-        mw = np.asarray(marker_weights, np.float64)
-        if mw.shape != (3,) or not np.all(np.isfinite(mw)) or np.any(mw < 0) or not np.any(mw > 0):
-            raise ValueError(f"marker_weights must be three finite numbers >= 0, not all 0, got {marker_weights!r}")
-        self.marker_weights = tuple(float(v) for v in mw)
+        want = f"marker_weights must be three finite numbers >= 0, not all 0, got {marker_weights!r}"
+        if isinstance(marker_weights, (str, bytes)) or not hasattr(marker_weights, "__len__") or len(marker_weights) != 3:
+            raise ValueError(want)
+        try:
+            mw = [non_negative(f"marker_weights[{k}]", v) for k, v in enumerate(marker_weights)]
+        except ValueError as exc:
+            raise ValueError(f"{want} ({exc})") from None
+        if not any(v > 0 for v in mw):
+            raise ValueError(want)
+        self.marker_weights = tuple(mw)
         self.uncertainty_floor_mm = (None if uncertainty_floor_mm is None
                                      else positive("uncertainty_floor_mm", uncertainty_floor_mm, unit="mm; None: equal weights"))
         self.damping = non_negative("damping", damping)

@@ -169,8 +169,9 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     rl-zoo3's `env_wrapper: agents.wrappers.ResidualControl` (or with keywords,
     `{agents.wrappers.ResidualControl: {mode: target, table: runs/table.npz}}`). Wrap
     the environment's own absolute action (not `RelativePressure`). `table`: the
-    controller's `SteadyStateTable` (or its `to_dict()`, as `env.spec` records it), or a
-    cache file of it, which vector-env workers
+    controller's `SteadyStateTable` (or its `to_dict()`, as `env.spec` records it: about
+    80 KB of JSON for the 21 x 21 table, so a path keeps the spec short), or a cache file
+    of it, which vector-env workers
     share (None: built in each process, about 10 s). `uncertainty_floor_mm`: the
     controller's per-marker weighting (`ClosedLoopController`; None: equal weights, the
     controller of 0.8.0's residual runs)."""

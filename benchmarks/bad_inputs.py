@@ -31,10 +31,10 @@ from perception.files import atomic_write_text
 def _outcome(call: Callable[[], Any]) -> str:
     try:
         result = call()
-    except Exception as exc:  # what the user sees: the type and the message's first line
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        return f"{type(exc).__name__}: {first}"
-    return f"returns {result}"
+    except Exception as exc:  # what the user sees: the type and the message, on one line
+        text = " ".join(str(exc).split())
+        return f"raises {type(exc).__name__}: {text[:300] + ' ...' if len(text) > 300 else text}"
+    return result if isinstance(result, str) else f"returns {result!r}"
 
 
 def _cli(*argv: str, cwd: str) -> str:
@@ -129,9 +129,9 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
 
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
-            root = collect(tmp / "d", cfg, progress=True)
+            collect(tmp / "d", cfg, progress=True)
         said = [line for line in buf.getvalue().splitlines() if "complete" in line]
-        return f"{root.name}, says {said[-1].strip()!r}" if said else f"{root.name}, says nothing"
+        return f"says {said[-1].strip()!r}" if said else "says nothing"
 
     def fork_after_render() -> Any:
         from gymnasium.vector import AsyncVectorEnv

@@ -1,9 +1,9 @@
 """The benchmark's Track cells (circle and sweep, nominal finger, seeds 100,000+) for
 every scripted controller: the open loop and the closed loops on true and perceived
-markers, with and without damping, and 0.9.0's equal-weights loops on perceived markers.
+markers, with and without damping, and 0.8.0's equal-weights loops on perceived markers.
 `agents.benchmark.run_benchmark` with no Reach conditions: the same cells, code and
-seeds as `softfinger benchmark`, which a change of the Track settings
-(`LOOKAHEAD_STEPS`, `TRACK_LOOP`) reruns in a fresh folder.
+seeds as `softfinger benchmark`. A folder measured with other Track settings
+(`LOOKAHEAD_STEPS`, `TRACK_LOOP`) is refused: give a new --out.
 
     python benchmarks/track_scripted.py --out runs/track-scripted      # 10 episodes a cell
 """

@@ -60,15 +60,18 @@ PLAUSIBILITY_MARGIN_MM = 5.0
 
 # Frames a model with the uncertainty head cannot read: a novelty (the frame's features'
 # Mahalanobis distance from the training frames', 1 = their 99th percentile) above this.
-# Measured on loop-A (/tmp probe, 1,440 CNN views of random-step rollouts, nominal,
-# randomised, dark and bright, seeds 500000+): novelty at most 1.19; the same frames with
-# their channels swapped (BGR, GBR, BRG), grey, inverted, white or uniform noise exceed
-# 1.5 on 72-100 % of frames (BGR 87 %). Mirrored frames are the mirrored finger's
-# (tests/test_train_options.py) and are read, rightly.
+# Measured on loop-A (`python benchmarks/unreadable_frames.py`,
+# benchmarks/results/unreadable_frames.json: 1,440 CNN views of random-step rollouts,
+# nominal, randomised, dark and bright light, seeds 500000+): novelty at most 1.06, none
+# flagged; the same views flagged (novelty above the limit, or blank) as BGR 88 %, GBR
+# 77 %, BRG 99.7 %, grey 86 %, uniform noise 95 %, inverted, black or white 100 %.
+# Mirrored frames are the mirrored finger's (tests/test_train_options.py) and are read
+# (1 of 720 flagged).
 NOVELTY_LIMIT = 1.5
 # A frame with no structure (each channel's standard deviation over the frame below this,
-# grey levels): a dead, covered or saturated camera. The darkest light's frames measure
-# 2.5 (max over channels; random-step rollouts), a black or white frame 0.
+# grey levels): a dead, covered or saturated camera. The darkest light's rendered views
+# measure 2.3 at least (max over channels, as `blank` samples them;
+# benchmarks/results/unreadable_frames.json, `spread_min`), a black or white frame 0.
 BLANK_STD = 1.0
 
 

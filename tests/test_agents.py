@@ -185,7 +185,7 @@ def test_the_perception_backbone_gives_the_policy_what_the_sensor_reads():
                                    "features_extractor_kwargs": {"freeze": freeze}})
         t = model.policy.obs_to_tensor(obs)[0]
         f = model.actor.extract_features(t, model.actor.features_extractor).detach().numpy()[0]
-        markers, probs, _ = Perceiver("loop-A")(obs["image"][None])
+        markers, probs, _, _ = Perceiver("loop-A")(obs["image"][None])
         np.testing.assert_allclose(f[:9], markers.reshape(-1) / 100.0, atol=1e-5)
         np.testing.assert_allclose(f[9:13], probs[0], atol=1e-6)
         np.testing.assert_allclose(f[13:], np.concatenate([obs["pressure"], obs["target"]]), atol=1e-7)

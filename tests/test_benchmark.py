@@ -54,7 +54,10 @@ def test_the_benchmark_runs_end_to_end_and_resumes(tmp_path, monkeypatch):
 
 def test_track_cells_alone_give_the_track_table_and_plots(tmp_path):
     """No Reach conditions: only the Track cells, a Track table, no Reach tables or plot."""
+    from agents.scripted import SteadyStateTable
+
     out = tmp_path / "track"
+    SteadyStateTable.build(n=11).save(out / "table.npz")  # a coarse map is enough here and quicker to build
     results = run_benchmark(out, episodes=1, conditions=[], controllers=[ControllerSpec("open loop", "open_loop", {"obs_mode": "state"})],
                             track_episodes=1, say=lambda s: None)
     assert sorted(results) == ["track|open loop|circle", "track|open loop|sweep"]

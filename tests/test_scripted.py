@@ -164,7 +164,7 @@ def test_per_marker_weights_solve_a_weighted_least_squares(table):
     want = pressure_to_action(net_to_chambers(np.clip(u_int - 1.25 * move, -1, 1), table.max_kpa), table.max_kpa)
     np.testing.assert_allclose(a, want, atol=1e-6)
     assert not np.allclose(d_before, damped._state[0, 2:4])
-    for bad in ((1, 1), (0, 0, 0), (1, -1, 1), (1, float("inf"), 1)):
+    for bad in ((1, 1), (0, 0, 0), (1, -1, 1), (1, float("inf"), 1), ("1", "1", "1"), (True, True, True), "abc", 3.0):
         with pytest.raises(ValueError, match="marker_weights"):
             ClosedLoopController(table, marker_weights=bad)
     for bad in (0.0, -0.5, float("nan"), float("inf"), "0.25", True):

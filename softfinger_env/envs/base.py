@@ -245,7 +245,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `markers_pred_mm` | (3, 3) the CNN's markers, as `markers_true_mm` (`"perception"` only) |
     | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
-    | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) (`"perception"` only) |
+    | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) or the frame is unreadable (blank, or for a model with the uncertainty head a novelty above 1.5) (`"perception"` only) |
     | `perception_uncertainty_mm` | (3,) the CNN's predicted RMS error of each marker (`"perception"` with a model that has an uncertainty head) |
     | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 

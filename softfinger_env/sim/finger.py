@@ -470,18 +470,19 @@ class FingerSim:
         polylines drawn into the scene: (points (n, 3) in base-frame mm, rgba, width in m).
         (`overview_pixels` projects points for lines drawn over the image instead.)"""
         self._set_lights("overview")
-        scene = self.renderer.update(self.data, self._cam["overview"], self._opt_overview)
-        for points_mm, rgba, width_m in curves:
-            pts = self.base_to_world(points_mm)
-            colour = np.asarray(rgba, np.float32)
-            for a, b in zip(pts[:-1], pts[1:]):
-                if scene.ngeom >= scene.maxgeom:
-                    break
-                g = scene.geoms[scene.ngeom]
-                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), colour)
-                mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width_m, a, b)
-                scene.ngeom += 1
-        return self.renderer.draw(width, height)
+        with self.renderer.lock:
+            scene = self.renderer.update(self.data, self._cam["overview"], self._opt_overview)
+            for points_mm, rgba, width_m in curves:
+                pts = self.base_to_world(points_mm)
+                colour = np.asarray(rgba, np.float32)
+                for a, b in zip(pts[:-1], pts[1:]):
+                    if scene.ngeom >= scene.maxgeom:
+                        break
+                    g = scene.geoms[scene.ngeom]
+                    mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), colour)
+                    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width_m, a, b)
+                    scene.ngeom += 1
+            return self.renderer.draw(width, height)
 
     def overview_pixels(self, points_mm: np.ndarray, width: int, height: int) -> np.ndarray:
         """Pixel coordinates (n, 2: column, row) in a `render_overview(width, height)` frame

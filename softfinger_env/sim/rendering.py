@@ -140,16 +140,23 @@ class OffscreenRenderer:
             self._gl.make_current()
         except Exception as exc:  # the GL libraries are missing or unusable
             raise RuntimeError(f"{GL_PACKAGES_HINT} (cause: {exc})") from exc
-        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        try:
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        except BaseException:
+            release_current(self._gl)
+            self._gl.free()
+            raise
         self.scene = mujoco.MjvScene(model, maxgeom=max_geom)
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._buffers: dict[tuple[int, int], np.ndarray] = {}
         self._closed = False
-        # One thread at a time draws (MuJoCo's GL context is not thread-safe), and each
-        # draw releases the context, so an env may be stepped from another thread later.
-        self._lock = threading.RLock()
+        # One thread at a time fills the scene and draws (`lock`: MuJoCo's GL context and
+        # scene are not thread-safe), and each draw releases the context, so an env may be
+        # stepped from another thread later. One env is still used by one thread at a time:
+        # its physics is not thread-safe either.
+        self.lock = threading.RLock()
         release_current(self._gl)
 
     def check_size(self, width: int, height: int) -> None:
@@ -174,7 +181,9 @@ class OffscreenRenderer:
     def draw(self, width: int, height: int) -> np.ndarray:
         """Rasterise the current scene at width x height; returns a new (H, W, 3) uint8 array."""
         self.check_size(width, height)
-        with self._lock:
+        with self.lock:
+            if self._closed:
+                raise RuntimeError("render called after close()")
             self._gl.make_current()
             try:
                 rect = mujoco.MjrRect(0, 0, int(width), int(height))
@@ -190,14 +199,17 @@ class OffscreenRenderer:
     def render(
         self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption, width: int, height: int
     ) -> np.ndarray:
-        self.update(data, camera_id, option)
-        return self.draw(width, height)
+        with self.lock:
+            self.update(data, camera_id, option)
+            return self.draw(width, height)
 
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
-        with self._lock:
+        with self.lock:
+            if self._closed:
+                return
+            self._closed = True
             try:
                 self._gl.make_current()
                 self._ctx.free()

@@ -59,7 +59,8 @@ def release_current(gl: object) -> None:
     of `gl` may come from any thread. An EGL or GLFW context is current in one thread at
     a time: an environment that rendered in one thread and was then stepped in another
     got EGL_BAD_ACCESS from eglMakeCurrent. Measured on llvmpipe: no cost beside a
-    1.7 ms render of the 224x115 view. OSMesa binds per call and needs nothing."""
+    1.7 ms render of the 224x115 view (not measured on a GPU's EGL). OSMesa and other
+    backends are left as they are: their cross-thread use is untested here."""
     module = type(gl).__module__
     if module.endswith(".egl"):
         import mujoco.egl

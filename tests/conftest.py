@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One test process per core (pyproject's addopts): torch's default of a thread per
+    # core in each of them (and in the scripts they start) oversubscribes the cores, and
+    # its spinning threads then slow a forward pass many times over. Set before torch loads.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import softfinger_env  # noqa: F401  (must precede any mujoco import)
 import numpy as np
 import pytest

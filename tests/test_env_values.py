@@ -468,6 +468,8 @@ def test_control_rates_frame_rates_and_frame_sizes_at_their_limits():
 def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_torchs_setting():
     import torch
 
+    outer = torch.get_num_threads()
+    torch.set_num_threads(2)  # a setting other than the CNN's one thread, whatever the test process has
     before = torch.get_num_threads()
     env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
     assert env._perceiver.num_threads == 1
@@ -488,6 +490,7 @@ def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_
     two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
     assert two._perceiver.num_threads == 2
     two.close()
+    torch.set_num_threads(outer)
     keep = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=0).unwrapped
     assert keep._perceiver.num_threads == 0
     keep.close()

@@ -20,15 +20,15 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver
 
 
 class VecPerceived(VecEnvWrapper):
     """An SB3 `VecEnv` of softfinger envs in `obs_mode="image"`, observed through the CNN."""
 
     def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-                 perception_threads: int = 0) -> None:
-        self.perceiver = Perceiver(perception_model, perception_threads)
+                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
 
     def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -68,6 +68,7 @@ def make_perceived_sb3_vec(
     vec_env_cls: type[VecEnv] = SubprocVecEnv,
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
+    perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,
@@ -77,7 +78,8 @@ def make_perceived_sb3_vec(
     inherit its GL context) and import softfinger_env through the "module:id" form.
     `wrapper_class` wraps each worker's env (SB3's make_vec_env keyword; it must keep the
     `image` entry, which is perceived here)."""
-    env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in ("perception_model", "perception_threads")}
+    env_kwargs = {k: v for k, v in (env_kwargs or {}).items()
+                  if k not in ("perception_model", "perception_threads", "perception_backend")}
     if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
         raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
     env_kwargs["obs_mode"] = "image"
@@ -87,4 +89,4 @@ def make_perceived_sb3_vec(
     full_id = env_id if ":" in env_id else f"softfinger_env:{env_id}"
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
                         env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs, wrapper_class=wrapper_class)
-    return VecPerceived(venv, perception_model, perception_threads)
+    return VecPerceived(venv, perception_model, perception_threads, perception_backend)

@@ -2,17 +2,18 @@
 
     python benchmarks/bench_perception_loop.py [--model loop-A] [--steps 300] [--repeats 5]
 
-- `cnn_ms_per_frame`: preprocessing + CNN forward of one 224x115 CNN view (the frame
-  `obs_mode="perception"` renders) on one torch thread, median over frames, and as a
-  ratio to a fixed workload (ten 256x256 float32 matmuls on one thread, timed in the same loop) so that
-  runs on noisy machines compare. Target <= 2 ms.
+- `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
+  CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
+  backend (ONNX Runtime) and on torch (`cnn_ms_per_frame_torch`), median over frames,
+  and as a ratio to a fixed workload (ten 256x256 float32 matmuls on one torch thread,
+  timed in the same loop) so that runs on noisy machines compare. Target <= 2 ms.
 - `single_env_steps_per_s`: SoftFingerReach-v0 in `obs_mode="image"` and
-  `obs_mode="perception"` (one CNN thread), interleaved in one run on one pinned core.
-  Target: perception >= 0.5 x image.
+  `obs_mode="perception"` (one CNN thread; on each backend), interleaved in one run on
+  one pinned core. Target: perception >= 0.5 x image.
 - `batched_steps_per_s`: env steps/s summed over `make_perceived_vec(num_envs=8)`
   (async workers render and step, the main process runs one batched forward per
-  step), against one perceived env on the same machine, both with torch's default
-  CNN threads. Target >= 1.6 x.
+  step), against one perceived env on the same machine, both with the backend's
+  default CNN threads (one per core). Target >= 1.6 x.
 Medians over repeats.
 """
 
@@ -30,7 +31,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from softfinger_env.envs.perceived import Perceiver, make_perceived_vec  # noqa: E402
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, Perceiver, make_perceived_vec  # noqa: E402
 
 from bench_env import env_steps_per_s  # noqa: E402  (benchmarks/ is the script's folder)
 
@@ -47,9 +48,9 @@ def _frames(n: int, seed: int) -> np.ndarray:
     return np.stack(out)
 
 
-def cnn_latency(model: str, frames: np.ndarray) -> dict[str, float]:
-    """Both the CNN and the reference workload on one torch thread."""
-    perceiver = Perceiver(model)
+def cnn_latency(model: str, frames: np.ndarray, backend: str) -> dict[str, float]:
+    """Both the CNN and the reference workload on one thread."""
+    perceiver = Perceiver(model, num_threads=1, backend=backend)
     a = torch.randn(256, 256)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -73,9 +74,11 @@ def cnn_latency(model: str, frames: np.ndarray) -> dict[str, float]:
             "cnn_over_reference": round(cnn / ref, 3), "frames": len(frames)}
 
 
-def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int = 1) -> float:
-    """`threads`: the CNN's torch threads in perception mode (0: torch's default)."""
-    kw = {"perception_model": model, "perception_threads": threads} if mode == "perception" else {}
+def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int = 1,
+                    backend: str = DEFAULT_PERCEPTION_BACKEND) -> float:
+    """`threads`: the CNN's threads in perception mode (0: the runtime's default)."""
+    kw = ({"perception_model": model, "perception_threads": threads, "perception_backend": backend}
+          if mode == "perception" else {})
     return env_steps_per_s(mode, steps, seed, **kw)
 
 
@@ -105,16 +108,19 @@ def main() -> None:
     # One pinned core for the single-env figures, as an RL loop of one env would use.
     if cores:
         os.sched_setaffinity(0, {cores[0]})
-    latency = cnn_latency(args.model, frames)
-    single: dict[str, list[float]] = {"image": [], "perception": []}
+    latency = cnn_latency(args.model, frames, DEFAULT_PERCEPTION_BACKEND)
+    latency_torch = cnn_latency(args.model, frames, "torch")
+    single: dict[str, list[float]] = {"image": [], "perception": [], "perception_torch": []}
     for r in range(args.repeats):
-        for mode in single:
-            single[mode].append(single_env_rate(mode, args.model, args.steps, seed=r))
+        single["image"].append(single_env_rate("image", args.model, args.steps, seed=r))
+        single["perception"].append(single_env_rate("perception", args.model, args.steps, seed=r))
+        single["perception_torch"].append(single_env_rate("perception", args.model, args.steps, seed=r,
+                                                          backend="torch"))
     if cores:
         os.sched_setaffinity(0, set(cores))
     # The batched path uses the whole machine: workers render in parallel.
     batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r) for r in range(args.repeats)]
-    # The single perceived env again, unpinned and with torch's default threads as the
+    # The single perceived env again, unpinned and with the runtime's default threads as the
     # batched path has, as its baseline.
     single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0)
                        for r in range(args.repeats)]
@@ -124,10 +130,14 @@ def main() -> None:
     print(json.dumps({
         "model": args.model,
         "cores": len(cores) if cores else os.cpu_count(),
+        "backend": DEFAULT_PERCEPTION_BACKEND,
         **latency,
+        "cnn_ms_per_frame_torch": latency_torch["cnn_ms_per_frame"],
+        "cnn_over_reference_torch": latency_torch["cnn_over_reference"],
         "target_cnn_ms_per_frame": 2.0,
         "single_env_steps_per_s": {m: round(v, 1) for m, v in med.items()},
         "perception_over_image": round(med["perception"] / med["image"], 3),
+        "perception_torch_over_image": round(med["perception_torch"] / med["image"], 3),
         "target_perception_over_image": 0.5,
         "batched_steps_per_s": round(b, 1),
         "single_perceived_env_unpinned_steps_per_s": round(s, 1),

@@ -17,7 +17,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -208,26 +208,28 @@ class BendingPerception:
             return PerceptionOutput(names[0], probs[0], markers[0], curve[0], bool(ok[0]), unc[0], float(nov[0]))
         return PerceptionOutput(names, probs, markers, curve, ok, unc, nov)
 
-    def export_onnx(self, path: str | os.PathLike[str]) -> Path:
+    def export_onnx(self, path: str | os.PathLike[str] | BinaryIO) -> Path | BinaryIO:
         """Write the CNN (preprocessed input -> direction logits, markers in units of
         `marker_scale_mm`, and for a model with the uncertainty head each marker's
         predicted log squared error in units of `marker_scale_mm`^2, the frame's novelty
         and the combined uncertainty of `forward_full` in units of `marker_scale_mm`) as
-        ONNX with a dynamic batch axis."""
-        path = Path(path)
+        ONNX with a dynamic batch axis, to a file path (returned as a Path) or a binary
+        file object (`perception.runtime.OnnxCNN` exports into memory)."""
+        target: str | BinaryIO = path if hasattr(path, "write") else str(Path(path))  # type: ignore[arg-type]
         c = int(self.metadata["input_channels"])
         h, w = (int(v) for v in self.metadata["input_hw"])
         names = ["direction_logits", "markers"] + (["log_squared_error", "novelty", "uncertainty"] if self.has_uncertainty else [])
         module: torch.nn.Module = _AllHeads(self.net) if self.has_uncertainty else self.net
         with warnings.catch_warnings():
-            # The TorchScript exporter needs no extra package; its deprecation notice is not for users.
+            # The TorchScript exporter (it needs the onnx package, not onnxscript); its
+            # deprecation notice is not for users.
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                module, (torch.zeros(1, c, h, w),), str(path), dynamo=False,
+                module, (torch.zeros(1, c, h, w),), target, dynamo=False,
                 input_names=["image"], output_names=names,
                 dynamic_axes={"image": {0: "batch"}, **{n: {0: "batch"} for n in names}},
             )
-        return path
+        return Path(target) if isinstance(target, str) else target
 
 
 class _AllHeads(torch.nn.Module):

@@ -468,29 +468,44 @@ def test_control_rates_frame_rates_and_frame_sizes_at_their_limits():
 def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_torchs_setting():
     import torch
 
+    from softfinger_env.envs.perceived import _onnx
+
     outer = torch.get_num_threads()
     torch.set_num_threads(2)  # a setting other than the CNN's one thread, whatever the test process has
-    before = torch.get_num_threads()
-    env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
-    assert env._perceiver.num_threads == 1
-    seen = []
-    forward = env._perceiver.model.net.features
-
-    def spy(x):
-        seen.append(torch.get_num_threads())
-        return forward(x)
-
-    env._perceiver.model.net.features = spy
     try:
+        before = torch.get_num_threads()
+        # The default backend: an ONNX Runtime session of one intra-op thread; torch's
+        # process-wide setting is not touched.
+        env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
+        assert env._perceiver.num_threads == 1 and env._perceiver.backend == "onnxruntime"
         env.reset(seed=0)
+        session = _onnx(env._perceiver.path, 1).session
+        assert session.get_session_options().intra_op_num_threads == 1
+        assert torch.get_num_threads() == before
+        env.close()
+        # The torch backend sets one thread for each forward and restores the setting.
+        env = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_backend="torch").unwrapped
+        seen = []
+        forward = env._perceiver.model.net.features
+
+        def spy(x):
+            seen.append(torch.get_num_threads())
+            return forward(x)
+
+        env._perceiver.model.net.features = spy
+        try:
+            env.reset(seed=0)
+        finally:
+            del env._perceiver.model.net.features
+        assert seen == [1] and torch.get_num_threads() == before
+        env.close()
+        two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
+        assert two._perceiver.num_threads == 2
+        two.reset(seed=0)
+        assert _onnx(two._perceiver.path, 2).session.get_session_options().intra_op_num_threads == 2
+        two.close()
     finally:
-        del env._perceiver.model.net.features
-    assert seen == [1] and torch.get_num_threads() == before
-    env.close()
-    two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
-    assert two._perceiver.num_threads == 2
-    two.close()
-    torch.set_num_threads(outer)
+        torch.set_num_threads(outer)
     keep = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=0).unwrapped
     assert keep._perceiver.num_threads == 0
     keep.close()

@@ -22,7 +22,7 @@ from perception.preprocess import MethodB
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
 from ..sim.finger import FingerSim, GroundTruth
-from .perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
+from .perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver
 from ..sim.randomization import Randomization
 from .targets import BACKBONE_STATIONS, Target
 from .overlay import draw_legend, draw_polyline, outside_curves
@@ -271,7 +271,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `render_mode` | None | `"rgb_array"`: outside view on a 10 mm grid with target (orange), true (blue) and perceived (magenta) curves, legend, embedded inset (`render_outside`); `"human"`: MuJoCo viewer (needs a display) |
     | `render_size` | (640, 480) | width, height of the rgb_array frame (at most 640x480) |
     | `perception_model` | `"loop-A"` | `"perception"` mode's CNN: a shipped name (`"loop-A"`, trained on the states the environments visit; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
-    | `perception_threads` | 1 | torch threads for that CNN's forward pass, set for each forward and restored after it; 0 leaves torch's setting. One thread because environments usually run several to a machine (vector envs, one per worker): torch's default of a thread per core in every worker oversubscribes the cores, and its spinning threads then slow each forward many times over; a single frame gains little from a second thread |
+    | `perception_threads` | 1 | CPU threads for that CNN's forward pass (0: the runtime's default, one per core). One thread because environments usually run several to a machine (vector envs, one per worker): a thread per core in every worker oversubscribes the cores (torch's spinning threads then slow each forward many times over); a single frame gains little from a second thread |
+    | `perception_backend` | `"onnxruntime"` | where that CNN runs: `"onnxruntime"` (the same network and weights exported in memory; a frame with its preprocessing in about 0.7 of torch's time on one thread, `benchmarks/bench_perception_loop.py`) or `"torch"` (`BendingPerception.forward_full`; torch's thread count set for each forward and restored after it) |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
     """
 
@@ -296,6 +297,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         render_size: tuple[int, int] = (640, 480),
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
         perception_threads: int = 1,
+        perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:
@@ -353,7 +355,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
         # The CNN is loaded only where it is used.
-        self._perceiver = Perceiver(perception_model, perception_threads) if obs_mode == "perception" else None
+        self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend)
+                           if obs_mode == "perception" else None)
         self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)

@@ -33,6 +33,9 @@ from perception.labels import MARKER_SCALE_MM
 # state and image environments (and their worker processes) never load them.
 
 DEFAULT_PERCEPTION_MODEL = "loop-A"
+# Where the CNN runs (`Perceiver`); kept beside perception.runtime.BACKENDS by a test.
+PERCEPTION_BACKENDS = ("onnxruntime", "torch")
+DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
 PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible",
                         "perception_uncertainty_mm")
 # A predicted error of l (100 mm) or more says only "do not trust this frame": the
@@ -46,6 +49,14 @@ def _load(path: str) -> Any:
     from perception.inference import BendingPerception
 
     return BendingPerception.load(path)
+
+
+@functools.lru_cache(maxsize=8)
+def _onnx(path: str, num_threads: int) -> Any:
+    # One session per model and thread count in a process (exporting takes about 2 s).
+    from perception.runtime import OnnxCNN
+
+    return OnnxCNN(_load(path), num_threads)
 
 
 @contextlib.contextmanager
@@ -77,16 +88,24 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
 
 class Perceiver:
     """The trained CNN as an observation: `model` is a shipped name ("loop-A",
-    "default-A", "default-B"), a model.pt or a training run folder; `num_threads` torch threads
-    for its forward pass (0: torch's default)."""
+    "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
+    threads for its forward pass (0: the runtime's default, one per core); `backend`
+    runs it on "onnxruntime" (the default: the same network and weights, exported in
+    memory, a frame in about 0.7 of torch's time on one thread; `perception.runtime`) or
+    on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
+    and restored after it)."""
 
-    def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0) -> None:
+    def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
+                 backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
         from perception.inference import resolve_weights
 
-        if not (isinstance(num_threads, (int, np.integer)) and num_threads >= 0):
-            raise ValueError(f"perception_threads must be an integer >= 0 (0: torch's default), got {num_threads!r}")
+        if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
+            raise ValueError(f"perception_threads must be an integer >= 0 (0: one per core), got {num_threads!r}")
+        if backend not in PERCEPTION_BACKENDS:
+            raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
         self.num_threads = int(num_threads)
+        self.backend = backend
         meta = self.model.metadata
         self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
         self.has_uncertainty = bool(self.model.has_uncertainty)
@@ -111,8 +130,12 @@ class Perceiver:
 
         m = self.model
         images = np.asarray(images)
-        with _torch_threads(self.num_threads):
-            probs, markers, unc, nov = m.forward_full(m.preprocess(images))
+        x = m.preprocess(images)
+        if self.backend == "onnxruntime":
+            probs, markers, unc, nov = _onnx(self.path, self.num_threads)(x)
+        else:
+            with _torch_threads(self.num_threads):
+                probs, markers, unc, nov = m.forward_full(x)
         return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images)
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
@@ -182,7 +205,7 @@ class PerceivedVectorEnv(VectorWrapper):
     """
 
     def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-                 perception_threads: int = 0) -> None:
+                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
@@ -190,7 +213,7 @@ class PerceivedVectorEnv(VectorWrapper):
                 f"PerceivedVectorEnv supports Gymnasium's default autoreset mode NEXT_STEP, got {mode!r}: "
                 "build the vector env without autoreset_mode"
             )
-        self.perceiver = Perceiver(perception_model, perception_threads)
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
@@ -245,6 +268,7 @@ def make_perceived_vec(
     vectorization_mode: str = "async",
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
+    perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
     vector_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> PerceivedVectorEnv:
@@ -253,13 +277,14 @@ def make_perceived_vec(
     process that has rendered would inherit its GL context."""
     if "obs_mode" in env_kwargs and env_kwargs["obs_mode"] not in ("perception", "image"):
         raise ValueError(f"make_perceived_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
-    env_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("obs_mode", "perception_model", "perception_threads")}
+    env_kwargs = {k: v for k, v in env_kwargs.items()
+                  if k not in ("obs_mode", "perception_model", "perception_threads", "perception_backend")}
     vector_kwargs = dict(vector_kwargs or {})
     if vectorization_mode == "async":
         vector_kwargs.setdefault("context", "forkserver")
     venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
                         vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
-    return PerceivedVectorEnv(venv, perception_model, perception_threads)
+    return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
 
 
-__all__ = ["DEFAULT_PERCEPTION_MODEL", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]
+__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]

@@ -1,0 +1,83 @@
+"""The perception CNN on ONNX Runtime: the same network and weights as
+`BendingPerception.forward_full`, exported in memory, for the sensor in the loop.
+
+    from perception.inference import BendingPerception
+    from perception.runtime import OnnxCNN
+    model = BendingPerception.load("loop-A")
+    cnn = OnnxCNN(model, num_threads=1)
+    probs, markers_mm, uncertainty_mm, novelty = cnn(model.preprocess(frames).numpy())
+
+Why: for one frame on one CPU thread ONNX Runtime runs loop-A's forward in 1.5 ms
+where PyTorch's eager forward takes 3.4 ms (a slow day of the 2-core development
+machine, one run); with preprocessing and the plausibility check a frame takes 0.7 of
+torch's time (`python benchmarks/bench_perception_loop.py` prints both). Outputs equal
+PyTorch's within float32 rounding (tests/test_runtime.py). Exporting takes about 2 s,
+once per model and process.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .inference import BendingPerception
+
+BACKENDS = ("onnxruntime", "torch")
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Row-wise softmax (N, K) in float32, as `torch.softmax(logits, dim=1)`."""
+    z = np.asarray(logits, dtype=np.float32)
+    e = np.exp(z - z.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+class OnnxCNN:
+    """`BendingPerception.forward_full` on ONNX Runtime's CPU provider.
+
+    `num_threads`: intra-op threads of the session (0: ONNX Runtime's default, one per
+    core). The session's threads are its own (no process-wide setting such as torch's
+    is touched) and do not spin while idle, so they leave the cores to the processes
+    that render when several run on one machine."""
+
+    def __init__(self, perception: BendingPerception, num_threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
+            raise ValueError(f"num_threads must be an integer >= 0 (0: one per core), got {num_threads!r}")
+        buf = io.BytesIO()
+        perception.export_onnx(buf)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = int(num_threads)
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.log_severity_level = 3  # errors only: its graph-optimisation notes are not for users
+        self.session = ort.InferenceSession(buf.getvalue(), options, providers=["CPUExecutionProvider"])
+        self.num_threads = int(num_threads)
+        self.has_uncertainty = perception.has_uncertainty
+        self.marker_scale_mm = perception.marker_scale_mm
+        self.input_shape = (int(perception.metadata["input_channels"]), *(int(v) for v in perception.metadata["input_hw"]))
+
+    def __call__(self, x: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Probabilities (N, 4) float32, markers (N, 3, 3) mm float32, each marker's
+        uncertainty (N, 3) mm and the novelty (N,) float64 (NaN without the uncertainty
+        head) of a preprocessed batch (N, C, H, W) float32: `forward_full`'s outputs."""
+        arr = np.ascontiguousarray(x.numpy() if hasattr(x, "numpy") else x, dtype=np.float32)
+        if arr.ndim != 4 or tuple(arr.shape[1:]) != self.input_shape:
+            raise ValueError(f"expected a preprocessed batch (N, {', '.join(map(str, self.input_shape))}), got {arr.shape}")
+        outs = self.session.run(None, {"image": arr})
+        probs, markers = softmax(outs[0]), outs[1] * np.float32(self.marker_scale_mm)
+        n = len(markers)
+        if not self.has_uncertainty:
+            return probs, markers, np.full((n, 3), np.nan), np.full(n, np.nan)
+        novelty, uncertainty = outs[3], outs[4]
+        return (probs, markers, uncertainty.astype(np.float64) * self.marker_scale_mm,
+                novelty.astype(np.float64).reshape(n))
+
+
+__all__ = ["BACKENDS", "OnnxCNN", "softmax"]

@@ -20,7 +20,8 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver
+from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver,
+                                          check_perception_settings)
 
 
 class VecPerceived(VecEnvWrapper):
@@ -82,6 +83,7 @@ def make_perceived_sb3_vec(
                   if k not in ("perception_model", "perception_threads", "perception_backend")}
     if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
         raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
+    check_perception_settings(perception_threads, perception_backend)  # before any worker starts
     env_kwargs["obs_mode"] = "image"
     vec_env_kwargs = dict(vec_env_kwargs or {})
     if vec_env_cls is SubprocVecEnv:

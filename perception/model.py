@@ -98,7 +98,7 @@ class BendingNet(nn.Module):
         of its 99th percentile over them: <= 1 for 99 % of training frames, far above 1 for
         frames unlike any. NaN until `fit_novelty` has run (or without the head)."""
         if self.uncertainty_head is None or not float(self.novelty_scale) > 0:
-            return torch.full((len(h),), float("nan"))
+            return torch.full_like(h[:, 0], float("nan"))  # (N,), N traced from h (an export keeps it dynamic)
         d = h - self.feature_mean
         return torch.sqrt(((d @ self.feature_precision) * d).sum(dim=1).clamp_min(0.0)) / self.novelty_scale
 

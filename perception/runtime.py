@@ -12,12 +12,13 @@ where PyTorch's eager forward takes 3.4 ms (a slow day of the 2-core development
 machine, one run); with preprocessing and the plausibility check a frame takes 0.7 of
 torch's time (`python benchmarks/bench_perception_loop.py` prints both). Outputs equal
 PyTorch's within float32 rounding (tests/test_runtime.py). Exporting takes about 2 s,
-once per model and process.
+once per model and thread count in a process.
 """
 
 from __future__ import annotations
 
 import io
+import os
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -29,29 +30,46 @@ BACKENDS = ("onnxruntime", "torch")
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
-    """Row-wise softmax (N, K) in float32, as `torch.softmax(logits, dim=1)`."""
+    """Row-wise softmax (N, K) in float32, as `torch.softmax(logits, dim=1)` (a row with
+    a non-finite logit gives NaN without a warning, as torch does)."""
     z = np.asarray(logits, dtype=np.float32)
-    e = np.exp(z - z.max(axis=1, keepdims=True))
-    return e / e.sum(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", over="ignore"):
+        e = np.exp(z - z.max(axis=1, keepdims=True))
+        return e / e.sum(axis=1, keepdims=True)
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
 
 
 class OnnxCNN:
     """`BendingPerception.forward_full` on ONNX Runtime's CPU provider.
 
-    `num_threads`: intra-op threads of the session (0: ONNX Runtime's default, one per
-    core). The session's threads are its own (no process-wide setting such as torch's
-    is touched) and do not spin while idle, so they leave the cores to the processes
-    that render when several run on one machine."""
+    `num_threads`: intra-op threads of the session (0: one per CPU this process may run
+    on, `os.sched_getaffinity`; ONNX Runtime's own default would pin a thread to every
+    physical core whatever the process's affinity). The session's threads are its own
+    (no process-wide setting such as torch's is touched) and do not spin while idle, so
+    they leave the cores to the processes that render when several run on one machine."""
 
     def __init__(self, perception: BendingPerception, num_threads: int = 1) -> None:
-        import onnxruntime as ort
-
+        try:
+            import onnx  # noqa: F401  (torch's exporter writes with it)
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise ImportError(
+                f"the CNN's ONNX Runtime backend needs the onnx and onnxruntime packages (dependencies of "
+                f"softfinger: pip install onnx onnxruntime), or choose perception_backend='torch': {exc}"
+            ) from exc
         if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
             raise ValueError(f"num_threads must be an integer >= 0 (0: one per core), got {num_threads!r}")
         buf = io.BytesIO()
         perception.export_onnx(buf)
         options = ort.SessionOptions()
-        options.intra_op_num_threads = int(num_threads)
+        options.intra_op_num_threads = int(num_threads) or available_cpus()
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -80,4 +98,4 @@ class OnnxCNN:
                 novelty.astype(np.float64).reshape(n))
 
 
-__all__ = ["BACKENDS", "OnnxCNN", "softmax"]
+__all__ = ["BACKENDS", "OnnxCNN", "available_cpus", "softmax"]

@@ -476,9 +476,21 @@ def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_
         before = torch.get_num_threads()
         # The default backend: an ONNX Runtime session of one intra-op thread; torch's
         # process-wide setting is not touched.
+        _onnx.cache_clear()
         env = gym.make("SoftFingerReach-v0", obs_mode="perception").unwrapped
         assert env._perceiver.num_threads == 1 and env._perceiver.backend == "onnxruntime"
+
         env.reset(seed=0)
+        assert _onnx.cache_info().currsize == 1  # the env built its session: one model, one thread count
+
+        def no_torch(x):
+            raise AssertionError("the default backend ran torch's forward")
+
+        env._perceiver.model.net.features = no_torch  # (exporting traced it once, above)
+        try:
+            env.step(np.zeros(4, np.float32))
+        finally:
+            del env._perceiver.model.net.features
         session = _onnx(env._perceiver.path, 1).session
         assert session.get_session_options().intra_op_num_threads == 1
         assert torch.get_num_threads() == before
@@ -502,6 +514,7 @@ def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_
         two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
         assert two._perceiver.num_threads == 2
         two.reset(seed=0)
+        assert _onnx.cache_info().currsize == 2
         assert _onnx(two._perceiver.path, 2).session.get_session_options().intra_op_num_threads == 2
         two.close()
     finally:

@@ -71,14 +71,26 @@ def test_softmax_is_torchs():
     np.testing.assert_allclose(softmax(logits), torch.softmax(torch.from_numpy(logits), dim=1).numpy(), atol=1e-7)
 
 
-def test_the_environment_reads_the_same_markers_on_either_backend():
+def test_the_environment_reads_the_same_markers_on_either_backend(monkeypatch):
+    from softfinger_env.envs import perceived
+
     assert PERCEPTION_BACKENDS == BACKENDS and DEFAULT_PERCEPTION_BACKEND == "onnxruntime"
+    sessions: list[tuple[str, int]] = []
+    real = perceived._onnx
+
+    def spy(path, threads):
+        sessions.append((path, threads))
+        return real(path, threads)
+
+    monkeypatch.setattr(perceived, "_onnx", spy)
     envs = {b: gym.make("SoftFingerReach-v0", obs_mode="perception", perception_backend=b) for b in BACKENDS}
     assert all(e.unwrapped._perceiver.backend == b for b, e in envs.items())
     firsts = {b: e.reset(seed=4) for b, e in envs.items()}
     steps = [firsts]
     for a in np.random.default_rng(4).uniform(-1, 1, (6, 4)).astype(np.float32):
         steps.append({b: e.step(a) for b, e in envs.items()})
+    # Seven frames each: the ONNX env ran its session on all seven, the torch env never.
+    assert sessions == [(envs["onnxruntime"].unwrapped._perceiver.path, 1)] * 7
     for step in steps:
         (o_ort, *_, i_ort), (o_t, *_, i_t) = step["onnxruntime"], step["torch"]
         np.testing.assert_allclose(o_ort["markers"], o_t["markers"], atol=1e-5)  # 1e-3 mm
@@ -93,3 +105,62 @@ def test_the_environment_reads_the_same_markers_on_either_backend():
         gym.make("SoftFingerReach-v0", obs_mode="perception", perception_backend="tensorflow")
     with pytest.raises(ValueError, match="perception_backend"):
         Perceiver("loop-A", backend="onnx")
+
+
+def test_a_missing_runtime_says_what_to_install_or_choose(monkeypatch):
+    import sys
+
+    model = BendingPerception.load("default-B")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if it were not installed
+    with pytest.raises(ImportError, match=r"pip install onnx onnxruntime\), or choose perception_backend='torch'"):
+        OnnxCNN(model)
+
+
+def test_a_model_without_a_fitted_novelty_gives_nan_novelty_for_any_batch(frames):
+    import copy
+
+    model = copy.deepcopy(BendingPerception.load("loop-A"))
+    model.net.novelty_scale.zero_()  # as a run whose novelty model was never fitted
+    x = model.preprocess(frames[:3])
+    probs_t, markers_t, unc_t, nov_t = model.forward_full(x)
+    probs_o, markers_o, unc_o, nov_o = OnnxCNN(model, num_threads=1)(x)
+    assert nov_o.shape == nov_t.shape == (3,) and np.isnan(nov_o).all() and np.isnan(nov_t).all()
+    np.testing.assert_allclose(unc_o, unc_t, rtol=1e-4, atol=1e-4)  # the head's predicted error alone
+    np.testing.assert_allclose(markers_o, markers_t, atol=1e-3)
+
+
+def test_zero_threads_is_one_per_cpu_the_process_may_use():
+    import os
+
+    from perception.runtime import available_cpus
+
+    cnn = OnnxCNN(BendingPerception.load("default-B"), num_threads=0)
+    assert cnn.session.get_session_options().intra_op_num_threads == available_cpus()
+    if hasattr(os, "sched_getaffinity"):
+        assert available_cpus() == len(os.sched_getaffinity(0))
+
+
+def test_vector_makers_refuse_a_bad_backend_before_starting_workers():
+    import multiprocessing
+
+    from softfinger_env.envs.perceived import make_perceived_vec
+
+    before = len(multiprocessing.active_children())
+    with pytest.raises(ValueError, match="perception_backend must be one of"):
+        make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_backend="onnx")
+    with pytest.raises(ValueError, match="perception_threads must be an integer >= 0"):
+        make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_threads=-1)
+    from agents.vec_env import make_perceived_sb3_vec
+
+    with pytest.raises(ValueError, match="perception_backend must be one of"):
+        make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=2, perception_backend="onnx")
+    assert len(multiprocessing.active_children()) == before
+
+
+def test_softmax_of_a_non_finite_logit_is_nan_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = softmax(np.array([[np.inf, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0, 4.0]], np.float32))
+    assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()

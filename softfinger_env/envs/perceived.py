@@ -86,10 +86,20 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
     return out
 
 
+def check_perception_settings(num_threads: Any, backend: Any) -> None:
+    """Refuse a thread count or backend that `Perceiver` cannot use, naming the value
+    (vector-env makers call it before they start workers)."""
+    if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
+        raise ValueError(f"perception_threads must be an integer >= 0 (0: the backend's default), got {num_threads!r}")
+    if backend not in PERCEPTION_BACKENDS:
+        raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
+
+
 class Perceiver:
     """The trained CNN as an observation: `model` is a shipped name ("loop-A",
     "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
-    threads for its forward pass (0: the runtime's default, one per core); `backend`
+    threads for its forward pass (0: one per CPU the process may run on with ONNX
+    Runtime, torch's own setting with torch); `backend`
     runs it on "onnxruntime" (the default: the same network and weights, exported in
     memory, a frame in about 0.7 of torch's time on one thread; `perception.runtime`) or
     on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
@@ -99,10 +109,7 @@ class Perceiver:
                  backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
         from perception.inference import resolve_weights
 
-        if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
-            raise ValueError(f"perception_threads must be an integer >= 0 (0: one per core), got {num_threads!r}")
-        if backend not in PERCEPTION_BACKENDS:
-            raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
+        check_perception_settings(num_threads, backend)
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
         self.num_threads = int(num_threads)
         self.backend = backend
@@ -277,6 +284,7 @@ def make_perceived_vec(
     process that has rendered would inherit its GL context."""
     if "obs_mode" in env_kwargs and env_kwargs["obs_mode"] not in ("perception", "image"):
         raise ValueError(f"make_perceived_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
+    check_perception_settings(perception_threads, perception_backend)  # before any worker starts
     env_kwargs = {k: v for k, v in env_kwargs.items()
                   if k not in ("obs_mode", "perception_model", "perception_threads", "perception_backend")}
     vector_kwargs = dict(vector_kwargs or {})
@@ -287,4 +295,4 @@ def make_perceived_vec(
     return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
 
 
-__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]
+__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]

@@ -52,6 +52,7 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
     from perception.inference import resolve_weights
     from softfinger_env import FingerSim, Push
     from softfinger_env.datagen.collect import CollectConfig, collect
+    from softfinger_env.envs.perceived import make_perceived_vec
 
     model = BendingPerception.load("loop-A")
     rng = np.random.default_rng(0)
@@ -231,6 +232,10 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
         ("`render` after `close()`", lambda: after_close("render")),
         ("`obs_mode='depth'`", lambda: gym.make("SoftFingerReach-v0", obs_mode="depth")),
         ("`perception_model='nope'`", lambda: gym.make("SoftFingerReach-v0", perception_model="nope")),
+        ("`perception_backend='onnx'`", lambda: gym.make("SoftFingerReach-v0", perception_backend="onnx")),
+        ("`perception_threads=-1`", lambda: gym.make("SoftFingerReach-v0", perception_threads=-1)),
+        ("`make_perceived_vec(..., perception_backend='tf')` (refused before any worker starts)",
+         lambda: make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_backend="tf")),
         ("a push of 1e7 N (physics diverges)", huge_push),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),

@@ -38,6 +38,13 @@ def softmax(logits: np.ndarray) -> np.ndarray:
         return e / e.sum(axis=1, keepdims=True)
 
 
+def check_num_threads(value: Any, name: str = "num_threads", zero: str = "one per CPU this process may run on") -> int:
+    """`value` as a thread count (an integer >= 0, not a bool), or a ValueError naming it."""
+    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0):
+        raise ValueError(f"{name} must be an integer >= 0 (0: {zero}), got {value!r}")
+    return int(value)
+
+
 def available_cpus() -> int:
     """CPUs this process may run on (its affinity where the OS has one)."""
     try:
@@ -64,8 +71,7 @@ class OnnxCNN:
                 f"the CNN's ONNX Runtime backend needs the onnx and onnxruntime packages (dependencies of "
                 f"softfinger: pip install onnx onnxruntime), or choose perception_backend='torch': {exc}"
             ) from exc
-        if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
-            raise ValueError(f"num_threads must be an integer >= 0 (0: one per core), got {num_threads!r}")
+        num_threads = check_num_threads(num_threads)
         buf = io.BytesIO()
         perception.export_onnx(buf)
         options = ort.SessionOptions()
@@ -98,4 +104,4 @@ class OnnxCNN:
                 novelty.astype(np.float64).reshape(n))
 
 
-__all__ = ["BACKENDS", "OnnxCNN", "available_cpus", "softmax"]
+__all__ = ["BACKENDS", "OnnxCNN", "available_cpus", "check_num_threads", "softmax"]

@@ -74,7 +74,7 @@ def test_softmax_is_torchs():
 def test_the_environment_reads_the_same_markers_on_either_backend(monkeypatch):
     from softfinger_env.envs import perceived
 
-    assert PERCEPTION_BACKENDS == BACKENDS and DEFAULT_PERCEPTION_BACKEND == "onnxruntime"
+    assert PERCEPTION_BACKENDS == BACKENDS == ("onnxruntime", "torch") and DEFAULT_PERCEPTION_BACKEND == "onnxruntime"
     sessions: list[tuple[str, int]] = []
     real = perceived._onnx
 

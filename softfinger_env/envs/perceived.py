@@ -28,13 +28,14 @@ from gymnasium.vector.utils import batch_space
 
 from perception.directions import DIRECTIONS
 from perception.labels import MARKER_SCALE_MM
+from perception.runtime import BACKENDS, check_num_threads
 
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
 DEFAULT_PERCEPTION_MODEL = "loop-A"
-# Where the CNN runs (`Perceiver`); kept beside perception.runtime.BACKENDS by a test.
-PERCEPTION_BACKENDS = ("onnxruntime", "torch")
+# Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
+PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
 PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible",
                         "perception_uncertainty_mm")
@@ -89,8 +90,7 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
 def check_perception_settings(num_threads: Any, backend: Any) -> None:
     """Refuse a thread count or backend that `Perceiver` cannot use, naming the value
     (vector-env makers call it before they start workers)."""
-    if not (isinstance(num_threads, (int, np.integer)) and not isinstance(num_threads, bool) and num_threads >= 0):
-        raise ValueError(f"perception_threads must be an integer >= 0 (0: the backend's default), got {num_threads!r}")
+    check_num_threads(num_threads, "perception_threads", zero="the backend's default")
     if backend not in PERCEPTION_BACKENDS:
         raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
 

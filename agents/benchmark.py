@@ -71,15 +71,17 @@ class ControllerSpec:
 
 def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
     """The benchmark's controllers: scripted ones, the shipped SAC, and `agents` (name -> path)."""
-    from .training import POLICIES_DIR, resolve_agent
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+    from .training import POLICIES_DIR, resolve_agent, trained_env_kwargs
 
     specs = [
         ControllerSpec("open loop", "open_loop", {"obs_mode": "state"}, note="calibrated map, never looks"),
-        ControllerSpec("closed loop (perceived)", "closed_loop", {"obs_mode": "perception"},
-                       note="map + integral on the CNN's markers (loop-A), each weighed by its predicted error"),
+        ControllerSpec("closed loop (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},
+                       note="map + integral on the CNN's markers (loop-AP), each weighed by its predicted error"),
         ControllerSpec("closed loop (true markers)", "closed_loop", {"obs_mode": "state"},
                        note="privileged reference: the simulator's markers"),
-        ControllerSpec("closed loop + damping (perceived)", "closed_loop", {"obs_mode": "perception"},
+        ControllerSpec("closed loop + damping (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},
                        note=f"the same plus damping {DAMPING} (derivative on the CNN's markers)",
                        controller_kwargs={"damping": DAMPING}),
         ControllerSpec("closed loop + damping (true markers)", "closed_loop", {"obs_mode": "state"},
@@ -89,7 +91,7 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
     named.update(dict(agents or {}))
     for name, path in named.items():
         _, meta = resolve_agent(path)
-        kw = {k: v for k, v in meta["env_kwargs"].items() if k != "randomize"}
+        kw = trained_env_kwargs(meta)
         budget = (f"{meta['algo'].upper()}, {meta['timesteps']} steps, {meta['wall_s'] / 60:.0f} min"
                   if meta.get("wall_s") is not None else f"{meta['algo'].upper()}, an unfinished run's model")
         specs.append(ControllerSpec(name, "sb3", kw, path=path, env_wrapper=meta.get("env_wrapper"),

@@ -84,7 +84,8 @@ def _train(args: argparse.Namespace) -> int:
     from perception.model import LossWeights, NetConfig
     from perception.train import TrainConfig, train
 
-    net = NetConfig(**{k: v for k, v in (("channels", args.channels), ("hidden", args.hidden)) if v is not None})
+    net = NetConfig(**{k: v for k, v in (("channels", args.channels), ("hidden", args.hidden)) if v is not None},
+                    pressure_input=args.pressure_input)
     loss = LossWeights(lam=args.lam)
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
@@ -116,9 +117,14 @@ def _eval(args: argparse.Namespace) -> int:
                 plot_heatmap(out[w], png)
                 out[w]["heatmap_png"] = str(png)
     else:
+        models = {w: BendingPerception.load(w) for w in args.weights}
+        reading = [w for w, m in models.items() if m.reads_pressure]
+        if reading:
+            raise ValueError(f"{reading} read the chamber pressures beside the frame; evaluate them on environment "
+                             f"rollouts, which record the pressures: eval-perception --rollouts --weights {' '.join(reading)}")
         frames = simulate_test_frames(args.n, args.seed, args.lighting)
         for w in args.weights:
-            model = BendingPerception.load(w)
+            model = models[w]
             out[w] = evaluate(model, frames=frames, seed=args.seed, lighting=args.lighting)
             out[w]["latency"] = latency(model, frames[0])
         if args.out:
@@ -224,10 +230,11 @@ def _eval_agent(args: argparse.Namespace) -> int:
             print(f"note: --uncertainty-floor-mm weighs the CNN's markers by their predicted error; "
                   f"obs_mode {kw['obs_mode']!r} has none, so the markers are weighed equally", file=sys.stderr)
     else:
-        from agents.training import load_agent
+        from agents.training import load_agent, trained_env_kwargs
 
         policy = load_agent(args.agent)
-        kw = {k: v for k, v in policy.softfinger["env_kwargs"].items() if k != "randomize"}
+
+        kw = trained_env_kwargs(policy.softfinger)
         if policy.softfinger["env_id"] != args.env:
             print(f"note: {args.agent} was trained on {policy.softfinger['env_id']}, evaluated on {args.env}", file=sys.stderr)
     kw.update(CONDITIONS[args.condition])
@@ -376,7 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="closed-loop",
                    help="closed-loop (default), open-loop, sac (the shipped sac-reach-perception), or an SB3 run "
                         "folder / .zip")
-    p.add_argument("--weights", default="loop-A", help="the perception model in the loop (default: %(default)s)")
+    p.add_argument("--weights", default=None,
+                   help="the perception model in the loop (default: the environments' loop-AP; for a trained policy, "
+                        "the model it was trained on)")
     p.add_argument("--segments", nargs="+", default=["star", "circle"],
                    help="Track trajectories, one episode each (default: star circle)")
     p.add_argument("--seconds", type=float, default=None, help="length of each segment (default: the episode's 10 s)")
@@ -442,6 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channels", type=int, nargs="+", default=None, metavar="C",
                    help="the network's convolutions, one stride-2 layer each (default: 16 32 64 64 96)")
     p.add_argument("--hidden", type=int, default=None, help="the shared layer's width (default: 256)")
+    p.add_argument("--pressure-input", action="store_true",
+                   help="the CNN also reads the measured chamber pressures (as loop-AP; with --init-from a frame-only "
+                        "model, its fusion layer starts by ignoring them)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="fine-tune: start from these weights (a shipped name, a model.pt or a run folder) of the same network")
     p.set_defaults(func=_train)

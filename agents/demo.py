@@ -2,7 +2,7 @@
 
 The finger tracks two moving targets on `SoftFingerTrack-v0` -- the "star" (out to
 the four directions, then the diagonals) and the tip "circle" -- observing itself only
-through its embedded camera and the shipped perception CNN (`loop-A` by default), with
+through its embedded camera and the shipped perception CNN (`loop-AP` by default), with
 the scripted closed loop (`agents.scripted.ClosedLoopController`, look-ahead 3 steps,
 the benchmark's Track setting), the open loop, or a trained SB3 policy
 (`controller="sac-reach-perception"`, a run folder or a .zip).
@@ -54,13 +54,14 @@ ENV_ID = "SoftFingerTrack-v0"
 class DemoConfig:
     """What the demo runs. `controller`: "closed-loop" (the default), "open-loop", or a
     trained SB3 policy (a shipped name such as "sac-reach-perception", a run folder or a
-    .zip). `weights`: the perception model in the loop. `segments`: Track trajectories in
+    .zip). `weights`: the perception model in the loop (None: the environments' default,
+    `loop-AP`, or for a trained policy the model it was trained on). `segments`: Track trajectories in
     order, each one episode (10 s) unless `seconds` shortens them. `seed`: the first
     episode's seed (the next adds 1). `gif_seconds`: the GIF's length, taken from the start
     of each segment in equal parts; `gif_fps` its frame rate, at half the video's size."""
 
     controller: str = "closed-loop"
-    weights: str = "loop-A"
+    weights: str | None = None
     segments: tuple[str, ...] = SEGMENTS
     seconds: float | None = None
     seed: int = 0
@@ -340,10 +341,24 @@ def _encode_gif(path: Path, frames: list[np.ndarray], fps: int) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _trained_perception(meta: dict[str, Any]) -> str:
+    """The perception model a trained policy saw (`agents.training.trained_env_kwargs`)."""
+    from .training import LEGACY_PERCEPTION_MODEL
+
+    return str(dict(meta.get("env_kwargs") or {}).get("perception_model", LEGACY_PERCEPTION_MODEL))
+
+
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
     cfg = config or DemoConfig()
+    if cfg.weights is None:  # the env's default model, or the one a trained policy was trained on
+        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+        weights = DEFAULT_PERCEPTION_MODEL
+        if cfg.controller not in SCRIPTED:
+            weights = _trained_perception(make_controller(cfg.controller)[0].softfinger)
+        cfg = dataclasses.replace(cfg, weights=weights)
     out = Path(out)
     done = out / "summary.json"
     if done.is_file():
@@ -360,11 +375,13 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         controller, label = make_controller(cfg.controller)
         # The policy sees the env it was trained on, less the randomisation.
         meta = controller.softfinger
-        trained = {k: v for k, v in meta.get("env_kwargs", {}).items() if k != "randomize"}
+        from .training import trained_env_kwargs
+
+        trained = trained_env_kwargs(meta)
         if trained.get("obs_mode", "perception") != "perception":
             raise ValueError(f"{cfg.controller} was trained on obs_mode={trained['obs_mode']!r}; the demo runs "
                              "the sensor in the loop (obs_mode='perception')")
-        model_of = trained.get("perception_model", "loop-A")
+        model_of = _trained_perception(meta)
         if cfg.weights != model_of and resolve_weights(cfg.weights) != resolve_weights(model_of):
             raise ValueError(f"{cfg.controller} was trained on the perception model {model_of!r}, not {cfg.weights!r}; "
                              f"use --weights {model_of}")

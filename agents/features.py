@@ -25,6 +25,7 @@ import copy
 import os
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
@@ -34,8 +35,11 @@ class PerceptionExtractor(BaseFeaturesExtractor):
     the other observation entries, flattened]."""
 
     def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = "loop-A",
-                 freeze: bool = True, include_features: bool = False) -> None:
+                 freeze: bool = True, include_features: bool = False, max_kpa: float = 100.0) -> None:
+        """`max_kpa`: the envs' maximum pressure, of which `obs["pressure"]` is a fraction
+        (FingerConfig's 100 kPa by default); read only by a model that takes the pressures (`loop-AP`)."""
         from perception.inference import BendingPerception
+        from perception.model import PRESSURE_SCALE_KPA
 
         if not isinstance(observation_space, gym.spaces.Dict):
             raise ValueError(f"PerceptionExtractor needs a Dict observation space, got {observation_space!r}")
@@ -49,6 +53,13 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         want = (model.net.config.in_channels, *model.net.config.input_hw)
         if shape != want:
             raise ValueError(f"obs[{key!r}] has shape {shape} after SB3's transpose; the CNN reads {want}")
+        # A model that reads the chamber pressures gets obs["pressure"] in its own units.
+        self.pressure_gain: float | None = None
+        if model.reads_pressure:
+            if "pressure" not in observation_space.spaces or not (max_kpa > 0 and np.isfinite(max_kpa)):
+                raise ValueError(f"perception model {str(perception_model)!r} reads the chamber pressures: it needs "
+                                 f"obs['pressure'] and max_kpa > 0, got keys {list(observation_space.spaces)}, max_kpa {max_kpa!r}")
+            self.pressure_gain = float(max_kpa) / PRESSURE_SCALE_KPA
         others = [k for k in sorted(observation_space.spaces) if k != key]
         other_dim = sum(gym.spaces.flatdim(observation_space[k]) for k in others)
         hidden = model.net.config.hidden if include_features else 0
@@ -68,7 +79,8 @@ class PerceptionExtractor(BaseFeaturesExtractor):
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         x = observations[self.key].float()
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze):
-            h = self.net.features(x)
+            p = None if self.pressure_gain is None else observations["pressure"].float() * self.pressure_gain
+            h = self.net.features(x, p)
             logits, markers, _ = self.net.heads(h)
         parts = [markers.flatten(1), torch.softmax(logits, dim=1)]
         if self.include_features:

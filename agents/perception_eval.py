@@ -147,6 +147,15 @@ class RolloutFrames:
     net_command: np.ndarray  # (N, 2) measured pressures as a net command (x right, y down) / P_max
     policy: np.ndarray  # (N,) str
     lighting: np.ndarray  # (N,) str: the level in effect
+    pressure_kpa: np.ndarray | None = None  # (N, 4) measured chamber pressures (for models that read them)
+
+    def pressure(self, s: slice | np.ndarray, model: BendingPerception) -> np.ndarray | None:
+        """Rows `s` of the pressures if `model` reads them, else None."""
+        if not model.reads_pressure:
+            return None
+        if self.pressure_kpa is None:
+            raise ValueError("these rollout frames were recorded without pressures, which the model reads")
+        return self.pressure_kpa[s]
 
 
 def _policy_actions(policy: str, env: Any, rng: np.random.Generator, steps: int) -> Iterator[np.ndarray]:
@@ -193,7 +202,7 @@ def rollout_frames(
 
     if not (isinstance(n_episodes, int) and n_episodes > 0 and isinstance(frame_stride, int) and frame_stride > 0):
         raise ValueError(f"n_episodes and frame_stride must be positive integers, got {n_episodes!r}, {frame_stride!r}")
-    images, markers, nets, names, lights = [], [], [], [], []
+    images, markers, nets, names, lights, pressures = [], [], [], [], [], []
     bar = None
     if progress:
         from tqdm import tqdm
@@ -214,6 +223,7 @@ def rollout_frames(
                     images.append(obs["image"])
                     markers.append(info["markers_true_mm"])
                     nets.append((p[3] - p[2], p[1] - p[0]))
+                    pressures.append(info["pressure_kpa"])
                     names.append(policy)
                     lights.append(info["randomization"]["lighting"]["level"] if "randomization" in info else lighting)
                 if terminated or truncated:
@@ -223,7 +233,8 @@ def rollout_frames(
         env.close()
     if bar is not None:
         bar.close()
-    return RolloutFrames(np.stack(images), np.array(markers), np.array(nets), np.array(names), np.array(lights))
+    return RolloutFrames(np.stack(images), np.array(markers), np.array(nets), np.array(names), np.array(lights),
+                         np.array(pressures, dtype=np.float64))
 
 
 def _stats(err: np.ndarray) -> dict[str, Any]:
@@ -248,7 +259,7 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
     pred, unc, nov, ok = [], [], [], []
     for s in range(0, len(frames.images), batch_size):
         batch = frames.images[s : s + batch_size]
-        probs, markers, u, n = model.forward_full(model.preprocess(batch))
+        probs, markers, u, n = model.forward_full(model.preprocess(batch), frames.pressure(slice(s, s + batch_size), model))
         pred.append(markers)
         unc.append(u)
         nov.append(n)
@@ -332,6 +343,7 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(frames.images), size=min(n, len(frames.images)), replace=False)
     base = frames.images[pick]
+    pressure = frames.pressure(pick, model)
     variants = {
         "as_rendered": base,
         "noise_std_40": np.clip(base + rng.normal(0, 40, base.shape), 0, 255).astype(np.uint8),
@@ -345,7 +357,9 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
     for name, imgs in variants.items():
         u, m, nv = [], [], []
         for s in range(0, len(imgs), batch_size):
-            _, markers, unc, nov = model.forward_full(model.preprocess(imgs[s : s + batch_size]))
+            p = None if pressure is None else (pressure[:, [1, 0, 2, 3]] if name == "control_flipped_vertically" else pressure)
+            _, markers, unc, nov = model.forward_full(model.preprocess(imgs[s : s + batch_size]),
+                                                      None if p is None else p[s : s + batch_size])
             u.append(unc[:, 2])
             m.append(markers)
             nv.append(nov)

@@ -68,6 +68,13 @@ RECIPES: dict[str, Recipe] = {
     "loop-A2": Recipe("data_loop", {"method": "A", "epochs": 30, "uncertainty": True, "augment": True,
                                     "net": {"channels": [16, 32, 64, 128, 160, 256], "hidden": 384},
                                     "loss": {"lam": 0.1}}),
+    # loop-A that also reads the measured chamber pressures (NetConfig.pressure_input): the
+    # blue section hides the tip at large bends, and what the chambers push tells how the
+    # hidden part bends. Fine-tuned from the shipped loop-A (its fusion layer starts by
+    # ignoring the pressures), 15 epochs at a third of the paper's rate.
+    "loop-AP": Recipe("data_loop", {"method": "A", "epochs": 15, "uncertainty": True, "augment": True,
+                                    "learning_rate": 0.001, "init_from": "loop-A",
+                                    "net": {"pressure_input": True}}),
     # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
     # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
     "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),
@@ -92,8 +99,9 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
     # SAC on the perceived observation (loop-A), nominal finger, the sac.yml entry (gamma 0.9,
     # 256 x 256), 60,000 steps. Trained with domain randomisation instead, SAC had not
     # learnt to reach in 30 min (benchmarks/results/agent_choices.png): see the README.
+    # Its perception is loop-A, the environments' default when it was trained.
     "sac-reach-perception": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
-                             "env_kwargs": {"randomize": False}, "n_timesteps": 60_000, "seed": 0,
+                             "env_kwargs": {"randomize": False, "perception_model": "loop-A"}, "n_timesteps": 60_000, "seed": 0,
                              "eval_freq": 5000, "eval_episodes": 20},
 }
 

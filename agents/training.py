@@ -163,6 +163,10 @@ def resolve_config(
         kwargs["obs_mode"] = obs_mode
     if kwargs.get("obs_mode", "perception") not in OBS_MODES:
         raise ValueError(f"obs_mode must be one of {list(OBS_MODES)}, got {kwargs['obs_mode']!r}")
+    if kwargs.get("obs_mode", "perception") == "perception":
+        # Recorded, so that the policy is evaluated, resumed and demonstrated on the
+        # perception it was trained on even after the environments' default changes.
+        kwargs.setdefault("perception_model", DEFAULT_PERCEPTION_MODEL)
     steps = int(n_timesteps if n_timesteps is not None else hp.get("n_timesteps", 100_000))
     envs = int(n_envs if n_envs is not None else hp.get("n_envs", 1))
     for name, value, low in (("n_timesteps", steps, 1), ("n_envs", envs, 1), ("eval_freq", eval_freq, 1),
@@ -470,6 +474,20 @@ def _wall_at(steps: int, rows: list[dict[str, float]], fallback: float) -> float
     last = rows[-1]
     rate = last["wall_s"] / max(last["timesteps"], 1.0)
     return last["wall_s"] + max(0.0, steps - last["timesteps"]) * rate
+
+
+# The environments' perception model before 0.12.0, when a run's metadata did not record it.
+LEGACY_PERCEPTION_MODEL = "loop-A"
+
+
+def trained_env_kwargs(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The env keywords a trained agent saw, less its randomisation: those of its metadata,
+    plus, for the perceived observation, the perception model (`LEGACY_PERCEPTION_MODEL`
+    for a run made before the metadata recorded it)."""
+    kw = {k: v for k, v in dict(meta.get("env_kwargs") or {}).items() if k != "randomize"}
+    if kw.get("obs_mode", "perception") == "perception":
+        kw.setdefault("perception_model", LEGACY_PERCEPTION_MODEL)
+    return kw
 
 
 def resolve_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:

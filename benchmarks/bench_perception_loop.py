@@ -1,6 +1,6 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-A] [--steps 300] [--repeats 5]
+    python benchmarks/bench_perception_loop.py [--model loop-AP] [--steps 300] [--repeats 5]
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
   CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
@@ -36,30 +36,33 @@ from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, Perceiver,
 from bench_env import env_steps_per_s  # noqa: E402  (benchmarks/ is the script's folder)
 
 
-def _frames(n: int, seed: int) -> np.ndarray:
+def _frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """CNN views of a random-step rollout and the measured pressures (kPa) with each."""
     env = gym.make("SoftFingerReach-v0", obs_mode="image")
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    out = []
+    out, pressure = [], []
     for _ in range(n):
-        obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
         out.append(obs["image"])
+        pressure.append(info["pressure_kpa"])
     env.close()
-    return np.stack(out)
+    return np.stack(out), np.array(pressure)
 
 
-def cnn_latency(model: str, frames: np.ndarray, backend: str) -> dict[str, float]:
-    """Both the CNN and the reference workload on one thread."""
+def cnn_latency(model: str, frames: tuple[np.ndarray, np.ndarray], backend: str) -> dict[str, float]:
+    """Both the CNN and the reference workload on one thread (`frames`: views, pressures)."""
     perceiver = Perceiver(model, num_threads=1, backend=backend)
+    frames, pressures = frames
     a = torch.randn(256, 256)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        perceiver(frames[:1])  # warm-up
+        perceiver(frames[:1], pressures[:1])  # warm-up
         t_cnn, t_ref = [], []
-        for f in frames:
+        for f, p in zip(frames, pressures):
             t0 = time.perf_counter()
-            perceiver(f[None])
+            perceiver(f[None], p[None])
             t1 = time.perf_counter()
             with torch.inference_mode():
                 for _ in range(10):
@@ -97,7 +100,7 @@ def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="loop-A")
+    ap.add_argument("--model", default="loop-AP")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)

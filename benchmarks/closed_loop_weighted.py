@@ -16,7 +16,7 @@ import argparse
 
 from agents.benchmark import DAMPING, ControllerSpec, run_benchmark
 
-PERCEIVED = {"obs_mode": "perception"}
+PERCEIVED = {"obs_mode": "perception", "perception_model": "loop-A"}  # what its results were measured on (0.9.0)
 
 
 def controllers() -> list[ControllerSpec]:

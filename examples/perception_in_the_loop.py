@@ -2,7 +2,7 @@
 
 The scripted closed loop (`agents.scripted.ClosedLoopController`: the calibrated map
 plus an integral on `obs["markers"]`) reaches held-out Reach targets once through the
-sensor (`obs_mode="perception"`, the loop-A CNN) and once on ground truth
+sensor (`obs_mode="perception"`, the loop-AP CNN by default) and once on ground truth
 (`obs_mode="state"`), under each condition; the gap is what the sensor costs. Also the
 sensor's own error along the episodes. Writes `perception_in_the_loop.json` to `--out`.
 
@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50, help="held-out Reach episodes per cell")
     parser.add_argument("--conditions", nargs="+", default=["nominal", "payload_20g", "dark", "randomized"],
                         choices=list(CONDITIONS))
-    parser.add_argument("--weights", default="loop-A", help="the perception model (default: %(default)s)")
+    parser.add_argument("--weights", default="loop-AP", help="the perception model (default: %(default)s)")
     args = parser.parse_args()
 
     out = Path(args.out)

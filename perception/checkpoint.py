@@ -64,7 +64,8 @@ def load_weights(path: str | os.PathLike[str]) -> tuple[BendingNet, dict[str, An
         net_cfg = meta["net_config"]
         net = BendingNet(NetConfig(in_channels=net_cfg["in_channels"], input_hw=tuple(net_cfg["input_hw"]),
                                    channels=tuple(net_cfg["channels"]), hidden=net_cfg["hidden"],
-                                   uncertainty=bool(net_cfg.get("uncertainty", False))))
+                                   uncertainty=bool(net_cfg.get("uncertainty", False)),
+                                   pressure_input=bool(net_cfg.get("pressure_input", False))))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{meta_path}: net_config {meta.get('net_config')!r} does not describe a BendingNet ({exc})") from exc
     try:
@@ -73,6 +74,14 @@ def load_weights(path: str | os.PathLike[str]) -> tuple[BendingNet, dict[str, An
         raise CheckpointError(f"{path} is not a plain state_dict that torch.load(weights_only=True) accepts: {exc}") from exc
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, expected a state_dict")
+    if net.fusion is not None:
+        from .model import PRESSURE_SCALE_KPA
+
+        spec = meta.get("pressure_input") or {}
+        if spec.get("chambers") != ["up", "down", "left", "right"] or spec.get("scale_kpa") != PRESSURE_SCALE_KPA:
+            raise CheckpointError(f"{meta_path}: the network reads chamber pressures, but its metadata says "
+                                  f"{meta.get('pressure_input')!r}; expected chambers ['up', 'down', 'left', 'right'] "
+                                  f"in units of {PRESSURE_SCALE_KPA} kPa")
     expected = net.state_dict()
     if set(state) != set(expected):
         raise CheckpointError(

@@ -5,6 +5,7 @@
     out = model.predict(frame)                          # one 640x480 RGB uint8 frame, or (N, 480, 640, 3)
     out.direction, out.probabilities, out.markers_mm, out.curve_mm, out.plausible
     out.uncertainty_mm                                  # predicted error per marker (models with the head)
+    BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[60, 0, 0, 0])  # also reads the chamber pressures
 
 Markers are in millimetres in the finger's base frame (x right, y down, z along the
 finger: the embedded camera's optical frame), relative to the fixed reference dot --
@@ -25,11 +26,11 @@ import torch
 from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
 from .directions import DIRECTIONS
-from .model import BendingNet
+from .model import N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
 from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "every-level-A")
+SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "loop-AP", "every-level-A")
 
 
 @dataclass(frozen=True)
@@ -145,19 +146,46 @@ class BendingPerception:
         """True when the model predicts its own error (trained with the uncertainty head)."""
         return self.net.uncertainty_head is not None
 
-    def forward(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Probabilities (N, 4) and markers (N, 3, 3) in mm from a preprocessed batch."""
-        probs, markers, _ = self.forward_all(x)
+    @property
+    def reads_pressure(self) -> bool:
+        """True when the model reads the measured chamber pressures beside the frame
+        (`loop-AP`): every forward and predict then needs them, in kPa."""
+        return self.net.fusion is not None
+
+    def pressure_input(self, pressure_kpa: Any, n: int) -> torch.Tensor | None:
+        """The network's pressure input for `n` frames from chamber pressures in kPa ((4,)
+        for one frame, (n, 4) for a batch; up, down, left, right): None for a model that
+        reads the frame alone (which refuses pressures rather than ignoring them)."""
+        if not self.reads_pressure:
+            if pressure_kpa is not None:
+                raise ValueError("this model reads the frame alone; pressure_kpa must be None (a model such as "
+                                 "'loop-AP' reads the chamber pressures)")
+            return None
+        if pressure_kpa is None:
+            raise ValueError(f"this model reads the measured chamber pressures beside the frame: pass pressure_kpa, "
+                             f"shape ({n}, {N_CHAMBERS}) or ({N_CHAMBERS},) for one frame, in kPa (up, down, left, right)")
+        p = np.asarray(pressure_kpa, dtype=np.float64)
+        if p.shape == (N_CHAMBERS,) and n == 1:
+            p = p[None]
+        if p.shape != (n, N_CHAMBERS) or not np.all(np.isfinite(p)):
+            raise ValueError(f"pressure_kpa must be finite chamber pressures in kPa of shape ({n}, {N_CHAMBERS}), "
+                             f"got {p.dtype} {p.shape}" + ("" if np.all(np.isfinite(p)) else " with non-finite values"))
+        return torch.from_numpy((p / PRESSURE_SCALE_KPA).astype(np.float32))
+
+    def forward(self, x: torch.Tensor, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Probabilities (N, 4) and markers (N, 3, 3) in mm from a preprocessed batch
+        (and, for a model that reads them, the chamber pressures (N, 4) in kPa)."""
+        probs, markers, _ = self.forward_all(x, pressure_kpa)
         return probs, markers
 
-    def forward_all(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def forward_all(self, x: torch.Tensor, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Probabilities (N, 4), markers (N, 3, 3) mm and each marker's uncertainty
         (N, 3) mm (NaN without an uncertainty head) from a preprocessed batch."""
-        probs, markers, unc, _ = self.forward_full(x)
+        probs, markers, unc, _ = self.forward_full(x, pressure_kpa)
         return probs, markers, unc
 
     @torch.inference_mode()
-    def forward_full(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def forward_full(self, x: torch.Tensor, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`forward_all` plus each frame's novelty (N,) (NaN without the head).
 
         The uncertainty is the head's predicted RMS error plus, where the novelty exceeds
@@ -167,7 +195,7 @@ class BendingPerception:
         unlike them, whose features lie outside the training features' distribution
         (`BendingNet.novelty`). On 99 % of training frames it is the head's alone.
         """
-        h = self.net.features(x)
+        h = self.net.features(x, self.pressure_input(pressure_kpa, len(x)))
         logits, markers, log_var = self.net.heads(h)
         n = len(markers)
         if log_var is None:
@@ -177,9 +205,12 @@ class BendingPerception:
             unc, nov = u.numpy().astype(np.float64) * self.marker_scale_mm, v.numpy().astype(np.float64)
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov
 
-    def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False) -> PerceptionOutput:
+    def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False,
+                pressure_kpa: Any = None) -> PerceptionOutput:
         """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3): 640x480 endoscope
-        frames or the 224x115 CNN view. Frames of another size are refused unless `resize`
+        frames or the 224x115 CNN view. A model that reads the chamber pressures
+        (`reads_pressure`, `loop-AP`) needs `pressure_kpa`, the measured pressures when
+        the frame was taken ((4,) or (N, 4), kPa); the others refuse it. Frames of another size are refused unless `resize`
         scales them to 640x480 first (on purpose: a camera of another size or aspect is
         not the one the model was trained on). `plausible` flags outputs that cannot be
         the finger's and frames the model cannot read (`plausible()`: a blank frame, or
@@ -199,7 +230,8 @@ class BendingPerception:
 
             full = self.preprocessor.crop.full_px
             arr = np.stack([cv2.resize(im, tuple(full), interpolation=cv2.INTER_AREA) for im in arr])
-        probs, markers, unc, nov = self.forward_full(self.preprocess(arr))
+        self.pressure_input(pressure_kpa, len(arr))  # refuse bad pressures before preprocessing the frames
+        probs, markers, unc, nov = self.forward_full(self.preprocess(arr), pressure_kpa)
         points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
         curve = bezier_curve(points, curve_points)
         names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]
@@ -220,14 +252,18 @@ class BendingPerception:
         h, w = (int(v) for v in self.metadata["input_hw"])
         names = ["direction_logits", "markers"] + (["log_squared_error", "novelty", "uncertainty"] if self.has_uncertainty else [])
         module: torch.nn.Module = _AllHeads(self.net) if self.has_uncertainty else self.net
+        # A model that reads the chamber pressures takes them as a second input, "pressure"
+        # (N, 4) in units of perception.model.PRESSURE_SCALE_KPA.
+        inputs = ["image"] + (["pressure"] if self.reads_pressure else [])
+        example = (torch.zeros(1, c, h, w),) + ((torch.zeros(1, N_CHAMBERS),) if self.reads_pressure else ())
         with warnings.catch_warnings():
             # The TorchScript exporter (it needs the onnx package, not onnxscript); its
             # deprecation notice is not for users.
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                module, (torch.zeros(1, c, h, w),), target, dynamo=False,
-                input_names=["image"], output_names=names,
-                dynamic_axes={"image": {0: "batch"}, **{n: {0: "batch"} for n in names}},
+                module, example, target, dynamo=False,
+                input_names=inputs, output_names=names,
+                dynamic_axes={**{n: {0: "batch"} for n in inputs}, **{n: {0: "batch"} for n in names}},
             )
         return Path(target) if isinstance(target, str) else target
 
@@ -239,8 +275,8 @@ class _AllHeads(torch.nn.Module):
         super().__init__()
         self.net = net
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        h = self.net.features(x)
+    def forward(self, x: torch.Tensor, pressure: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = self.net.features(x, pressure)
         logits, markers, log_var = self.net.heads(h)
         assert log_var is not None
         uncertainty, novelty = self.net.uncertainty(h, log_var)  # units of marker_scale_mm

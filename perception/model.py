@@ -15,6 +15,10 @@ from torch.nn import functional as F
 from .directions import DIRECTIONS
 
 N_MARKERS = 3
+N_CHAMBERS = 4
+# A pressure input is the measured chamber pressure in kPa divided by this (the
+# finger's maximum command, so that inputs lie in [0, 1]).
+PRESSURE_SCALE_KPA = 100.0
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,12 @@ class NetConfig:
     # is on a frame without changing what the marker head learns (Eq. 5 stays the loss
     # of the trunk and both paper heads). Off for the paper-scale models.
     uncertainty: bool = False
+    # Read the four measured chamber pressures (kPa / PRESSURE_SCALE_KPA, N x 4) beside the
+    # frame: the shared features pass through one more layer that also sees them. At large
+    # bends the blue section hides the tip from the base camera; what the chambers push
+    # tells the CNN how the hidden part bends. Off for the paper-scale models (the paper's
+    # CNN reads the frame alone).
+    pressure_input: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(self.channels))
@@ -44,7 +54,10 @@ class NetConfig:
 
 
 class BendingNet(nn.Module):
-    """(N, C, 115, 224) float in [0, 1] -> (direction logits (N, 4), markers (N, 3, 3) in units of l)."""
+    """(N, C, 115, 224) float in [0, 1] -> (direction logits (N, 4), markers (N, 3, 3) in units of l).
+
+    With `NetConfig.pressure_input`, every forward also takes the chamber pressures
+    (N, 4) in units of PRESSURE_SCALE_KPA."""
 
     def __init__(self, config: NetConfig | None = None) -> None:
         super().__init__()
@@ -59,6 +72,12 @@ class BendingNet(nn.Module):
         with torch.no_grad():
             n_flat = self.trunk(torch.zeros(1, cfg.in_channels, *cfg.input_hw)).numel()
         self.shared = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, cfg.hidden), nn.ReLU(inplace=True))
+        # Starts as the identity on the image features (they are >= 0 after the ReLU) with
+        # the pressures weighted 0, so a network fine-tuned from one without the input
+        # starts exactly where that one ended (`init_pressure_fusion`).
+        self.fusion = nn.Linear(cfg.hidden + N_CHAMBERS, cfg.hidden) if cfg.pressure_input else None
+        if self.fusion is not None:
+            self.init_pressure_fusion()
         self.direction_head = nn.Linear(cfg.hidden, len(DIRECTIONS))
         self.marker_head = nn.Linear(cfg.hidden, N_MARKERS * 3)
         self.uncertainty_head = nn.Linear(cfg.hidden, N_MARKERS) if cfg.uncertainty else None
@@ -75,18 +94,37 @@ class BendingNet(nn.Module):
             # the error of a guess that read nothing from the frame.
             self.register_buffer("marker_spread", torch.zeros(N_MARKERS))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits, markers, _ = self.forward_all(x)
+    @torch.no_grad()
+    def init_pressure_fusion(self) -> None:
+        """Set the fusion layer to pass the image features unchanged and ignore the pressures."""
+        if self.fusion is None:
+            raise ValueError("init_pressure_fusion needs a network with the pressure input (NetConfig(pressure_input=True))")
+        hidden = self.config.hidden
+        self.fusion.weight.zero_()
+        self.fusion.weight[:, :hidden].copy_(torch.eye(hidden))
+        self.fusion.bias.zero_()
+
+    def forward(self, x: torch.Tensor, pressure: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        logits, markers, _ = self.forward_all(x, pressure)
         return logits, markers
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """The shared features (N, hidden) that all heads read."""
-        return self.shared(self.trunk(x))
+    def features(self, x: torch.Tensor, pressure: torch.Tensor | None = None) -> torch.Tensor:
+        """The shared features (N, hidden) that all heads read. `pressure` (N, 4), in
+        units of PRESSURE_SCALE_KPA: required with the pressure input, refused without."""
+        h = self.shared(self.trunk(x))
+        if self.fusion is None:
+            if pressure is not None:
+                raise ValueError("this network reads the frame alone (no pressure input); pressure must be None")
+            return h
+        if pressure is None or tuple(pressure.shape) != (x.shape[0], N_CHAMBERS):
+            raise ValueError(f"this network reads the chamber pressures beside the frame: expected pressure of shape "
+                             f"({x.shape[0]}, {N_CHAMBERS}), got {None if pressure is None else tuple(pressure.shape)}")
+        return F.relu(self.fusion(torch.cat([h, pressure.to(h.dtype)], dim=1)))
 
-    def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def forward_all(self, x: torch.Tensor, pressure: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Direction logits, markers and, with the uncertainty head, the predicted log
         squared error of each marker (N, 3) in units of l^2 (None without the head)."""
-        return self.heads(self.features(x))
+        return self.heads(self.features(x, pressure))
 
     def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """`forward_all` from the shared features `h`."""

@@ -84,17 +84,23 @@ class OnnxCNN:
         self.session = ort.InferenceSession(buf.getvalue(), options, providers=["CPUExecutionProvider"])
         self.num_threads = int(num_threads)
         self.has_uncertainty = perception.has_uncertainty
+        self._pressure_input = perception.pressure_input  # the model's check and scaling of pressures
         self.marker_scale_mm = perception.marker_scale_mm
         self.input_shape = (int(perception.metadata["input_channels"]), *(int(v) for v in perception.metadata["input_hw"]))
 
-    def __call__(self, x: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, x: Any, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Probabilities (N, 4) float32, markers (N, 3, 3) mm float32, each marker's
         uncertainty (N, 3) mm and the novelty (N,) float64 (NaN without the uncertainty
-        head) of a preprocessed batch (N, C, H, W) float32: `forward_full`'s outputs."""
+        head) of a preprocessed batch (N, C, H, W) float32 (and, for a model that reads
+        them, the chamber pressures (N, 4) in kPa): `forward_full`'s outputs."""
         arr = np.ascontiguousarray(x.numpy() if hasattr(x, "numpy") else x, dtype=np.float32)
         if arr.ndim != 4 or tuple(arr.shape[1:]) != self.input_shape:
             raise ValueError(f"expected a preprocessed batch (N, {', '.join(map(str, self.input_shape))}), got {arr.shape}")
-        outs = self.session.run(None, {"image": arr})
+        feeds = {"image": arr}
+        pressure = self._pressure_input(pressure_kpa, len(arr))
+        if pressure is not None:
+            feeds["pressure"] = pressure.numpy()
+        outs = self.session.run(None, feeds)
         probs, markers = softmax(outs[0]), outs[1] * np.float32(self.marker_scale_mm)
         n = len(markers)
         if not self.has_uncertainty:

@@ -17,7 +17,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ from .checkpoint import save_weights
 from .dataset import Dataset, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS
-from .model import BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
+from .model import PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
 
@@ -140,6 +140,16 @@ _MIRROR_H = np.array([0, 1, 3, 2, -1])
 _MIRROR_V = np.array([1, 0, 2, 3, -1])
 
 
+def mirror_pressure(pressure: np.ndarray, flip_h: np.ndarray, flip_v: np.ndarray) -> np.ndarray:
+    """Chamber pressures (N, 4: up, down, left, right) of the mirrored fingers of
+    `mirror_batch`: left and right swapped where `flip_h`, up and down where `flip_v`. A copy."""
+    p = np.array(pressure, copy=True)
+    flip_h, flip_v = np.asarray(flip_h, bool), np.asarray(flip_v, bool)
+    p[flip_h] = p[flip_h][:, [0, 1, 3, 2]]
+    p[flip_v] = p[flip_v][:, [1, 0, 2, 3]]
+    return p
+
+
 def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, flip_h: np.ndarray,
                  flip_v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mirror the frames where `flip_h` (left-right: image columns reversed, marker x negated,
@@ -165,12 +175,18 @@ def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
     return torch.from_numpy(method.to_input(batch))
 
 
-def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: Method, weights: LossWeights) -> dict[str, float]:
+def _pressure(p: np.ndarray | None, s: slice | np.ndarray) -> torch.Tensor | None:
+    """Rows `s` of the pressure inputs (None for a network without the input)."""
+    return None if p is None else torch.from_numpy(np.ascontiguousarray(p[s], dtype=np.float32))
+
+
+def _metrics(net: BendingNet, x: np.ndarray, directions: np.ndarray, markers_mm: np.ndarray, method: Method, weights: LossWeights,
+             pressure: np.ndarray | None = None) -> dict[str, float]:
     net.eval()
     logits_all, markers_all, log_var_all = [], [], []
     with torch.inference_mode():
         for s in range(0, len(x), 128):
-            lg, mk, lv = net.forward_all(to_tensor(x[s : s + 128], method))
+            lg, mk, lv = net.forward_all(to_tensor(x[s : s + 128], method), _pressure(pressure, slice(s, s + 128)))
             logits_all.append(lg)
             markers_all.append(mk)
             if lv is not None:
@@ -284,6 +300,14 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
     x = preprocess_all(ds, method, progress=progress)
     y_dir = ds.direction_index
     y_mk = markers / MARKER_SCALE_MM
+    # The pressure input (NetConfig.pressure_input): measured chamber pressures / PRESSURE_SCALE_KPA.
+    y_p = None
+    if cfg.net.pressure_input:
+        bad = ~np.all(np.isfinite(ds.pressure_kpa[np.concatenate([train_idx, val_idx])]), axis=1)
+        if bad.any():
+            raise ValueError(f"{ds.root}: the network reads chamber pressures, but {int(bad.sum())} samples have none "
+                             f"(NaN in the pressure columns); collect a dataset with pressures")
+        y_p = (ds.pressure_kpa / PRESSURE_SCALE_KPA).astype(np.float32)
 
     augment = Augmentation() if cfg.augment else None
     net = BendingNet(cfg.net)
@@ -335,12 +359,15 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         for s in range(0, len(order), cfg.batch_size):
             b = order[s : s + cfg.batch_size]
             xc, mk, dr = x[b], y_mk[b], y_dir[b]
+            pb = None if y_p is None else y_p[b]
             if cfg.mirror:
-                xc, mk, dr = mirror_batch(xc, mk, dr, rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5)
+                fh, fv = rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5
+                xc, mk, dr = mirror_batch(xc, mk, dr, fh, fv)
+                pb = None if pb is None else mirror_pressure(pb, fh, fv)
             xb = method.to_input(xc)
             if augment is not None:
                 xb = augment(xb, rng)
-            logits, pred, log_var = net.forward_all(torch.from_numpy(xb))
+            logits, pred, log_var = net.forward_all(torch.from_numpy(xb), None if pb is None else torch.from_numpy(pb))
             target = torch.from_numpy(mk).float()
             loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), target, cfg.loss)
             if log_var is not None:  # its gradient reaches the uncertainty head only
@@ -361,7 +388,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
                 sums[k] = sums.get(k, 0.0) + v * len(b)
         row: dict[str, float] = {"epoch": epoch + 1, "lr": sched.get_last_lr()[0]}
         row.update({k: v / len(order) for k, v in sums.items()})
-        row.update(_metrics(net, x[val_idx], y_dir[val_idx], ds.markers_gt_mm[val_idx], method, cfg.loss))
+        row.update(_metrics(net, x[val_idx], y_dir[val_idx], ds.markers_gt_mm[val_idx], method, cfg.loss,
+                            None if y_p is None else y_p[val_idx]))
         log_rows.append(row)
         _save_state(
             last,
@@ -384,7 +412,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         bar.close()
     novelty = {}
     if net.uncertainty_head is not None:
-        novelty = _fit_novelty(net, x[train_idx], y_mk[train_idx], x[val_idx], method)
+        novelty = _fit_novelty(net, x[train_idx], y_mk[train_idx], x[val_idx], method,
+                               None if y_p is None else y_p[train_idx], None if y_p is None else y_p[val_idx])
     _plot(log_rows, out / "loss_curves.png")
     final = log_rows[-1]
     metadata = {
@@ -395,6 +424,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "crop_px": list(method.crop.crop_px),
         "normalisation": method.normalisation,
         "marker_scale_mm": MARKER_SCALE_MM,
+        **({"pressure_input": {"chambers": ["up", "down", "left", "right"], "scale_kpa": PRESSURE_SCALE_KPA,
+                               "measured": True}} if cfg.net.pressure_input else {}),
         "marker_arclengths_mm": [40.0, 70.0, 100.0],
         "class_names": list(DIRECTIONS),
         "frame": "base frame: x right, y down, z along the finger (embedded camera's optical frame), mm",
@@ -421,6 +452,14 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
     path = resolve_weights(str(cfg.init_from))
     net, meta = load_weights(path)
     adaptive = bool(meta.get("adaptive_colour", False))
+    if cfg.net.pressure_input and not net.config.pressure_input:
+        # A frame-only network fine-tuned into one that also reads the pressures: its
+        # weights, and a fusion layer that starts by ignoring them (BendingNet.init_pressure_fusion).
+        fused = BendingNet(replace(net.config, pressure_input=True))
+        missing, unexpected = fused.load_state_dict(net.state_dict(), strict=False)
+        if unexpected or any(not k.startswith("fusion.") for k in missing):
+            raise ValueError(f"init_from {cfg.init_from!r}: cannot add the pressure input (missing {missing}, unexpected {unexpected})")
+        net = fused
     if meta.get("method") != cfg.method or net.config.as_dict() != cfg.net.as_dict() or adaptive != cfg.adaptive_colour:
         raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()} "
                          f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "
@@ -428,19 +467,20 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
     return net, hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _features(net: BendingNet, x: np.ndarray, method: Method) -> torch.Tensor:
+def _features(net: BendingNet, x: np.ndarray, method: Method, pressure: np.ndarray | None = None) -> torch.Tensor:
     net.eval()
     with torch.inference_mode():
-        return torch.cat([net.features(to_tensor(x[s : s + 256], method)) for s in range(0, len(x), 256)])
+        return torch.cat([net.features(to_tensor(x[s : s + 256], method), _pressure(pressure, slice(s, s + 256)))
+                          for s in range(0, len(x), 256)])
 
 
 def _fit_novelty(net: BendingNet, x_train: np.ndarray, markers_train: np.ndarray, x_val: np.ndarray,
-                 method: Method) -> dict[str, float]:
+                 method: Method, p_train: np.ndarray | None = None, p_val: np.ndarray | None = None) -> dict[str, float]:
     """Fit the novelty model on the training frames' features and markers (units of l);
     how it reads the validation frames."""
-    net.fit_novelty(_features(net, x_train, method), torch.from_numpy(np.asarray(markers_train)))
+    net.fit_novelty(_features(net, x_train, method, p_train), torch.from_numpy(np.asarray(markers_train)))
     with torch.inference_mode():
-        val = net.novelty(_features(net, x_val, method)).numpy()
+        val = net.novelty(_features(net, x_val, method, p_val)).numpy()
     return {"fitted_on_train_samples": int(len(x_train)), "val_median": float(np.median(val)),
             "val_fraction_above_1": float((val > 1).mean())}
 

@@ -70,9 +70,9 @@ def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_e
     sizes = []
     forward = Perceiver.__call__
 
-    def counting(self, images):
+    def counting(self, images, pressure_kpa=None):
         sizes.append(len(images))
-        return forward(self, images)
+        return forward(self, images, pressure_kpa)
 
     monkeypatch.setattr(Perceiver, "__call__", counting)
     assert venv.single_observation_space == gym.make("SoftFingerTrack-v0", obs_mode="perception").observation_space
@@ -130,7 +130,7 @@ def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_
         assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     assert steps == 91 and trunc
     last = infos[0]["terminal_observation"]
-    assert set(last) == {"target", "pressure", "markers", "direction_probs", "uncertainty"}  # loop-A, the default
+    assert set(last) == {"target", "pressure", "markers", "direction_probs", "uncertainty"}  # loop-AP, the default, has the uncertainty head
     np.testing.assert_allclose(last["markers"], s_obs["markers"], atol=1e-5)
     assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     venv.close()

@@ -89,8 +89,9 @@ def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(lev
 
 # Mean marker error bounds (mm) of the loop models on 244 frames of randomised environment
 # rollouts (2 episodes of each rollout policy, seed 30000, every 4th step). Measured:
-# loop-A 1.14 mm, loop-A2 1.04 mm; bounds about 25 % above, as for the paper models.
-LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30}
+# loop-A 1.14 mm, loop-A2 1.04 mm, loop-AP 0.79 mm; bounds about 25 % above, as for the
+# paper models (loop-AP's is below loop-A's measured 1.14: it must stay the better one).
+LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00}
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,9 @@ from perception.runtime import BACKENDS, check_num_threads
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
-DEFAULT_PERCEPTION_MODEL = "loop-A"
+# loop-A that also reads the measured chamber pressures: on the environments' rollouts
+# 0.93 / 0.95 mm mean (nominal / randomised) against loop-A's 1.19 / 1.20 (README).
+DEFAULT_PERCEPTION_MODEL = "loop-AP"
 # Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
@@ -96,8 +98,9 @@ def check_perception_settings(num_threads: Any, backend: Any) -> None:
 
 
 class Perceiver:
-    """The trained CNN as an observation: `model` is a shipped name ("loop-A",
-    "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
+    """The trained CNN as an observation: `model` is a shipped name ("loop-AP", the
+    default, which also reads the measured chamber pressures; "loop-A", "default-A",
+    "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX
     Runtime, torch's own setting with torch); `backend`
     runs it on "onnxruntime" (the default: the same network and weights, exported in
@@ -116,6 +119,11 @@ class Perceiver:
         meta = self.model.metadata
         self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
         self.has_uncertainty = bool(self.model.has_uncertainty)
+        self.reads_pressure = bool(self.model.reads_pressure)
+        # The envs' maximum pressure (kPa), which the observation's `pressure` is a fraction
+        # of: `perceive_batch` turns it back into kPa for a model that reads pressures. The
+        # vector wrappers set it from their sub-envs.
+        self.max_kpa: float | None = None
 
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
@@ -126,23 +134,28 @@ class Perceiver:
         """The `BendingPerception` (loaded once per process)."""
         return _load(self.path)
 
-    def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, images: np.ndarray, pressure_kpa: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Markers (N, 3, 3) mm, direction probabilities (N, 4), each marker's predicted
         RMS error (N, 3) mm (NaN for a model without an uncertainty head) and whether the
         output is plausible (N,) bool (`perception.inference.plausible`: the markers fit
         the finger, the frame is not blank and, for a model with the head, not unlike its
         training frames) of a batch of CNN views (N, 115, 224, 3) uint8 (or full 640x480
-        frames)."""
+        frames). `pressure_kpa`: the measured chamber pressures (N, 4) when the frames
+        were rendered, kPa; a model that reads them (`reads_pressure`, `loop-AP`) needs
+        them, the others do not look at them."""
         from perception.inference import plausible
 
         m = self.model
         images = np.asarray(images)
         x = m.preprocess(images)
+        p = pressure_kpa if self.reads_pressure else None
+        if self.reads_pressure and p is None:
+            raise ValueError(f"perception model {self.path} reads the chamber pressures beside the frames: pass pressure_kpa")
         if self.backend == "onnxruntime":
-            probs, markers, unc, nov = _onnx(self.path, self.num_threads)(x)
+            probs, markers, unc, nov = _onnx(self.path, self.num_threads)(x, p)
         else:
             with _torch_threads(self.num_threads):
-                probs, markers, unc, nov = m.forward_full(x)
+                probs, markers, unc, nov = m.forward_full(x, p)
         return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images)
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
@@ -161,7 +174,12 @@ class Perceiver:
     def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm,
         probabilities (N, 4), predicted errors (N, 3) mm, plausible (N,))."""
-        markers, probs, unc, ok = self(obs["image"])
+        pressure = None
+        if self.reads_pressure:
+            if self.max_kpa is None:
+                raise RuntimeError("Perceiver.max_kpa is unset: the wrapper must say what the observation's pressure is a fraction of")
+            pressure = np.asarray(obs["pressure"], dtype=np.float64) * self.max_kpa
+        markers, probs, unc, ok = self(obs["image"], pressure)
         out = {k: v for k, v in obs.items() if k != "image"}
         out.update(self.observation(markers, probs, unc))
         return out, markers, probs, unc, ok
@@ -203,6 +221,15 @@ class Perceiver:
         return out
 
 
+def sub_env_max_kpa(values: Any, who: str) -> float:
+    """The one maximum pressure (kPa) of a vector env's sub-envs (`get_attr("max_kpa")`)."""
+    vals = {float(v) for v in values}
+    if len(vals) != 1:
+        raise ValueError(f"{who}: the sub-envs' maximum pressures differ ({sorted(vals)} kPa); one perception model "
+                         f"reading pressures needs one scale")
+    return vals.pop()
+
+
 class PerceivedVectorEnv(VectorWrapper):
     """A Gymnasium vector env of softfinger sub-envs in `obs_mode="image"`, observed
     through the CNN: one batched forward per step for all sub-envs, in this process.
@@ -222,6 +249,8 @@ class PerceivedVectorEnv(VectorWrapper):
             )
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
+        if self.perceiver.reads_pressure:
+            self.perceiver.max_kpa = sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -295,4 +324,4 @@ def make_perceived_vec(
     return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
 
 
-__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces"]
+__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]

@@ -341,13 +341,6 @@ def _encode_gif(path: Path, frames: list[np.ndarray], fps: int) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _trained_perception(meta: dict[str, Any]) -> str:
-    """The perception model a trained policy saw (`agents.training.trained_env_kwargs`)."""
-    from .training import LEGACY_PERCEPTION_MODEL
-
-    return str(dict(meta.get("env_kwargs") or {}).get("perception_model", LEGACY_PERCEPTION_MODEL))
-
-
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
@@ -355,9 +348,11 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     if cfg.weights is None:  # the env's default model, or the one a trained policy was trained on
         from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
 
+        from .training import resolve_agent, trained_env_kwargs
+
         weights = DEFAULT_PERCEPTION_MODEL
-        if cfg.controller not in SCRIPTED:
-            weights = _trained_perception(make_controller(cfg.controller)[0].softfinger)
+        if cfg.controller not in SCRIPTED:  # its metadata, without loading the policy
+            weights = trained_env_kwargs(resolve_agent(cfg.controller)[1]).get("perception_model", weights)
         cfg = dataclasses.replace(cfg, weights=weights)
     out = Path(out)
     done = out / "summary.json"
@@ -381,7 +376,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         if trained.get("obs_mode", "perception") != "perception":
             raise ValueError(f"{cfg.controller} was trained on obs_mode={trained['obs_mode']!r}; the demo runs "
                              "the sensor in the loop (obs_mode='perception')")
-        model_of = _trained_perception(meta)
+        model_of = trained["perception_model"]  # trained_env_kwargs names it for the perceived observation
         if cfg.weights != model_of and resolve_weights(cfg.weights) != resolve_weights(model_of):
             raise ValueError(f"{cfg.controller} was trained on the perception model {model_of!r}, not {cfg.weights!r}; "
                              f"use --weights {model_of}")

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from perception.inference import BendingPerception, plausible
-from perception.train import rank_correlation
+from perception.train import mirror_pressure, rank_correlation
 from perception.dataset import row_markers
 from perception.directions import DIRECTIONS
 from softfinger_env.datagen.collect import CollectConfig, simulate
@@ -357,7 +357,9 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
     for name, imgs in variants.items():
         u, m, nv = [], [], []
         for s in range(0, len(imgs), batch_size):
-            p = None if pressure is None else (pressure[:, [1, 0, 2, 3]] if name == "control_flipped_vertically" else pressure)
+            p = pressure
+            if p is not None and name == "control_flipped_vertically":  # an up-bend seen as a down-bend
+                p = mirror_pressure(p, np.zeros(len(p), bool), np.ones(len(p), bool))
             _, markers, unc, nov = model.forward_full(model.preprocess(imgs[s : s + batch_size]),
                                                       None if p is None else p[s : s + batch_size])
             u.append(unc[:, 2])

@@ -50,10 +50,9 @@ def _frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(out), np.array(pressure)
 
 
-def cnn_latency(model: str, frames: tuple[np.ndarray, np.ndarray], backend: str) -> dict[str, float]:
-    """Both the CNN and the reference workload on one thread (`frames`: views, pressures)."""
+def cnn_latency(model: str, frames: np.ndarray, pressures: np.ndarray, backend: str) -> dict[str, float]:
+    """Both the CNN and the reference workload on one thread (`pressures`: kPa, one row per frame)."""
     perceiver = Perceiver(model, num_threads=1, backend=backend)
-    frames, pressures = frames
     a = torch.randn(256, 256)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -106,13 +105,13 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=8)
     args = ap.parse_args()
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    frames = _frames(200, seed=0)
+    frames, pressures = _frames(200, seed=0)
 
     # One pinned core for the single-env figures, as an RL loop of one env would use.
     if cores:
         os.sched_setaffinity(0, {cores[0]})
-    latency = cnn_latency(args.model, frames, DEFAULT_PERCEPTION_BACKEND)
-    latency_torch = cnn_latency(args.model, frames, "torch")
+    latency = cnn_latency(args.model, frames, pressures, DEFAULT_PERCEPTION_BACKEND)
+    latency_torch = cnn_latency(args.model, frames, pressures, "torch")
     single: dict[str, list[float]] = {"image": [], "perception": [], "perception_torch": []}
     for r in range(args.repeats):
         single["image"].append(single_env_rate("image", args.model, args.steps, seed=r))

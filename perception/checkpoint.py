@@ -75,12 +75,12 @@ def load_weights(path: str | os.PathLike[str]) -> tuple[BendingNet, dict[str, An
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, expected a state_dict")
     if net.fusion is not None:
-        from .model import PRESSURE_SCALE_KPA
+        from .model import CHAMBERS, PRESSURE_SCALE_KPA
 
         spec = meta.get("pressure_input") or {}
-        if spec.get("chambers") != ["up", "down", "left", "right"] or spec.get("scale_kpa") != PRESSURE_SCALE_KPA:
+        if spec.get("chambers") != list(CHAMBERS) or spec.get("scale_kpa") != PRESSURE_SCALE_KPA:
             raise CheckpointError(f"{meta_path}: the network reads chamber pressures, but its metadata says "
-                                  f"{meta.get('pressure_input')!r}; expected chambers ['up', 'down', 'left', 'right'] "
+                                  f"{meta.get('pressure_input')!r}; expected chambers {list(CHAMBERS)} "
                                   f"in units of {PRESSURE_SCALE_KPA} kPa")
     expected = net.state_dict()
     if set(state) != set(expected):

@@ -15,7 +15,9 @@ from torch.nn import functional as F
 from .directions import DIRECTIONS
 
 N_MARKERS = 3
-N_CHAMBERS = 4
+# The chambers in the pressure input's order: each is named after the direction it bends.
+CHAMBERS = DIRECTIONS
+N_CHAMBERS = len(CHAMBERS)
 # A pressure input is the measured chamber pressure in kPa divided by this (the
 # finger's maximum command, so that inputs lie in [0, 1]).
 PRESSURE_SCALE_KPA = 100.0

@@ -28,7 +28,7 @@ from .checkpoint import save_weights
 from .dataset import Dataset, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS
-from .model import PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
+from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
 
@@ -145,8 +145,10 @@ def mirror_pressure(pressure: np.ndarray, flip_h: np.ndarray, flip_v: np.ndarray
     `mirror_batch`: left and right swapped where `flip_h`, up and down where `flip_v`. A copy."""
     p = np.array(pressure, copy=True)
     flip_h, flip_v = np.asarray(flip_h, bool), np.asarray(flip_v, bool)
-    p[flip_h] = p[flip_h][:, [0, 1, 3, 2]]
-    p[flip_v] = p[flip_v][:, [1, 0, 2, 3]]
+    # The chambers are in the directions' order (perception.model.CHAMBERS), so a mirror
+    # permutes them as it permutes the direction classes.
+    p[flip_h] = p[flip_h][:, _MIRROR_H[:4]]
+    p[flip_v] = p[flip_v][:, _MIRROR_V[:4]]
     return p
 
 
@@ -424,7 +426,7 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "crop_px": list(method.crop.crop_px),
         "normalisation": method.normalisation,
         "marker_scale_mm": MARKER_SCALE_MM,
-        **({"pressure_input": {"chambers": ["up", "down", "left", "right"], "scale_kpa": PRESSURE_SCALE_KPA,
+        **({"pressure_input": {"chambers": list(CHAMBERS), "scale_kpa": PRESSURE_SCALE_KPA,
                                "measured": True}} if cfg.net.pressure_input else {}),
         "marker_arclengths_mm": [40.0, 70.0, 100.0],
         "class_names": list(DIRECTIONS),

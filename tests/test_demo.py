@@ -177,3 +177,16 @@ def test_a_policy_runs_in_the_env_it_was_trained_for_and_other_weights_are_refus
                  progress=False)
     with pytest.raises(ValueError, match="repeat"):
         DemoConfig(segments=("circle", "circle"))
+
+
+def test_without_weights_a_policy_runs_on_the_model_it_was_trained_on_and_a_scripted_loop_on_the_default(tmp_path):
+    import json
+
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+    sac = run_demo(tmp_path / "s", DemoConfig(controller="sac-reach-perception", seconds=0.1, segments=("circle",),
+                                              gif_seconds=0), progress=False)
+    assert json.loads(sac.files["summary_json"].read_text())["perception"] == "loop-A" != DEFAULT_PERCEPTION_MODEL
+    # Run again, it is complete: the resolved weights are the config it compares with.
+    assert run_demo(tmp_path / "s", DemoConfig(controller="sac-reach-perception", seconds=0.1, segments=("circle",),
+                                               gif_seconds=0), progress=False).summary == sac.summary

@@ -148,9 +148,7 @@ class Perceiver:
         m = self.model
         images = np.asarray(images)
         x = m.preprocess(images)
-        p = pressure_kpa if self.reads_pressure else None
-        if self.reads_pressure and p is None:
-            raise ValueError(f"perception model {self.path} reads the chamber pressures beside the frames: pass pressure_kpa")
+        p = pressure_kpa if self.reads_pressure else None  # the model refuses a missing one, naming the shape
         if self.backend == "onnxruntime":
             probs, markers, unc, nov = _onnx(self.path, self.num_threads)(x, p)
         else:

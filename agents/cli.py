@@ -90,7 +90,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
                       augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net, loss=loss)
-    print(f"weights: {train(args.data, args.out, cfg)}")
+    print(f"weights: {train(args.data if len(args.data) > 1 else args.data[0], args.out, cfg)}")
     return 0
 
 
@@ -430,7 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_collect)
 
     p = _command(sub, "train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                   help="a dataset folder, or several trained on as one (each keeps its own train/test split)")
     _out(p, "run folder: log.csv, loss_curves.png, last.pt, model.pt + model.json (the same --out resumes)")
     p.add_argument("--method", choices=["A", "B"], default="B")
     p.add_argument("--labels", choices=["label_images", "ground_truth"], default="label_images",

@@ -17,9 +17,10 @@ from typing import Any, Callable, Sequence
 
 @dataclass(frozen=True)
 class Recipe:
-    """A shipped model: the dataset folder (under `--out`) it is trained on, and how."""
+    """A shipped model: the dataset folder (under `--out`) it is trained on, or several
+    trained on as one (perception.dataset.concat_datasets), and how."""
 
-    dataset: str
+    dataset: str | tuple[str, ...]
     # Keyword arguments of perception.train.TrainConfig; "net" and "loss" as dicts of
     # NetConfig's and LossWeights' keywords (plain data: the command line's start loads no torch).
     train: dict[str, Any]
@@ -35,6 +36,11 @@ class Recipe:
         if "loss" in kw:
             kw["loss"] = LossWeights(**kw["loss"])
         return TrainConfig(**kw)
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        """The dataset folders, in the order they are trained on."""
+        return (self.dataset,) if isinstance(self.dataset, str) else tuple(self.dataset)
 
 
 # Datasets by folder name: keyword arguments of softfinger_env.datagen.collect.CollectConfig.
@@ -122,10 +128,12 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
     runs: dict[str, Path] = {}
     for name in names:
         recipe = RECIPES[name]
-        if recipe.dataset not in data:
-            collect_cfg, finger = dataset_configs(recipe.dataset)
-            data[recipe.dataset] = collect(root / recipe.dataset, collect_cfg, finger)  # type: ignore[arg-type]
-        model = train(data[recipe.dataset], root / name, recipe.train_config())
+        for ds_name in recipe.datasets:
+            if ds_name not in data:
+                collect_cfg, finger = dataset_configs(ds_name)
+                data[ds_name] = collect(root / ds_name, collect_cfg, finger)  # type: ignore[arg-type]
+        parts = [data[d] for d in recipe.datasets]
+        model = train(parts if len(parts) > 1 else parts[0], root / name, recipe.train_config())
         runs[name] = model.parent
         say(f"{name}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
     return runs

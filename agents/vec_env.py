@@ -32,7 +32,7 @@ class VecPerceived(VecEnvWrapper):
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
         if self.perceiver.reads_pressure:
-            self.perceiver.max_kpa = sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
+            self.perceiver.set_max_kpa(sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived"), "VecPerceived")
 
     def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self.perceiver.perceive_batch(obs)

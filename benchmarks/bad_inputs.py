@@ -50,7 +50,7 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
     from perception.inference import BendingPerception
     from perception.checkpoint import load_weights
     from perception.inference import resolve_weights
-    from softfinger_env import FingerSim, Push
+    from softfinger_env import FingerConfig, FingerSim, Push
     from softfinger_env.datagen.collect import CollectConfig, collect
     from softfinger_env.envs.perceived import make_perceived_vec
 
@@ -215,6 +215,10 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: BendingPerception.load("loop-AP").predict(frame)),
         ("`loop-AP` given a NaN pressure",
          lambda: BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[60.0, np.nan, 0.0, 0.0])),
+        ("`loop-AP` given 150 kPa, beyond the 0-100 kPa it was trained on",
+         lambda: BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[150.0, 0.0, 0.0, 0.0])),
+        ("`loop-AP` on a finger of 120 kPa maximum pressure",
+         lambda: gym.make("SoftFingerReach-v0", finger_config=FingerConfig().replace(chambers={"max_pressure_kpa": 120.0}))),
         ("`loop-A` (the frame alone) given pressures",
          lambda: model.predict(frame, pressure_kpa=[60.0, 0.0, 0.0, 0.0])),
         ("a checkpoint with one NaN weight", nan_weights),

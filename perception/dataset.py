@@ -226,3 +226,36 @@ def load_dataset(root: str | os.PathLike[str]) -> Dataset:
         pressure_kpa=floats(PRESSURE_COLUMNS).reshape(n, 4),
         lighting=np.array([r["lighting"] for r in rows]),
     )
+
+
+def concat_datasets(parts: Sequence[Dataset]) -> Dataset:
+    """Several complete datasets as one, in the given order: each keeps its own train/test
+    split; sequence numbers are offset so that no two parts share one. The combination's
+    sha256 is that of its parts' sha256s, one per line, so a training run on it resumes
+    only on the same parts in the same order; `info["parts"]` names each part."""
+    parts = list(parts)
+    if not parts:
+        raise ValueError("concat_datasets needs at least one dataset, got none")
+    if len(parts) == 1:
+        return parts[0]
+    offsets = np.cumsum([0] + [int(p.sequence.max()) + 1 if len(p) else 0 for p in parts[:-1]])
+    info = {
+        "format": FORMAT,
+        "version": VERSION,
+        "n_samples": sum(len(p) for p in parts),
+        "sha256": hashlib.sha256("\n".join(p.sha256 for p in parts).encode()).hexdigest(),
+        "collect_config": [p.info.get("collect_config") for p in parts],
+        "parts": [{"root": str(p.root), "sha256": p.sha256, "n_samples": len(p)} for p in parts],
+    }
+    return Dataset(
+        root=Path(" + ".join(str(p.root) for p in parts)),
+        info=info,
+        image_paths=[path for p in parts for path in p.image_paths],
+        split=np.concatenate([p.split for p in parts]),
+        sequence=np.concatenate([p.sequence + off for p, off in zip(parts, offsets)]),
+        direction_index=np.concatenate([p.direction_index for p in parts]),
+        markers_gt_mm=np.concatenate([p.markers_gt_mm for p in parts]),
+        markers_label_mm=np.concatenate([p.markers_label_mm for p in parts]),
+        pressure_kpa=np.concatenate([p.pressure_kpa for p in parts]),
+        lighting=np.concatenate([p.lighting for p in parts]),
+    )

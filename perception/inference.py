@@ -26,7 +26,11 @@ import torch
 from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
 from .directions import DIRECTIONS
-from .model import N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
+from .model import CHAMBERS, N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
+
+# How far beyond its training pressures a model that reads them accepts a pressure, as a
+# share of that range (2 %: 2 kPa for 0-100 kPa): a sensor's rounding, not a regime change.
+PRESSURE_SLACK = 0.02
 from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -152,6 +156,17 @@ class BendingPerception:
         (`loop-AP`): every forward and predict then needs them, in kPa."""
         return self.net.fusion is not None
 
+    @property
+    def pressure_range_kpa(self) -> tuple[float, float] | None:
+        """The chamber pressures (kPa) a model that reads them was trained on (its
+        metadata's `pressure_input.range_kpa`, else 0 to its scale, the recipes' 0-100 kPa);
+        None for a frame-only model. `pressure_input` refuses pressures outside it."""
+        if not self.reads_pressure:
+            return None
+        info = self.metadata.get("pressure_input", {})
+        lo, hi = info.get("range_kpa", (0.0, info.get("scale_kpa", PRESSURE_SCALE_KPA)))
+        return float(lo), float(hi)
+
     def pressure_input(self, pressure_kpa: Any, n: int) -> torch.Tensor | None:
         """The network's pressure input for `n` frames from chamber pressures in kPa ((4,)
         for one frame, (n, 4) for a batch; up, down, left, right): None for a model that
@@ -170,6 +185,14 @@ class BendingPerception:
         if p.shape != (n, N_CHAMBERS) or not np.all(np.isfinite(p)):
             raise ValueError(f"pressure_kpa must be finite chamber pressures in kPa of shape ({n}, {N_CHAMBERS}), "
                              f"got {p.dtype} {p.shape}" + ("" if np.all(np.isfinite(p)) else " with non-finite values"))
+        lo, hi = self.pressure_range_kpa  # type: ignore[misc]
+        slack = PRESSURE_SLACK * (hi - lo)
+        outside = (p < lo - slack) | (p > hi + slack)
+        if outside.any():
+            i, j = np.argwhere(outside)[0]
+            raise ValueError(f"pressure_kpa holds {p[i, j]:g} kPa ({CHAMBERS[j]} chamber, frame {i}), outside the "
+                             f"{lo:g}-{hi:g} kPa this model was trained on: its markers would be an extrapolation. "
+                             f"Pass gauge pressures in kPa (an env's obs['pressure'] is a fraction of its max_kpa)")
         return torch.from_numpy((p / PRESSURE_SCALE_KPA).astype(np.float32))
 
     def forward(self, x: torch.Tensor, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray]:

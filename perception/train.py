@@ -19,13 +19,13 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence, Union
 
 import numpy as np
 import torch
 
 from .checkpoint import save_weights
-from .dataset import Dataset, load_dataset
+from .dataset import Dataset, concat_datasets, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS
 from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
@@ -102,15 +102,37 @@ class TrainConfig:
         return asdict(self)
 
 
-def preprocess_all(ds: Dataset, method: Method, progress: bool = False) -> np.ndarray:
+def preprocess_all(ds: Dataset, method: Method, progress: bool = False, workers: int | None = None) -> np.ndarray:
     """Every image of `ds` in the method's compact form (A: (N, 115, 224, 3) uint8;
-    B: (N, 115, 224) uint8 in {0, 1})."""
-    it = range(len(ds))
+    B: (N, 115, 224) uint8 in {0, 1}), written into one array as they come. `workers`
+    threads read and preprocess (None: one per CPU this process may run on; OpenCV
+    releases the GIL while it decodes and resizes), so the result does not depend on it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = len(ds)
+    if n == 0:
+        raise ValueError(f"{ds.root}: no images to preprocess")
+    first = method.compact(ds.load_image(0))
+    out = np.empty((n, *first.shape), first.dtype)
+    out[0] = first
+
+    def one(i: int) -> None:
+        out[i] = method.compact(ds.load_image(i))
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc="preprocess", unit="img")
-    return np.stack([method.compact(ds.load_image(i)) for i in it])
+        bar = tqdm(total=n, initial=1, desc="preprocess", unit="img")
+    with ThreadPoolExecutor(max_workers=max(1, int(workers))) as pool:
+        for _ in pool.map(one, range(1, n), chunksize=64):
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return out
 
 
 @dataclass(frozen=True)
@@ -277,10 +299,17 @@ def _save_state(path: Path, state: dict[str, Any]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str], cfg: TrainConfig | None = None, progress: bool = True) -> Path:
-    """Train on a dataset, resuming from `out_dir/last.pt` when it holds the same run. Returns model.pt's path."""
+DataArg = Union[str, "os.PathLike[str]", Dataset]
+
+
+def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cfg: TrainConfig | None = None,
+          progress: bool = True) -> Path:
+    """Train on a dataset, or on several as one (`perception.dataset.concat_datasets`: each
+    keeps its own train/test split), resuming from `out_dir/last.pt` when it holds the same
+    run. Returns model.pt's path."""
     cfg = cfg or TrainConfig()
-    ds = data if isinstance(data, Dataset) else load_dataset(data)
+    many = data if isinstance(data, (list, tuple)) else [data]
+    ds = concat_datasets([d if isinstance(d, Dataset) else load_dataset(d) for d in many])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.num_threads:
@@ -434,7 +463,8 @@ def train(data: str | os.PathLike[str] | Dataset, out_dir: str | os.PathLike[str
         "net_config": cfg.net.as_dict(),
         "train_config": cfg.to_dict(),
         "dataset_sha256": ds.sha256,
-        "dataset_collect_config": ds.info.get("collect_config"),
+        "dataset_collect_config": ds.info.get("collect_config"),  # a list, one per part, for several datasets
+        **({"dataset_parts": [{k: p[k] for k in ("sha256", "n_samples")} for p in ds.info["parts"]]} if "parts" in ds.info else {}),
         **({"init_from_sha256": init_sha} if init_sha else {}),
         "validation_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
         **({"novelty": novelty} if novelty else {}),

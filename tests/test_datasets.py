@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import softfinger_env.datagen.collect as collect_mod
-from perception.dataset import DatasetError, load_dataset
+from perception.dataset import DatasetError, concat_datasets, load_dataset
 from perception.recordings import import_recording, load_calibration
 from perception.train import TrainConfig, train
 from softfinger_env.datagen.collect import CollectConfig, collect, frames_per_sequence
@@ -257,3 +257,45 @@ def test_an_older_run_key_resumes_when_the_new_keys_hold_their_defaults():
     other["train_config"]["epochs"] = 4
     assert _with_defaults(other) != new
     assert _with_defaults(None) is None
+
+
+def test_several_datasets_train_as_one_and_keep_their_own_splits(tmp_path, small_dataset):
+    one = load_dataset(small_dataset)
+    two = concat_datasets([one, one])
+    assert len(two) == 2 * len(one) and two.image_paths == one.image_paths * 2
+    np.testing.assert_array_equal(two.split, np.concatenate([one.split, one.split]))
+    np.testing.assert_array_equal(two.markers_gt_mm[len(one):], one.markers_gt_mm)
+    np.testing.assert_array_equal(two.pressure_kpa[len(one):], one.pressure_kpa)
+    # No sequence number is shared between parts (sequences are the unit of the split).
+    assert set(two.sequence[: len(one)]).isdisjoint(two.sequence[len(one):])
+    assert len(set(two.sequence)) == 2 * len(set(one.sequence))
+    assert two.sha256 != one.sha256 and two.info["parts"][1]["sha256"] == one.sha256
+    assert concat_datasets([one]) is one
+    with pytest.raises(ValueError, match="at least one dataset"):
+        concat_datasets([])
+
+
+@pytest.mark.slow
+def test_the_command_line_trains_on_several_datasets_and_resumes_only_on_the_same_ones(tmp_path, small_dataset, capsys):
+    from agents.cli import main
+
+    args = ["train-perception", "--method", "A", "--epochs", "1", "--batch-size", "8", "--out", str(tmp_path / "run")]
+    assert main(args + ["--data", str(small_dataset), str(small_dataset)]) == 0
+    meta = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert [p["sha256"] for p in meta["dataset_parts"]] == [load_dataset(small_dataset).sha256] * 2
+    assert meta["dataset_collect_config"] == [load_dataset(small_dataset).info["collect_config"]] * 2
+    # The same run folder with another set of datasets is another run.
+    with pytest.raises(ValueError, match="another run"):
+        train(small_dataset, tmp_path / "run", TrainConfig(method="A", epochs=1, batch_size=8), progress=False)
+
+
+@pytest.mark.parametrize("method_name", ["A", "B"])
+def test_preprocessing_in_threads_gives_each_image_in_its_place(small_dataset, method_name):
+    from perception.preprocess import preprocessor
+    from perception.train import preprocess_all
+
+    ds = load_dataset(small_dataset)
+    method = preprocessor(method_name)
+    one_by_one = np.stack([method.compact(ds.load_image(i)) for i in range(len(ds))])
+    for workers in (1, 3):
+        np.testing.assert_array_equal(preprocess_all(ds, method, workers=workers), one_by_one)

@@ -195,3 +195,33 @@ def test_the_backbone_extractor_feeds_a_pressure_reading_model_the_observed_pres
     np.testing.assert_allclose(markers, expected, atol=1e-3)
     with pytest.raises(ValueError, match="reads the chamber pressures"):
         PerceptionExtractor(gym.spaces.Dict({"image": space["image"]}), perception_model=str(pressure_model))
+
+
+def test_pressures_outside_the_trained_range_are_refused_where_they_enter(pressure_model):
+    import gymnasium as gym
+
+    import softfinger_env  # noqa: F401
+    from softfinger_env import FingerConfig
+    from softfinger_env.envs.perceived import make_perceived_vec
+
+    model = BendingPerception.load(pressure_model)
+    assert model.pressure_range_kpa == (0.0, PRESSURE_SCALE_KPA)
+    frame = np.zeros((115, 224, 3), np.uint8)
+    # Within the range and its 2 % slack: read. Beyond: refused, naming the value and the chamber.
+    model.predict(frame, pressure_kpa=np.array([0.0, 101.9, 50.0, -1.9]))
+    with pytest.raises(ValueError, match=r"holds 150 kPa \(left chamber, frame 0\), outside the 0-100 kPa"):
+        model.predict(frame, pressure_kpa=np.array([0.0, 0.0, 150.0, 0.0]))
+    with pytest.raises(ValueError, match=r"holds -5 kPa \(up chamber, frame 1\)"):
+        model.predict(np.stack([frame, frame]), pressure_kpa=np.array([[0.0] * 4, [-5.0, 0, 0, 0]]))
+    # The ONNX Runtime path shares the check.
+    with pytest.raises(ValueError, match="outside the 0-100 kPa"):
+        OnnxCNN(model)(model.preprocess(frame[None]), np.array([[0.0, 0.0, 0.0, 0.5]]) * 1000)
+    # A finger that can push beyond the model's range is refused when the env is made.
+    finger = FingerConfig().replace(chambers={"max_pressure_kpa": 120.0})
+    with pytest.raises(ValueError, match=r"maximum pressure is 120 kPa, but the perception model .* trained on 0-100 kPa"):
+        gym.make("SoftFingerReach-v0", perception_model=str(pressure_model), finger_config=finger)
+    with pytest.raises(ValueError, match=r"PerceivedVectorEnv: the finger's maximum pressure is 120 kPa"):
+        make_perceived_vec("SoftFingerReach-v0", 2, vectorization_mode="sync", perception_model=str(pressure_model),
+                           finger_config=finger)
+    # A frame-only model has no pressure range, and the finger's range does not concern it.
+    gym.make("SoftFingerReach-v0", perception_model="loop-A", finger_config=finger).close()

@@ -19,7 +19,7 @@ def _json(d):
 
 def test_every_shipped_model_has_a_recipe_and_every_recipe_a_dataset():
     assert set(RECIPES) == set(SHIPPED)
-    assert {r.dataset for r in RECIPES.values()} == set(DATASETS)
+    assert {d for r in RECIPES.values() for d in r.datasets} == set(DATASETS)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -33,11 +33,14 @@ def test_shipped_weights_were_made_by_their_recipe(name):
     train.pop("num_threads")
     stored.pop("num_threads")
     assert stored == train
-    collect, _ = dataset_configs(recipe.dataset)
-    want = _json(collect.to_dict())
+    stored_parts = meta["dataset_collect_config"]
+    if len(recipe.datasets) == 1:
+        stored_parts = [stored_parts]
+    assert len(stored_parts) == len(recipe.datasets)
     defaults = _json(CollectConfig().to_dict())
-    got = {**defaults, **meta["dataset_collect_config"]}
-    assert got == want
+    for ds_name, stored_collect in zip(recipe.datasets, stored_parts):
+        collect, _ = dataset_configs(ds_name)
+        assert {**defaults, **stored_collect} == _json(collect.to_dict()), ds_name
 
 
 def test_unknown_models_are_refused(tmp_path, capsys):

@@ -357,6 +357,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         # The CNN is loaded only where it is used.
         self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend)
                            if obs_mode == "perception" else None)
+        if self._perceiver is not None and self._perceiver.reads_pressure:
+            self._perceiver.set_max_kpa(self.max_kpa, type(self).__name__)
         self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)

@@ -125,6 +125,20 @@ class Perceiver:
         # vector wrappers set it from their sub-envs.
         self.max_kpa: float | None = None
 
+    def set_max_kpa(self, max_kpa: float, who: str) -> None:
+        """Say the envs' maximum pressure (kPa). For a model that reads pressures it must lie
+        within the pressures the model was trained on: above them the CNN would be asked
+        about pressures it has never seen, so this refuses, naming both, when the env is made
+        rather than at the first high command."""
+        from perception.inference import PRESSURE_SLACK
+
+        self.max_kpa = float(max_kpa)
+        rng = self.model.pressure_range_kpa
+        if rng is not None and self.max_kpa > rng[1] * (1 + PRESSURE_SLACK):
+            raise ValueError(f"{who}: the finger's maximum pressure is {self.max_kpa:g} kPa, but the perception model "
+                             f"{self.path} was trained on {rng[0]:g}-{rng[1]:g} kPa; choose a model trained on the "
+                             f"finger's range or keep max_pressure_kpa <= {rng[1]:g}")
+
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
         return perception_spaces(self.has_uncertainty)
@@ -248,7 +262,7 @@ class PerceivedVectorEnv(VectorWrapper):
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
         if self.perceiver.reads_pressure:
-            self.perceiver.max_kpa = sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
+            self.perceiver.set_max_kpa(sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

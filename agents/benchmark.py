@@ -78,7 +78,7 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
     specs = [
         ControllerSpec("open loop", "open_loop", {"obs_mode": "state"}, note="calibrated map, never looks"),
         ControllerSpec("closed loop (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},
-                       note="map + integral on the CNN's markers (loop-AP), each weighed by its predicted error"),
+                       note="map + integral on the CNN's markers (the default perception), each weighed by its predicted error"),
         ControllerSpec("closed loop (true markers)", "closed_loop", {"obs_mode": "state"},
                        note="privileged reference: the simulator's markers"),
         ControllerSpec("closed loop + damping (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},

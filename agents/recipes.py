@@ -52,6 +52,10 @@ DATASETS: dict[str, dict[str, object]] = {
     # (533 sequences): trained the same way on 8,000, the model's rollout error was 1.62 mm
     # (randomised) and 1.82 mm (nominal) against 1.20 and 1.19 mm (benchmarks/loop_dataset_size.py).
     "data_loop": {"mode": "loop", "n_samples": 24000},
+    # Two more collections of the same kind on other seeds, 12,000 frames each (16 min each
+    # here, the two side by side): with data_loop, the 48,000 frames loop-AP48k is trained on.
+    "data_loop_s1": {"mode": "loop", "n_samples": 12000, "seed": 1},
+    "data_loop_s2": {"mode": "loop", "n_samples": 12000, "seed": 2},
     # The paper's bending processes with the light drawn around each level in turn, through
     # the realistic endoscope camera ("camera" picks the FingerConfig's sensor; the rest is
     # CollectConfig): the report's every-level training set at the paper's size.
@@ -81,6 +85,14 @@ RECIPES: dict[str, Recipe] = {
     "loop-AP": Recipe("data_loop", {"method": "A", "epochs": 15, "uncertainty": True, "augment": True,
                                     "learning_rate": 0.001, "init_from": "loop-A",
                                     "net": {"pressure_input": True}}),
+    # loop-AP on twice the frames: data_loop and two more collections of the kind (loop-AP
+    # read its training frames at 0.81 mm against 1.02-1.12 mm on others, and the error fell
+    # with dataset size: benchmarks/held_out_split.py, loop_dataset_size.py). Fine-tuned from the shipped loop-AP, 10 epochs of the 43,056 training frames
+    # (37 min here). Rollouts (eval-perception --rollouts, 2,440 frames): 0.83 mm nominal
+    # against loop-AP's 0.92, 0.89 mm randomised against 0.94. The environments' default.
+    "loop-AP48k": Recipe(("data_loop", "data_loop_s1", "data_loop_s2"),
+                         {"method": "A", "epochs": 10, "uncertainty": True, "augment": True,
+                          "learning_rate": 0.001, "init_from": "loop-AP", "net": {"pressure_input": True}}),
     # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
     # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
     "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),

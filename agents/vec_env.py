@@ -93,4 +93,8 @@ def make_perceived_sb3_vec(
     full_id = env_id if ":" in env_id else f"softfinger_env:{env_id}"
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
                         env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs, wrapper_class=wrapper_class)
-    return VecPerceived(venv, perception_model, perception_threads, perception_backend)
+    try:
+        return VecPerceived(venv, perception_model, perception_threads, perception_backend)
+    except Exception:
+        venv.close()  # its workers, made here, must not outlive a refusal
+        raise

@@ -217,7 +217,7 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[60.0, np.nan, 0.0, 0.0])),
         ("`loop-AP` given 150 kPa, beyond the 0-100 kPa it was trained on",
          lambda: BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[150.0, 0.0, 0.0, 0.0])),
-        ("`loop-AP` on a finger of 120 kPa maximum pressure",
+        ("the default perception on a finger of 120 kPa maximum pressure",
          lambda: gym.make("SoftFingerReach-v0", finger_config=FingerConfig().replace(chambers={"max_pressure_kpa": 120.0}))),
         ("`loop-A` (the frame alone) given pressures",
          lambda: model.predict(frame, pressure_kpa=[60.0, 0.0, 0.0, 0.0])),

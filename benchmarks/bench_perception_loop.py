@@ -1,6 +1,6 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-AP] [--steps 300] [--repeats 5]
+    python benchmarks/bench_perception_loop.py [--model loop-AP48k] [--steps 300] [--repeats 5]
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
   CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
@@ -99,7 +99,7 @@ def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="loop-AP")
+    ap.add_argument("--model", default="loop-AP48k")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)

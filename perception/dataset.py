@@ -238,6 +238,11 @@ def concat_datasets(parts: Sequence[Dataset]) -> Dataset:
         raise ValueError("concat_datasets needs at least one dataset, got none")
     if len(parts) == 1:
         return parts[0]
+    shas = [p.sha256 for p in parts]
+    twice = sorted({str(p.root) for p in parts if shas.count(p.sha256) > 1})
+    if twice:
+        raise ValueError(f"concat_datasets got the same dataset more than once ({', '.join(twice)}): "
+                         f"each part must be a different dataset")
     offsets = np.cumsum([0] + [int(p.sequence.max()) + 1 if len(p) else 0 for p in parts[:-1]])
     info = {
         "format": FORMAT,
@@ -245,6 +250,7 @@ def concat_datasets(parts: Sequence[Dataset]) -> Dataset:
         "n_samples": sum(len(p) for p in parts),
         "sha256": hashlib.sha256("\n".join(p.sha256 for p in parts).encode()).hexdigest(),
         "collect_config": [p.info.get("collect_config") for p in parts],
+        "finger_configs": [p.info.get("finger_config") for p in parts],
         "parts": [{"root": str(p.root), "sha256": p.sha256, "n_samples": len(p)} for p in parts],
     }
     return Dataset(

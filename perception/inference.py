@@ -27,14 +27,13 @@ from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
 from .directions import DIRECTIONS
 from .model import CHAMBERS, N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
-
-# How far beyond its training pressures a model that reads them accepts a pressure, as a
-# share of that range (2 %: 2 kPa for 0-100 kPa): a sensor's rounding, not a regime change.
-PRESSURE_SLACK = 0.02
 from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "loop-AP", "every-level-A")
+SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "loop-AP", "loop-AP48k", "every-level-A")
+# How far beyond its training pressures a model that reads them accepts a pressure, as a
+# share of that range (2 %: 2 kPa for 0-100 kPa): a sensor's rounding, not a regime change.
+PRESSURE_SLACK = 0.02
 
 
 @dataclass(frozen=True)
@@ -167,6 +166,27 @@ class BendingPerception:
         lo, hi = info.get("range_kpa", (0.0, info.get("scale_kpa", PRESSURE_SCALE_KPA)))
         return float(lo), float(hi)
 
+    @property
+    def pressure_limits_kpa(self) -> tuple[float, float] | None:
+        """`pressure_range_kpa` widened by `PRESSURE_SLACK` of its width on each side: the
+        pressures `pressure_input` accepts (None for a frame-only model)."""
+        if self.pressure_range_kpa is None:
+            return None
+        lo, hi = self.pressure_range_kpa
+        return lo - PRESSURE_SLACK * (hi - lo), hi + PRESSURE_SLACK * (hi - lo)
+
+    def check_max_kpa(self, max_kpa: float, who: str, name: str = "") -> None:
+        """Refuse a finger whose maximum pressure (kPa) this model could not read: above
+        `pressure_limits_kpa` its pressures would be refused at the first high command, so
+        the caller (`who`, naming the model as `name`) says so when it is made. Nothing for a
+        frame-only model."""
+        limits = self.pressure_limits_kpa
+        if limits is not None and not float(max_kpa) <= limits[1]:
+            lo, hi = self.pressure_range_kpa  # type: ignore[misc]
+            raise ValueError(f"{who}: the finger's maximum pressure is {float(max_kpa):g} kPa, but the perception model "
+                             f"{name or 'given'} was trained on {lo:g}-{hi:g} kPa; choose a model trained on the "
+                             f"finger's range or keep max_pressure_kpa <= {hi:g}")
+
     def pressure_input(self, pressure_kpa: Any, n: int) -> torch.Tensor | None:
         """The network's pressure input for `n` frames from chamber pressures in kPa ((4,)
         for one frame, (n, 4) for a batch; up, down, left, right): None for a model that
@@ -186,8 +206,8 @@ class BendingPerception:
             raise ValueError(f"pressure_kpa must be finite chamber pressures in kPa of shape ({n}, {N_CHAMBERS}), "
                              f"got {p.dtype} {p.shape}" + ("" if np.all(np.isfinite(p)) else " with non-finite values"))
         lo, hi = self.pressure_range_kpa  # type: ignore[misc]
-        slack = PRESSURE_SLACK * (hi - lo)
-        outside = (p < lo - slack) | (p > hi + slack)
+        low, high = self.pressure_limits_kpa  # type: ignore[misc]
+        outside = (p < low) | (p > high)
         if outside.any():
             i, j = np.argwhere(outside)[0]
             raise ValueError(f"pressure_kpa holds {p[i, j]:g} kPa ({CHAMBERS[j]} chamber, frame {i}), outside the "

@@ -127,7 +127,7 @@ def preprocess_all(ds: Dataset, method: Method, progress: bool = False, workers:
 
         bar = tqdm(total=n, initial=1, desc="preprocess", unit="img")
     with ThreadPoolExecutor(max_workers=max(1, int(workers))) as pool:
-        for _ in pool.map(one, range(1, n), chunksize=64):
+        for _ in pool.map(one, range(1, n)):
             if bar is not None:
                 bar.update()
     if bar is not None:
@@ -328,7 +328,6 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     if len(train_idx) == 0 or len(val_idx) == 0:
         raise ValueError(f"{ds.root}: needs both train and test samples, has {len(train_idx)} and {len(val_idx)}")
     method = preprocessor(cfg.method, adaptive=cfg.adaptive_colour)
-    x = preprocess_all(ds, method, progress=progress)
     y_dir = ds.direction_index
     y_mk = markers / MARKER_SCALE_MM
     # The pressure input (NetConfig.pressure_input): measured chamber pressures / PRESSURE_SCALE_KPA.
@@ -377,6 +376,8 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         if progress:
             print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
         return out / "model.pt"
+    # After the checks above, so that a finished or mismatched run says so at once.
+    x = preprocess_all(ds, method, progress=progress, workers=cfg.num_threads or None)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -455,8 +456,10 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         "crop_px": list(method.crop.crop_px),
         "normalisation": method.normalisation,
         "marker_scale_mm": MARKER_SCALE_MM,
-        **({"pressure_input": {"chambers": list(CHAMBERS), "scale_kpa": PRESSURE_SCALE_KPA,
-                               "measured": True}} if cfg.net.pressure_input else {}),
+        **({"pressure_input": {"chambers": list(CHAMBERS), "scale_kpa": PRESSURE_SCALE_KPA, "measured": True,
+                               # What BendingPerception.pressure_range_kpa accepts.
+                               "range_kpa": _pressure_range_kpa(ds, train_idx)}}
+           if cfg.net.pressure_input else {}),
         "marker_arclengths_mm": [40.0, 70.0, 100.0],
         "class_names": list(DIRECTIONS),
         "frame": "base frame: x right, y down, z along the finger (embedded camera's optical frame), mm",
@@ -472,6 +475,19 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         "torch_version": torch.__version__,
     }
     return save_weights(net, metadata, out / "model.pt")
+
+
+def _pressure_range_kpa(ds: Dataset, idx: np.ndarray) -> list[float]:
+    """The chamber pressures (kPa) a pressure-reading model is trained for: from 0 (or the
+    lowest training pressure) to the highest of the training pressures and of the maximum
+    pressure of the finger(s) the data was collected on (`dataset.json`'s finger_config),
+    so that a model trained on a 120 kPa finger reads 120 kPa and one trained on the 0-100
+    kPa finger refuses more."""
+    p = ds.pressure_kpa[idx]
+    fingers = ds.info.get("finger_configs") or [ds.info.get("finger_config")]
+    limits = [float(f["chambers"]["max_pressure_kpa"]) for f in fingers
+              if isinstance(f, dict) and isinstance(f.get("chambers"), dict) and "max_pressure_kpa" in f["chambers"]]
+    return [float(min(0.0, p.min())), float(max([float(p.max()), *limits]))]
 
 
 def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:

@@ -259,31 +259,46 @@ def test_an_older_run_key_resumes_when_the_new_keys_hold_their_defaults():
     assert _with_defaults(None) is None
 
 
-def test_several_datasets_train_as_one_and_keep_their_own_splits(tmp_path, small_dataset):
-    one = load_dataset(small_dataset)
-    two = concat_datasets([one, one])
-    assert len(two) == 2 * len(one) and two.image_paths == one.image_paths * 2
-    np.testing.assert_array_equal(two.split, np.concatenate([one.split, one.split]))
-    np.testing.assert_array_equal(two.markers_gt_mm[len(one):], one.markers_gt_mm)
-    np.testing.assert_array_equal(two.pressure_kpa[len(one):], one.pressure_kpa)
-    # No sequence number is shared between parts (sequences are the unit of the split).
-    assert set(two.sequence[: len(one)]).isdisjoint(two.sequence[len(one):])
-    assert len(set(two.sequence)) == 2 * len(set(one.sequence))
-    assert two.sha256 != one.sha256 and two.info["parts"][1]["sha256"] == one.sha256
+@pytest.fixture(scope="module")
+def other_small_dataset(tmp_path_factory):
+    return collect(tmp_path_factory.mktemp("ds") / "other", replace(SMALL, n_samples=24, seed=4), progress=False)
+
+
+def test_several_datasets_train_as_one_and_keep_their_own_splits(small_dataset, other_small_dataset):
+    one, other = load_dataset(small_dataset), load_dataset(other_small_dataset)
+    both = concat_datasets([one, other])
+    n = len(one)
+    assert len(both) == n + len(other) and both.image_paths == one.image_paths + other.image_paths
+    np.testing.assert_array_equal(both.split, np.concatenate([one.split, other.split]))
+    np.testing.assert_array_equal(both.markers_gt_mm[n:], other.markers_gt_mm)
+    np.testing.assert_array_equal(both.pressure_kpa[n:], other.pressure_kpa)
+    # Sequence numbers stay distinct between parts (both collections count from 0).
+    assert set(both.sequence[:n]).isdisjoint(both.sequence[n:])
+    assert len(set(both.sequence)) == len(set(one.sequence)) + len(set(other.sequence))
+    assert [p["sha256"] for p in both.info["parts"]] == [one.sha256, other.sha256]
+    assert both.sha256 not in (one.sha256, other.sha256)
+    assert concat_datasets([other, one]).sha256 != both.sha256  # the order is part of the run
     assert concat_datasets([one]) is one
     with pytest.raises(ValueError, match="at least one dataset"):
         concat_datasets([])
+    with pytest.raises(ValueError, match="the same dataset more than once"):
+        concat_datasets([one, other, one])
 
 
 @pytest.mark.slow
-def test_the_command_line_trains_on_several_datasets_and_resumes_only_on_the_same_ones(tmp_path, small_dataset, capsys):
+def test_the_command_line_trains_on_several_datasets_and_resumes_only_on_the_same_ones(tmp_path, small_dataset,
+                                                                                      other_small_dataset, capsys):
     from agents.cli import main
 
     args = ["train-perception", "--method", "A", "--epochs", "1", "--batch-size", "8", "--out", str(tmp_path / "run")]
-    assert main(args + ["--data", str(small_dataset), str(small_dataset)]) == 0
+    parts = [load_dataset(small_dataset), load_dataset(other_small_dataset)]
+    assert main(args + ["--data", str(small_dataset), str(other_small_dataset)]) == 0
     meta = json.loads((tmp_path / "run" / "model.json").read_text())
-    assert [p["sha256"] for p in meta["dataset_parts"]] == [load_dataset(small_dataset).sha256] * 2
-    assert meta["dataset_collect_config"] == [load_dataset(small_dataset).info["collect_config"]] * 2
+    assert [p["sha256"] for p in meta["dataset_parts"]] == [p.sha256 for p in parts]
+    assert meta["dataset_collect_config"] == [p.info["collect_config"] for p in parts]
+    # Run again: finished, said at once, exit 0.
+    assert main(args + ["--data", str(small_dataset), str(other_small_dataset)]) == 0
+    assert "already finished" in capsys.readouterr().out
     # The same run folder with another set of datasets is another run.
     with pytest.raises(ValueError, match="another run"):
         train(small_dataset, tmp_path / "run", TrainConfig(method="A", epochs=1, batch_size=8), progress=False)

@@ -80,7 +80,7 @@ def test_training_with_the_pressure_input_fine_tunes_a_frame_only_model_and_save
     tuned = train(small_dataset, tmp_path / "tuned", cfg, progress=False)
     meta = json.loads(tuned.with_suffix(".json").read_text())
     assert meta["pressure_input"] == {"chambers": ["up", "down", "left", "right"], "scale_kpa": PRESSURE_SCALE_KPA,
-                                      "measured": True}
+                                      "measured": True, "range_kpa": [0.0, 100.0]}
     model = BendingPerception.load(tuned)
     assert model.reads_pressure and not start.reads_pressure
     assert model.net.fusion is not None and float(model.net.fusion.weight[:, -4:].detach().abs().max()) > 0  # it learnt to read them
@@ -204,7 +204,11 @@ def test_pressures_outside_the_trained_range_are_refused_where_they_enter(pressu
     from softfinger_env import FingerConfig
     from softfinger_env.envs.perceived import make_perceived_vec
 
+    from agents.features import PerceptionExtractor
+
     model = BendingPerception.load(pressure_model)
+    # Trained on frames of the 0-100 kPa finger (its dataset.json), whatever its frames reached.
+    assert model.metadata["pressure_input"]["range_kpa"] == [0.0, 100.0]
     assert model.pressure_range_kpa == (0.0, PRESSURE_SCALE_KPA)
     frame = np.zeros((115, 224, 3), np.uint8)
     # Within the range and its 2 % slack: read. Beyond: refused, naming the value and the chamber.
@@ -223,5 +227,9 @@ def test_pressures_outside_the_trained_range_are_refused_where_they_enter(pressu
     with pytest.raises(ValueError, match=r"PerceivedVectorEnv: the finger's maximum pressure is 120 kPa"):
         make_perceived_vec("SoftFingerReach-v0", 2, vectorization_mode="sync", perception_model=str(pressure_model),
                            finger_config=finger)
+    space = gym.spaces.Dict({"image": gym.spaces.Box(0.0, 1.0, (3, 115, 224), np.float32),
+                             "pressure": gym.spaces.Box(0.0, 1.0, (4,), np.float32)})
+    with pytest.raises(ValueError, match=r"PerceptionExtractor: the finger's maximum pressure is 150 kPa"):
+        PerceptionExtractor(space, perception_model=str(pressure_model), max_kpa=150.0)
     # A frame-only model has no pressure range, and the finger's range does not concern it.
     gym.make("SoftFingerReach-v0", perception_model="loop-A", finger_config=finger).close()

@@ -78,10 +78,10 @@ def test_paper_models_have_no_uncertainty_and_their_observation_no_entry():
 
 
 def test_the_loop_model_reports_its_predicted_error_in_observation_and_info():
-    env = gym.make("SoftFingerReach-v0")  # the default: perceived through loop-AP
+    env = gym.make("SoftFingerReach-v0")  # the default: perceived through loop-AP48k
     assert env.unwrapped.obs_mode == "perception"
     obs, info = env.reset(seed=4)
-    model = BendingPerception.load("loop-AP")
+    model = BendingPerception.load("loop-AP48k")
     assert model.has_uncertainty and model.reads_pressure
     for a in np.random.default_rng(1).uniform(-1, 1, (5, 4)).astype(np.float32):
         obs, _, _, _, info = env.step(a)

@@ -208,7 +208,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `pressure` | all           | Box(0, 1, (4,), float32)            | measured chamber pressures / P_max              | P_max     |
     | `markers`  | `"perception"` (default) | Box(-1.2, 1.2, (9,), float32) | the CNN's markers from the `"image"` view (`perception_model`), same key, scale and frame as `"state"`: a policy trained on ground truth runs on them unchanged | 100 mm |
     | `direction_probs` | `"perception"` | Box(0, 1, (4,), float32)    | the CNN's softmax over up, down, left, right (paper Eq. 2) | - |
-    | `uncertainty` | `"perception"`, models with an uncertainty head (`"loop-AP"`, `"loop-A"`) | Box(0, 1, (3,), float32) | the CNN's predicted RMS error of each marker (clipped at 1; 1 also for a non-finite output) | 100 mm |
+    | `uncertainty` | `"perception"`, models with an uncertainty head (`"loop-AP48k"`, `"loop-AP"`, `"loop-A"`) | Box(0, 1, (3,), float32) | the CNN's predicted RMS error of each marker (clipped at 1; 1 also for a non-finite output) | 100 mm |
     | `markers`  | `"state"`     | Box(-1.2, 1.2, (9,), float32)       | true markers (privileged ground truth)          | 100 mm    |
     | `image`    | `"image"`     | Box(0, 255, (115, 224, 3), uint8)   | embedded camera, the paper's CNN input (crop of the 640x480 frame scaled to 224x115, rendered directly at that size) | RGB |
     | `boundary` | `"boundary"`  | Box(0, 255, (115, 224, 1), uint8)   | method-B boundary image of that view: 255 on colour-region boundaries, 0 elsewhere | - |
@@ -270,7 +270,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `camera_noise_std` | 0.0 | Gaussian sensor noise, 8-bit grey levels |
     | `render_mode` | None | `"rgb_array"`: outside view on a 10 mm grid with target (orange), true (blue) and perceived (magenta) curves, legend, embedded inset (`render_outside`); `"human"`: MuJoCo viewer (needs a display) |
     | `render_size` | (640, 480) | width, height of the rgb_array frame (at most 640x480) |
-    | `perception_model` | `"loop-AP"` | `"perception"` mode's CNN: a shipped name (`"loop-AP"`, trained on the states the environments visit, reading the frame and the measured chamber pressures; `"loop-A"`, the same from the frame alone; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
+    | `perception_model` | `"loop-AP48k"` | `"perception"` mode's CNN: a shipped name (`"loop-AP48k"`, trained on 48,000 frames of the states the environments visit, reading the frame and the measured chamber pressures; `"loop-AP"`, the same on the first 24,000; `"loop-A"`, the same from the frame alone; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
     | `perception_threads` | 1 | CPU threads for that CNN's forward pass (0: one per CPU the process may run on with ONNX Runtime; torch's own setting with torch). One thread because environments usually run several to a machine (vector envs, one per worker): a thread per core in every worker oversubscribes the cores (torch's spinning threads then slow each forward many times over); a single frame gains little from a second thread |
     | `perception_backend` | `"onnxruntime"` | where that CNN runs: `"onnxruntime"` (the same network and weights exported in memory; a frame with its preprocessing in about 0.7 of torch's time on one thread, `benchmarks/bench_perception_loop.py`) or `"torch"` (`BendingPerception.forward_full`; torch's thread count set for each forward and restored after it) |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
@@ -333,6 +333,12 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.push = Push.parse(push)
         self.randomization = Randomization.parse(randomize)
         self._drawn: dict[str, Any] | None = None
+        # The CNN is loaded only where it is used; before the simulators, so that a model
+        # that cannot read this finger's pressures is refused before any GL context exists.
+        self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend)
+                           if obs_mode == "perception" else None)
+        if self._perceiver is not None and self._perceiver.reads_pressure:
+            self._perceiver.set_max_kpa(self.finger_config.chambers.max_pressure_kpa, type(self).__name__)
 
         self.sim = FingerSim(self.finger_config)
         self.shadow = FingerSim(self.finger_config.replace(lighting=LightingConfig()))
@@ -354,11 +360,6 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
-        # The CNN is loaded only where it is used.
-        self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend)
-                           if obs_mode == "perception" else None)
-        if self._perceiver is not None and self._perceiver.reads_pressure:
-            self._perceiver.set_max_kpa(self.max_kpa, type(self).__name__)
         self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)

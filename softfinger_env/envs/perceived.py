@@ -33,9 +33,10 @@ from perception.runtime import BACKENDS, check_num_threads
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
-# loop-A that also reads the measured chamber pressures: on the environments' rollouts
-# 0.93 / 0.95 mm mean (nominal / randomised) against loop-A's 1.19 / 1.20 (README).
-DEFAULT_PERCEPTION_MODEL = "loop-AP"
+# loop-AP (loop-A that also reads the measured chamber pressures) on 48,000 loop frames:
+# on the environments' rollouts 0.83 / 0.89 mm mean (nominal / randomised) against
+# loop-AP's 0.92 / 0.94 and loop-A's 1.19 / 1.20 (README).
+DEFAULT_PERCEPTION_MODEL = "loop-AP48k"
 # Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
@@ -98,8 +99,9 @@ def check_perception_settings(num_threads: Any, backend: Any) -> None:
 
 
 class Perceiver:
-    """The trained CNN as an observation: `model` is a shipped name ("loop-AP", the
-    default, which also reads the measured chamber pressures; "loop-A", "default-A",
+    """The trained CNN as an observation: `model` is a shipped name ("loop-AP48k", the
+    default, which also reads the measured chamber pressures; "loop-AP", the same on half
+    its frames; "loop-A", "default-A",
     "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX
     Runtime, torch's own setting with torch); `backend`
@@ -130,14 +132,8 @@ class Perceiver:
         within the pressures the model was trained on: above them the CNN would be asked
         about pressures it has never seen, so this refuses, naming both, when the env is made
         rather than at the first high command."""
-        from perception.inference import PRESSURE_SLACK
-
+        self.model.check_max_kpa(max_kpa, who, self.path)
         self.max_kpa = float(max_kpa)
-        rng = self.model.pressure_range_kpa
-        if rng is not None and self.max_kpa > rng[1] * (1 + PRESSURE_SLACK):
-            raise ValueError(f"{who}: the finger's maximum pressure is {self.max_kpa:g} kPa, but the perception model "
-                             f"{self.path} was trained on {rng[0]:g}-{rng[1]:g} kPa; choose a model trained on the "
-                             f"finger's range or keep max_pressure_kpa <= {rng[1]:g}")
 
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
@@ -333,7 +329,11 @@ def make_perceived_vec(
         vector_kwargs.setdefault("context", "forkserver")
     venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
                         vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
-    return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
+    try:
+        return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
+    except Exception:
+        venv.close()  # its workers, made here, must not outlive a refusal
+        raise
 
 
 __all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]

@@ -250,7 +250,7 @@ def concat_datasets(parts: Sequence[Dataset]) -> Dataset:
         "n_samples": sum(len(p) for p in parts),
         "sha256": hashlib.sha256("\n".join(p.sha256 for p in parts).encode()).hexdigest(),
         "collect_config": [p.info.get("collect_config") for p in parts],
-        "finger_configs": [p.info.get("finger_config") for p in parts],
+        "finger_configs": [f for p in parts for f in (p.info.get("finger_configs") or [p.info.get("finger_config")])],
         "parts": [{"root": str(p.root), "sha256": p.sha256, "n_samples": len(p)} for p in parts],
     }
     return Dataset(

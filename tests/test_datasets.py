@@ -277,6 +277,10 @@ def test_several_datasets_train_as_one_and_keep_their_own_splits(small_dataset, 
     assert len(set(both.sequence)) == len(set(one.sequence)) + len(set(other.sequence))
     assert [p["sha256"] for p in both.info["parts"]] == [one.sha256, other.sha256]
     assert both.sha256 not in (one.sha256, other.sha256)
+    # Each part's finger (training reads the pressure range from them), flat when nested.
+    assert both.info["finger_configs"] == [one.info["finger_config"], other.info["finger_config"]]
+    nested = concat_datasets([both, replace(one, info={**one.info, "sha256": "another"})])
+    assert nested.info["finger_configs"] == [one.info["finger_config"], other.info["finger_config"], one.info["finger_config"]]
     assert concat_datasets([other, one]).sha256 != both.sha256  # the order is part of the run
     assert concat_datasets([one]) is one
     with pytest.raises(ValueError, match="at least one dataset"):

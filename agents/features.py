@@ -59,7 +59,7 @@ class PerceptionExtractor(BaseFeaturesExtractor):
             if "pressure" not in observation_space.spaces or not (max_kpa > 0 and np.isfinite(max_kpa)):
                 raise ValueError(f"perception model {str(perception_model)!r} reads the chamber pressures: it needs "
                                  f"obs['pressure'] and max_kpa > 0, got keys {list(observation_space.spaces)}, max_kpa {max_kpa!r}")
-            model.check_max_kpa(max_kpa, "PerceptionExtractor", str(perception_model))
+            model.check_max_kpa(max_kpa, "PerceptionExtractor", repr(str(perception_model)))
             self.pressure_gain = float(max_kpa) / PRESSURE_SCALE_KPA
         others = [k for k in sorted(observation_space.spaces) if k != key]
         other_dim = sum(gym.spaces.flatdim(observation_space[k]) for k in others)

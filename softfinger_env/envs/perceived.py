@@ -116,6 +116,7 @@ class Perceiver:
 
         check_perception_settings(num_threads, backend)
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
+        self.name = str(model)  # as the user gave it, for messages
         self.num_threads = int(num_threads)
         self.backend = backend
         meta = self.model.metadata
@@ -132,7 +133,7 @@ class Perceiver:
         within the pressures the model was trained on: above them the CNN would be asked
         about pressures it has never seen, so this refuses, naming both, when the env is made
         rather than at the first high command."""
-        self.model.check_max_kpa(max_kpa, who, self.path)
+        self.model.check_max_kpa(max_kpa, who, repr(self.name))
         self.max_kpa = float(max_kpa)
 
     def spaces(self) -> dict[str, spaces.Space]:

@@ -90,7 +90,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
                       augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net, loss=loss)
-    print(f"weights: {train(args.data if len(args.data) > 1 else args.data[0], args.out, cfg)}")
+    print(f"weights: {train(args.data, args.out, cfg)}")  # one dataset, or several trained on as one
     return 0
 
 
@@ -233,7 +233,6 @@ def _eval_agent(args: argparse.Namespace) -> int:
         from agents.training import load_agent, trained_env_kwargs
 
         policy = load_agent(args.agent)
-
         kw = trained_env_kwargs(policy.softfinger)
         if policy.softfinger["env_id"] != args.env:
             print(f"note: {args.agent} was trained on {policy.softfinger['env_id']}, evaluated on {args.env}", file=sys.stderr)

@@ -87,8 +87,9 @@ RECIPES: dict[str, Recipe] = {
                                     "net": {"pressure_input": True}}),
     # loop-AP on twice the frames: data_loop and two more collections of the kind (loop-AP
     # read its training frames at 0.81 mm against 1.02-1.12 mm on others, and the error fell
-    # with dataset size: benchmarks/held_out_split.py, loop_dataset_size.py). Fine-tuned from the shipped loop-AP, 10 epochs of the 43,056 training frames
-    # (37 min here). Rollouts (eval-perception --rollouts, 2,440 frames): 0.83 mm nominal
+    # with dataset size: benchmarks/held_out_split.py, loop_dataset_size.py). Fine-tuned
+    # from the shipped loop-AP, 10 epochs of the 43,056 training frames (37 min here, after
+    # 8 min of preprocessing on one thread). Rollouts (eval-perception --rollouts, 2,440 frames): 0.83 mm nominal
     # against loop-AP's 0.92, 0.89 mm randomised against 0.94. The environments' default.
     "loop-AP48k": Recipe(("data_loop", "data_loop_s1", "data_loop_s2"),
                          {"method": "A", "epochs": 10, "uncertainty": True, "augment": True,
@@ -144,8 +145,7 @@ def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,
             if ds_name not in data:
                 collect_cfg, finger = dataset_configs(ds_name)
                 data[ds_name] = collect(root / ds_name, collect_cfg, finger)  # type: ignore[arg-type]
-        parts = [data[d] for d in recipe.datasets]
-        model = train(parts if len(parts) > 1 else parts[0], root / name, recipe.train_config())
+        model = train([data[d] for d in recipe.datasets], root / name, recipe.train_config())
         runs[name] = model.parent
         say(f"{name}: {model}  (load with BendingPerception.load({str(model.parent)!r}))")
     return runs

@@ -21,7 +21,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
 from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver,
-                                          check_perception_settings, sub_env_max_kpa)
+                                          check_perception_settings)
 
 
 class VecPerceived(VecEnvWrapper):
@@ -31,8 +31,7 @@ class VecPerceived(VecEnvWrapper):
                  perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
-        if self.perceiver.reads_pressure:
-            self.perceiver.set_max_kpa(sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived"), "VecPerceived")
+        self.perceiver.set_sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
 
     def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self.perceiver.perceive_batch(obs)

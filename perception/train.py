@@ -120,7 +120,9 @@ def preprocess_all(ds: Dataset, method: Method, progress: bool = False, workers:
         out[i] = method.compact(ds.load_image(i))
 
     if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        from .runtime import available_cpus
+
+        workers = available_cpus()
     bar = None
     if progress:
         from tqdm import tqdm

@@ -136,6 +136,12 @@ class Perceiver:
         self.model.check_max_kpa(max_kpa, who, repr(self.name))
         self.max_kpa = float(max_kpa)
 
+    def set_sub_env_max_kpa(self, values: Any, who: str) -> None:
+        """`set_max_kpa` from a vector env's sub-envs (`get_attr("max_kpa")`), for a model
+        that reads pressures (they must then agree: `sub_env_max_kpa`); nothing otherwise."""
+        if self.reads_pressure:
+            self.set_max_kpa(sub_env_max_kpa(values, who), who)
+
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
         return perception_spaces(self.has_uncertainty)
@@ -258,8 +264,7 @@ class PerceivedVectorEnv(VectorWrapper):
             )
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
-        if self.perceiver.reads_pressure:
-            self.perceiver.set_max_kpa(sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv"), "PerceivedVectorEnv")
+        self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

@@ -35,9 +35,12 @@ class PerceptionExtractor(BaseFeaturesExtractor):
     the other observation entries, flattened]."""
 
     def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = "loop-A",
-                 freeze: bool = True, include_features: bool = False, max_kpa: float = 100.0) -> None:
-        """`max_kpa`: the envs' maximum pressure, of which `obs["pressure"]` is a fraction
-        (FingerConfig's 100 kPa by default); read only by a model that takes the pressures (`loop-AP`)."""
+                 freeze: bool = True, include_features: bool = False, max_kpa: float | None = None) -> None:
+        """`max_kpa`: the envs' maximum pressure (kPa), of which `obs["pressure"]` is a
+        fraction (`env.unwrapped.max_kpa`). A model that reads the pressures (`loop-AP`,
+        `loop-AP48k`) needs it: the observation space does not say it, and a wrong value
+        would scale every pressure the CNN reads without any error. `softfinger
+        train-agent` passes the training envs' own value; frame-only models ignore it."""
         from perception.inference import BendingPerception
         from perception.model import PRESSURE_SCALE_KPA
 
@@ -56,9 +59,16 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         # A model that reads the chamber pressures gets obs["pressure"] in its own units.
         self.pressure_gain: float | None = None
         if model.reads_pressure:
-            if "pressure" not in observation_space.spaces or not (max_kpa > 0 and np.isfinite(max_kpa)):
+            if "pressure" not in observation_space.spaces:
                 raise ValueError(f"perception model {str(perception_model)!r} reads the chamber pressures: it needs "
-                                 f"obs['pressure'] and max_kpa > 0, got keys {list(observation_space.spaces)}, max_kpa {max_kpa!r}")
+                                 f"obs['pressure'], got keys {list(observation_space.spaces)}")
+            if max_kpa is None:
+                raise ValueError(f"perception model {str(perception_model)!r} reads the chamber pressures, and "
+                                 "obs['pressure'] is a fraction of the envs' maximum pressure, which the observation "
+                                 "space does not carry: pass features_extractor_kwargs={'max_kpa': env.unwrapped.max_kpa} "
+                                 "(softfinger train-agent does)")
+            if isinstance(max_kpa, bool) or not isinstance(max_kpa, (int, float, np.number)) or not (np.isfinite(max_kpa) and max_kpa > 0):
+                raise ValueError(f"max_kpa must be the envs' maximum pressure, a finite number of kPa > 0, got {max_kpa!r}")
             model.check_max_kpa(max_kpa, "PerceptionExtractor", repr(str(perception_model)))
             self.pressure_gain = float(max_kpa) / PRESSURE_SCALE_KPA
         others = [k for k in sorted(observation_space.spaces) if k != key]

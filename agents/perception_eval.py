@@ -253,20 +253,24 @@ def _stats(err: np.ndarray) -> dict[str, Any]:
     }
 
 
+def forward_batches(model: BendingPerception, images: np.ndarray, pressure_kpa: np.ndarray | None = None,
+                    batch_size: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`model.forward_full` over frames (N, H, W, 3) in batches of `batch_size`:
+    probabilities (N, 4), markers (N, 3, 3) mm, uncertainty (N, 3) mm and novelty (N,).
+    `pressure_kpa` (N, 4): the measured pressures, for a model that reads them."""
+    outs = [model.forward_full(model.preprocess(images[s : s + batch_size]),
+                               None if pressure_kpa is None else pressure_kpa[s : s + batch_size])
+            for s in range(0, len(images), batch_size)]
+    probs, markers, unc, nov = (np.concatenate([o[k] for o in outs]) for k in range(4))
+    return probs, markers, unc, nov
+
+
 def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64) -> dict[str, Any]:
     """Marker errors on rollout frames: overall, per policy, per lighting level, and the
     tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
-    pred, unc, nov, ok = [], [], [], []
-    for s in range(0, len(frames.images), batch_size):
-        batch = frames.images[s : s + batch_size]
-        probs, markers, u, n = model.forward_full(model.preprocess(batch), frames.pressure(slice(s, s + batch_size), model))
-        pred.append(markers)
-        unc.append(u)
-        nov.append(n)
-        ok.append(plausible(markers, probs, n, batch))
-    err = np.linalg.norm(np.concatenate(pred) - frames.markers_mm, axis=-1)
-    predicted = np.concatenate(unc)
-    flagged = ~np.concatenate(ok)
+    probs, markers, predicted, nov = forward_batches(model, frames.images, frames.pressure(slice(None), model), batch_size)
+    err = np.linalg.norm(markers - frames.markers_mm, axis=-1)
+    flagged = ~plausible(markers, probs, nov, frames.images)
     edges = np.linspace(-1.0, 1.0, HEATMAP_BINS + 1)
     ix = np.clip(np.digitize(frames.net_command[:, 0], edges) - 1, 0, HEATMAP_BINS - 1)
     iy = np.clip(np.digitize(frames.net_command[:, 1], edges) - 1, 0, HEATMAP_BINS - 1)
@@ -292,7 +296,7 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
             "worst_cell_mm": float(np.nanmax(grid)) if np.isfinite(grid).any() else None,
         },
         "implausible_frames": int(flagged.sum()),
-        **({"uncertainty": {**uncertainty_vs_error(predicted, err), **_novelty_stats(np.concatenate(nov))}}
+        **({"uncertainty": {**uncertainty_vs_error(predicted, err), **_novelty_stats(nov)}}
            if model.has_uncertainty else {}),
     }
 
@@ -355,20 +359,14 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
     }
     out: dict[str, Any] = {}
     for name, imgs in variants.items():
-        u, m, nv = [], [], []
-        for s in range(0, len(imgs), batch_size):
-            p = pressure
-            if p is not None and name == "control_flipped_vertically":  # an up-bend seen as a down-bend
-                p = mirror_pressure(p, np.zeros(len(p), bool), np.ones(len(p), bool))
-            _, markers, unc, nov = model.forward_full(model.preprocess(imgs[s : s + batch_size]),
-                                                      None if p is None else p[s : s + batch_size])
-            u.append(unc[:, 2])
-            m.append(markers)
-            nv.append(nov)
+        p = pressure
+        if p is not None and name == "control_flipped_vertically":  # an up-bend seen as a down-bend
+            p = mirror_pressure(p, np.zeros(len(p), bool), np.ones(len(p), bool))
+        _, markers, unc, nov = forward_batches(model, imgs, p, batch_size)
         truth = frames.markers_mm[pick] * (_MIRROR_Y if name == "control_flipped_vertically" else 1.0)
-        err = np.linalg.norm(np.concatenate(m) - truth, axis=-1)[:, 2]
-        out[name] = {"uncertainty_tip_mm_median": float(np.median(np.concatenate(u))),
-                     "novelty_median": float(np.median(np.concatenate(nv))),
+        err = np.linalg.norm(markers - truth, axis=-1)[:, 2]
+        out[name] = {"uncertainty_tip_mm_median": float(np.median(unc[:, 2])),
+                     "novelty_median": float(np.median(nov)),
                      "actual_tip_error_mm_median": float(np.median(err))}
     return out
 

@@ -381,6 +381,28 @@ def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] =
     return None
 
 
+def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
+    """A `PerceptionExtractor` reads obs["pressure"] as a fraction of the training envs'
+    maximum pressure: give it theirs, or refuse a `max_kpa` the hyperparameters set
+    that differs from it (the extractor would scale every pressure wrongly)."""
+    from .features import PerceptionExtractor
+
+    policy_kwargs = kw.get("policy_kwargs") or {}
+    cls = policy_kwargs.get("features_extractor_class")
+    if not (isinstance(cls, type) and issubclass(cls, PerceptionExtractor)):
+        return
+    from softfinger_env.envs.perceived import sub_env_max_kpa
+
+    envs_kpa = sub_env_max_kpa(env.get_attr("max_kpa"), "train-agent")
+    extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
+    given = extractor_kwargs.get("max_kpa")
+    if given is not None and given != envs_kpa:
+        raise ValueError(f"features_extractor_kwargs max_kpa is {given!r} kPa, but the training envs' maximum "
+                         f"pressure is {envs_kpa:g} kPa: remove it (train-agent passes the envs' own) or make them agree")
+    extractor_kwargs["max_kpa"] = envs_kpa
+    kw["policy_kwargs"] = {**policy_kwargs, "features_extractor_kwargs": extractor_kwargs}
+
+
 def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
                 progress_bar: bool = True, threads: int = 1, say: Callable[[str], None] = print,
                 on_eval: Callable[[dict[str, float]], None] | None = None, **config: Any) -> Path:
@@ -412,6 +434,7 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     callbacks: list[Any] = []
     try:
         kw = algo_kwargs(algo, cfg["hyperparams"], n_actions=int(np.prod(env.action_space.shape)))
+        _bind_extractor_max_kpa(kw, env)
         policy = cfg["hyperparams"].get("policy", "MultiInputPolicy")
         try:
             import tensorboard  # noqa: F401

@@ -47,6 +47,7 @@ def _cli(*argv: str, cwd: str) -> str:
 
 
 def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
+    from agents.features import PerceptionExtractor
     from perception.inference import BendingPerception
     from perception.checkpoint import load_weights
     from perception.inference import resolve_weights
@@ -219,6 +220,10 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: BendingPerception.load("loop-AP").predict(frame, pressure_kpa=[150.0, 0.0, 0.0, 0.0])),
         ("the default perception on a finger of 120 kPa maximum pressure",
          lambda: gym.make("SoftFingerReach-v0", finger_config=FingerConfig().replace(chambers={"max_pressure_kpa": 120.0}))),
+        ("`PerceptionExtractor` on `loop-AP` without the envs' `max_kpa`",
+         lambda: PerceptionExtractor(
+             gym.spaces.Dict({"image": gym.spaces.Box(0.0, 1.0, (3, 115, 224), np.float32),
+                              "pressure": gym.spaces.Box(0.0, 1.0, (4,), np.float32)}), perception_model="loop-AP")),
         ("`loop-A` (the frame alone) given pressures",
          lambda: model.predict(frame, pressure_kpa=[60.0, 0.0, 0.0, 0.0])),
         ("a checkpoint with one NaN weight", nan_weights),

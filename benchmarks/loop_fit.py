@@ -8,7 +8,8 @@ frames, so more frames alone will not help), and on rollout frames of the enviro
 (`agents.perception_eval.rollout_frames`, nominal and randomised) as it is, and averaged
 over the frame and its three mirror images (left-right, up-down, both; the finger is
 symmetric about both planes, so a mirrored frame is the mirrored pose: see
-`perception.train.mirror_batch`). Errors are also split by the tip's distance from the
+`perception.train.mirror_batch`). A model that reads the chamber pressures (`loop-AP`)
+gets each frame's measured ones, mirrored with a mirrored frame. Errors are also split by the tip's distance from the
 axis and by whether the yellow tip section is in sight in the CNN's view (at large
 bends the blue section hides it from the camera at the base). Prints JSON.
 """
@@ -21,36 +22,34 @@ import json
 import numpy as np
 import torch
 
-from agents.perception_eval import rollout_frames
+from agents.perception_eval import forward_batches, rollout_frames
 from perception.colour import YELLOW, ChannelRelation
 from perception.dataset import load_dataset
 from perception.inference import BendingPerception
-from perception.train import mirror_batch
+from perception.train import mirror_batch, mirror_pressure
 
 
-def _forward(model: BendingPerception, images: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+def _forward(model: BendingPerception, images: np.ndarray,
+             pressure_kpa: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
     """The markers (N, 3, 3) mm and the predicted RMS error of each (N, 3) mm (None without
-    the head), from one forward pass."""
-    outs = [model.forward_full(model.preprocess(images[s : s + 64])) for s in range(0, len(images), 64)]
-    markers = np.concatenate([o[1] for o in outs])
-    return markers, (np.concatenate([o[2] for o in outs]) if model.has_uncertainty else None)
+    the head); `pressure_kpa` (N, 4) the frames' measured pressures (read by `loop-AP`'s kind)."""
+    _, markers, unc, _ = forward_batches(model, images, pressure_kpa if model.reads_pressure else None)
+    return markers, (unc if model.has_uncertainty else None)
 
 
-def _markers(model: BendingPerception, images: np.ndarray) -> np.ndarray:
-    return _forward(model, images)[0]
-
-
-def mirrored(model: BendingPerception, images: np.ndarray, as_is: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def mirrored(model: BendingPerception, images: np.ndarray, pressure_kpa: np.ndarray | None,
+             as_is: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Markers of each frame and of its mirror images, mapped back to the frame's own pose
-    (`mirror_batch` does both: a mirror is its own inverse); `as_is`: the frames' own
-    markers where already computed."""
+    (`mirror_batch` does both: a mirror is its own inverse; a mirrored frame's pressures
+    are mirrored with it); `as_is`: the frames' own markers where already computed."""
     n = len(images)
     none = np.zeros(n, dtype=np.int64)
-    out = {"as is": _markers(model, images) if as_is is None else as_is}
+    out = {"as is": _forward(model, images, pressure_kpa)[0] if as_is is None else as_is}
     for name, (h, v) in {"left-right": (True, False), "up-down": (False, True), "both": (True, True)}.items():
         fh, fv = np.full(n, h), np.full(n, v)
         flipped, _, _ = mirror_batch(images, np.zeros((n, 3, 3)), none, fh, fv)
-        _, out[name], _ = mirror_batch(np.zeros((n, 1, 1), np.uint8), _markers(model, flipped), none, fh, fv)
+        p = None if pressure_kpa is None else mirror_pressure(pressure_kpa, fh, fv)
+        _, out[name], _ = mirror_batch(np.zeros((n, 1, 1), np.uint8), _forward(model, flipped, p)[0], none, fh, fv)
     out["mean of the four"] = np.mean([out[k] for k in ("as is", "left-right", "up-down", "both")], axis=0)
     return out
 
@@ -121,13 +120,13 @@ def main() -> None:
         model = BendingPerception.load(w)
         res: dict[str, object] = {}
         for s in split:
-            pred, unc = _forward(model, images[s])
+            pred, unc = _forward(model, images[s], ds.pressure_kpa[split[s]])
             res[s] = _summary(pred, ds.markers_gt_mm[split[s]])
             views = np.stack([model.preprocessor.crop(im) for im in images[s]])
             res[f"{s}, by the tip section's sight"] = by_tip_sight(pred, ds.markers_gt_mm[split[s]], views, unc)
         for name, fr in rollouts.items():
-            as_is, unc = _forward(model, fr.images)
-            preds = mirrored(model, fr.images, as_is)
+            as_is, unc = _forward(model, fr.images, fr.pressure_kpa)
+            preds = mirrored(model, fr.images, fr.pressure_kpa if model.reads_pressure else None, as_is)
             res[f"rollouts {name} ({len(fr.images)} frames)"] = {k: _summary(v, fr.markers_mm) for k, v in preds.items()}
             res[f"rollouts {name}, by the tip's distance from the axis"] = by_bend(as_is, fr.markers_mm)
             res[f"rollouts {name}, by the tip section's sight"] = by_tip_sight(as_is, fr.markers_mm, fr.images, unc)

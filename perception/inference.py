@@ -317,10 +317,11 @@ class _AllHeads(torch.nn.Module):
     def __init__(self, net: BendingNet) -> None:
         super().__init__()
         self.net = net
+        self.novelty_fitted = net.novelty_fitted  # fixed in the exported graph
 
     def forward(self, x: torch.Tensor, pressure: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         h = self.net.features(x, pressure)
         logits, markers, log_var = self.net.heads(h)
         assert log_var is not None
-        uncertainty, novelty = self.net.uncertainty(h, log_var)  # units of marker_scale_mm
+        uncertainty, novelty = self.net.uncertainty(h, log_var, self.novelty_fitted)  # units of marker_scale_mm
         return logits, markers, log_var, novelty, uncertainty

@@ -133,21 +133,29 @@ class BendingNet(nn.Module):
         log_var = None if self.uncertainty_head is None else self.uncertainty_head(h.detach())
         return self.direction_head(h), self.marker_head(h).view(-1, N_MARKERS, 3), log_var
 
-    def novelty(self, h: torch.Tensor) -> torch.Tensor:
+    @property
+    def novelty_fitted(self) -> bool:
+        """Whether `novelty` measures anything: the head exists and `fit_novelty` has run."""
+        return self.uncertainty_head is not None and float(self.novelty_scale) > 0
+
+    def novelty(self, h: torch.Tensor, fitted: bool | None = None) -> torch.Tensor:
         """(N,) Mahalanobis distance of features `h` from the training frames', in units
         of its 99th percentile over them: <= 1 for 99 % of training frames, far above 1 for
-        frames unlike any. NaN until `fit_novelty` has run (or without the head)."""
-        if self.uncertainty_head is None or not float(self.novelty_scale) > 0:
+        frames unlike any. NaN until `fit_novelty` has run (or without the head).
+        `fitted`: `novelty_fitted`, decided beforehand (an exporter cannot branch on a
+        buffer's value); None reads it now."""
+        if not (self.novelty_fitted if fitted is None else fitted):
             return torch.full_like(h[:, 0], float("nan"))  # (N,), N traced from h (an export keeps it dynamic)
         d = h - self.feature_mean
         return torch.sqrt(((d @ self.feature_precision) * d).sum(dim=1).clamp_min(0.0)) / self.novelty_scale
 
-    def uncertainty(self, h: torch.Tensor, log_var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def uncertainty(self, h: torch.Tensor, log_var: torch.Tensor,
+                    fitted: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Each marker's uncertainty (N, 3) in units of l and the novelty (N,) from the
         features `h` and the head's `log_var`: the predicted RMS error plus, where the
         novelty exceeds 1, (novelty - 1) times the marker's training spread (nothing is
         added while the novelty model is unfitted, its novelty NaN)."""
-        novelty = self.novelty(h)
+        novelty = self.novelty(h, fitted)
         excess = torch.nan_to_num(novelty - 1.0, nan=0.0).clamp_min(0.0)
         return torch.exp(0.5 * log_var) + excess[:, None] * self.marker_spread[None, :], novelty
 

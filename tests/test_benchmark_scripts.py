@@ -33,3 +33,33 @@ def test_loop_fit_splits_the_error_by_whether_the_tip_section_is_in_sight(monkey
     assert seen["mean_mm"] == 1.0 and hidden["mean_mm"] == 4.0
     assert seen["predicted_error_per_marker_mm"] == [0.5, 0.5, 2.0] and hidden["predicted_error_per_marker_mm"] == [1.0, 2.0, 8.0]
     assert "predicted_error_per_marker_mm" not in loop_fit.by_tip_sight(pred, true, views)["tip section in sight"]
+
+
+def test_loop_fit_mirrors_the_pressures_with_the_frame_for_a_model_that_reads_them(monkeypatch):
+    """A mirrored frame is the mirrored finger, so a pressure-reading model must get the
+    mirrored pressures with it: a model that reads only the pressures then gives the same
+    pose for a frame and each of its mirror images, mapped back."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    loop_fit = importlib.import_module("loop_fit")
+
+    class ReadsOnlyPressures:
+        reads_pressure, has_uncertainty = True, True
+
+        def preprocess(self, images):
+            return images
+
+        def forward_full(self, x, pressure_kpa):
+            up, down, left, right = np.asarray(pressure_kpa, dtype=np.float64).T
+            markers = np.stack([right - left, down - up, np.full_like(up, 50.0)], axis=1)[:, None, :].repeat(3, 1)
+            n = len(markers)
+            return np.full((n, 4), 0.25), markers, np.ones((n, 3)), np.zeros(n)
+
+    images = np.zeros((2, 115, 224, 3), np.uint8)
+    pressure = np.array([[10.0, 0.0, 0.0, 60.0], [0.0, 30.0, 20.0, 0.0]])
+    out = loop_fit.mirrored(ReadsOnlyPressures(), images, pressure)
+    expected = np.array([[60.0, -10.0, 50.0], [-20.0, 30.0, 50.0]])[:, None, :].repeat(3, 1)
+    for name in ("as is", "left-right", "up-down", "both", "mean of the four"):
+        np.testing.assert_allclose(out[name], expected, err_msg=name)
+    markers, unc = loop_fit._forward(ReadsOnlyPressures(), images, pressure)
+    np.testing.assert_allclose(markers, expected)
+    np.testing.assert_allclose(unc, np.ones((2, 3)))

@@ -186,7 +186,13 @@ def test_the_backbone_extractor_feeds_a_pressure_reading_model_the_observed_pres
     env.close()
     # SB3 hands the extractor channel-first images in [0, 1].
     space = gym.spaces.Dict({**space.spaces, "image": gym.spaces.Box(0.0, 1.0, (3, 115, 224), np.float32)})
-    ext = PerceptionExtractor(space, perception_model=str(pressure_model))
+    # The observation space does not say what obs["pressure"] is a fraction of: the extractor must be told.
+    with pytest.raises(ValueError, match=r"does not carry: pass features_extractor_kwargs=\{'max_kpa'"):
+        PerceptionExtractor(space, perception_model=str(pressure_model))
+    for bad in (0.0, -100.0, float("nan"), True, "100"):
+        with pytest.raises(ValueError, match=r"max_kpa must be the envs' maximum pressure"):
+            PerceptionExtractor(space, perception_model=str(pressure_model), max_kpa=bad)
+    ext = PerceptionExtractor(space, perception_model=str(pressure_model), max_kpa=100.0)
     batch = {k: torch.as_tensor(np.asarray(v, np.float32)[None]) for k, v in obs.items()}
     batch["image"] = torch.as_tensor(obs["image"].transpose(2, 0, 1)[None] / 255.0, dtype=torch.float32)
     with torch.no_grad():
@@ -194,7 +200,36 @@ def test_the_backbone_extractor_feeds_a_pressure_reading_model_the_observed_pres
     expected = BendingPerception.load(pressure_model).predict(obs["image"], pressure_kpa=info["pressure_kpa"]).markers_mm
     np.testing.assert_allclose(markers, expected, atol=1e-3)
     with pytest.raises(ValueError, match="reads the chamber pressures"):
-        PerceptionExtractor(gym.spaces.Dict({"image": space["image"]}), perception_model=str(pressure_model))
+        PerceptionExtractor(gym.spaces.Dict({"image": space["image"]}), perception_model=str(pressure_model),
+                            max_kpa=100.0)
+    # A frame-only model needs no pressure scale.
+    PerceptionExtractor(space, perception_model="loop-A")
+
+
+def test_train_agent_gives_the_backbone_extractor_the_training_envs_pressure_scale(pressure_model):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import softfinger_env  # noqa: F401
+    from agents.features import PerceptionExtractor
+    from agents.training import _bind_extractor_max_kpa
+    from softfinger_env import FingerConfig
+
+    finger = FingerConfig().replace(chambers={"max_pressure_kpa": 80.0})
+    env = make_vec_env("softfinger_env:SoftFingerReach-v0", n_envs=2,
+                       env_kwargs={"obs_mode": "image", "finger_config": finger})
+    try:
+        kw = {"policy_kwargs": {"features_extractor_class": PerceptionExtractor,
+                                "features_extractor_kwargs": {"perception_model": str(pressure_model)}}}
+        _bind_extractor_max_kpa(kw, env)
+        assert kw["policy_kwargs"]["features_extractor_kwargs"] == {"perception_model": str(pressure_model), "max_kpa": 80.0}
+        kw["policy_kwargs"]["features_extractor_kwargs"]["max_kpa"] = 100.0
+        with pytest.raises(ValueError, match=r"max_kpa is 100.0 kPa, but the training envs' maximum pressure is 80 kPa"):
+            _bind_extractor_max_kpa(kw, env)
+        other = {"policy_kwargs": {"net_arch": [8]}}
+        _bind_extractor_max_kpa(other, env)  # another extractor: untouched
+        assert other == {"policy_kwargs": {"net_arch": [8]}}
+    finally:
+        env.close()
 
 
 def test_pressures_outside_the_trained_range_are_refused_where_they_enter(pressure_model):

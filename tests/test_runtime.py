@@ -164,3 +164,33 @@ def test_softmax_of_a_non_finite_logit_is_nan_without_a_warning():
         warnings.simplefilter("error")
         out = softmax(np.array([[np.inf, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0, 4.0]], np.float32))
     assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
+
+
+@pytest.mark.parametrize("name", ["loop-AP48k", "loop-A"])
+def test_the_exported_graph_is_one_torch_export_can_trace(frames, name):
+    """The TorchScript ONNX exporter is deprecated; its successor (torch.onnx.export with
+    dynamo=True, which needs onnxscript) first traces the graph with torch.export, which
+    cannot branch on a buffer's value. The all-heads module decides at construction
+    whether the novelty is fitted, so torch.export traces it, with a dynamic batch, to
+    the outputs of the model itself (fitted and unfitted novelty alike)."""
+    import copy
+
+    from perception.inference import _AllHeads
+
+    for fitted in (True, False):
+        model = copy.deepcopy(BendingPerception.load(name))
+        if not fitted:
+            model.net.novelty_scale.zero_()
+        x = model.preprocess(frames[:3])
+        p = torch.full((3, 4), 0.3) if model.reads_pressure else None
+        args = (x[:2],) + ((p[:2],) if p is not None else ())  # batch 1 would be specialised
+        batch = torch.export.Dim("batch")
+        exported = torch.export.export(_AllHeads(model.net).eval(), args,
+                                       dynamic_shapes=tuple({0: batch} for _ in args))
+        with torch.no_grad():
+            got = exported.module()(x, *(() if p is None else (p,)))
+            logits, markers, log_var = model.net.forward_all(x, p)
+            uncertainty, novelty = model.net.uncertainty(model.net.features(x, p), log_var)
+        for a, b in zip(got, (logits, markers, log_var, novelty, uncertainty)):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-5, atol=1e-5, equal_nan=True)
+        assert bool(torch.isnan(got[3]).all()) == (not fitted)

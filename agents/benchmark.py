@@ -71,17 +71,19 @@ class ControllerSpec:
 
 def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
     """The benchmark's controllers: scripted ones, the shipped SAC, and `agents` (name -> path)."""
-    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL
 
     from .training import POLICIES_DIR, resolve_agent, trained_env_kwargs
 
+    perceived = {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL,
+                 "perception_mirror_average": DEFAULT_PERCEPTION_MIRROR_AVERAGE}
     specs = [
         ControllerSpec("open loop", "open_loop", {"obs_mode": "state"}, note="calibrated map, never looks"),
-        ControllerSpec("closed loop (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},
+        ControllerSpec("closed loop (perceived)", "closed_loop", dict(perceived),
                        note="map + integral on the CNN's markers (the default perception), each weighed by its predicted error"),
         ControllerSpec("closed loop (true markers)", "closed_loop", {"obs_mode": "state"},
                        note="privileged reference: the simulator's markers"),
-        ControllerSpec("closed loop + damping (perceived)", "closed_loop", {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL},
+        ControllerSpec("closed loop + damping (perceived)", "closed_loop", dict(perceived),
                        note=f"the same plus damping {DAMPING} (derivative on the CNN's markers)",
                        controller_kwargs={"damping": DAMPING}),
         ControllerSpec("closed loop + damping (true markers)", "closed_loop", {"obs_mode": "state"},

@@ -95,6 +95,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    if args.mirror_average and not args.rollouts:
+        raise ValueError("--mirror-average applies to --rollouts (the environments' frames)")
     import softfinger_env  # noqa: F401
     from agents.perception_eval import (evaluate, evaluate_rollouts, latency, plot_heatmap, rollout_frames, simulate_test_frames,
                                         uncertainty_on_unfamiliar_frames)
@@ -105,17 +107,21 @@ def _eval(args: argparse.Namespace) -> int:
     if args.rollouts:
         # The distribution controllers make: env rollouts, nominal or randomised.
         frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True)
-        for w in args.weights:
+        # With --mirror-average each model is measured twice on the same frames: as it is
+        # and reading each frame with its mirror images ("<model>, mirror-averaged").
+        for w, mirror in [(w, m) for w in args.weights for m in ((False, True) if args.mirror_average else (False,))]:
             model = BendingPerception.load(w)
-            out[w] = evaluate_rollouts(model, frames)
+            key = f"{w}, mirror-averaged" if mirror else w
+            out[key] = evaluate_rollouts(model, frames, mirror_average=mirror)
             if model.has_uncertainty:
-                out[w]["uncertainty_on_unfamiliar_frames"] = uncertainty_on_unfamiliar_frames(model, frames, seed=args.seed)
-            out[w]["rollouts"] = {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
-                                  "lighting": args.lighting, "frames": int(len(frames.images))}
+                out[key]["uncertainty_on_unfamiliar_frames"] = uncertainty_on_unfamiliar_frames(
+                    model, frames, seed=args.seed, mirror_average=mirror)
+            out[key]["rollouts"] = {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
+                                    "lighting": args.lighting, "frames": int(len(frames.images)), "mirror_average": mirror}
             if args.out:
-                png = Path(args.out) / f"heatmap_{Path(str(w)).name}.png"
-                plot_heatmap(out[w], png)
-                out[w]["heatmap_png"] = str(png)
+                png = Path(args.out) / f"heatmap_{Path(str(w)).name}{'_mirror' if mirror else ''}.png"
+                plot_heatmap(out[key], png)
+                out[key]["heatmap_png"] = str(png)
     else:
         models = {w: BendingPerception.load(w) for w in args.weights}
         reading = [w for w, m in models.items() if m.reads_pressure]
@@ -468,6 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the collection's bending processes; adds a heat map of tip error over the command square")
     p.add_argument("--episodes", type=int, default=10, help="--rollouts: episodes per rollout policy (default: %(default)s)")
     p.add_argument("--randomize", action="store_true", help="--rollouts: per-episode payload, stiffness, pushes and light")
+    p.add_argument("--mirror-average", action="store_true",
+                   help="--rollouts: also measure each model reading every frame with its three mirror images, "
+                        "averaged (the envs' perception_mirror_average=True)")
     _out(p, "folder for eval_perception.json (and heat maps with --rollouts)")
     p.set_defaults(func=_eval)
 

@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from perception.inference import BendingPerception, plausible
-from perception.train import mirror_pressure, rank_correlation
+from perception.directions import mirror_pressure
+from perception.train import rank_correlation
 from perception.dataset import row_markers
 from perception.directions import DIRECTIONS
 from softfinger_env.datagen.collect import CollectConfig, simulate
@@ -254,21 +255,25 @@ def _stats(err: np.ndarray) -> dict[str, Any]:
 
 
 def forward_batches(model: BendingPerception, images: np.ndarray, pressure_kpa: np.ndarray | None = None,
-                    batch_size: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    batch_size: int = 64, mirror_average: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """`model.forward_full` over frames (N, H, W, 3) in batches of `batch_size`:
     probabilities (N, 4), markers (N, 3, 3) mm, uncertainty (N, 3) mm and novelty (N,).
-    `pressure_kpa` (N, 4): the measured pressures, for a model that reads them."""
+    `pressure_kpa` (N, 4): the measured pressures, for a model that reads them;
+    `mirror_average`: each frame read with its mirror images (`perception.inference.mirror_averaged`)."""
     outs = [model.forward_full(model.preprocess(images[s : s + batch_size]),
-                               None if pressure_kpa is None else pressure_kpa[s : s + batch_size])
+                               None if pressure_kpa is None else pressure_kpa[s : s + batch_size], mirror_average)
             for s in range(0, len(images), batch_size)]
     probs, markers, unc, nov = (np.concatenate([o[k] for o in outs]) for k in range(4))
     return probs, markers, unc, nov
 
 
-def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64) -> dict[str, Any]:
+def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64,
+                      mirror_average: bool = False) -> dict[str, Any]:
     """Marker errors on rollout frames: overall, per policy, per lighting level, and the
-    tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
-    probs, markers, predicted, nov = forward_batches(model, frames.images, frames.pressure(slice(None), model), batch_size)
+    tip error's mean over a grid of the command square (HEATMAP_BINS per axis).
+    `mirror_average`: each frame read with its mirror images, averaged."""
+    probs, markers, predicted, nov = forward_batches(model, frames.images, frames.pressure(slice(None), model), batch_size,
+                                                     mirror_average)
     err = np.linalg.norm(markers - frames.markers_mm, axis=-1)
     flagged = ~plausible(markers, probs, nov, frames.images)
     edges = np.linspace(-1.0, 1.0, HEATMAP_BINS + 1)
@@ -338,7 +343,7 @@ def _novelty_stats(novelty: np.ndarray) -> dict[str, float]:
 
 
 def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFrames, n: int = 200, seed: int = 0,
-                                     batch_size: int = 64) -> dict[str, Any]:
+                                     batch_size: int = 64, mirror_average: bool = False) -> dict[str, Any]:
     """Uncertainty of the tip and novelty (medians over `n` rollout frames) on the frames
     as they are and made unlike anything in training: heavy sensor noise, colour channels
     swapped, uniform noise, all white; and, as controls that are still frames of this
@@ -362,7 +367,7 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
         p = pressure
         if p is not None and name == "control_flipped_vertically":  # an up-bend seen as a down-bend
             p = mirror_pressure(p, np.zeros(len(p), bool), np.ones(len(p), bool))
-        _, markers, unc, nov = forward_batches(model, imgs, p, batch_size)
+        _, markers, unc, nov = forward_batches(model, imgs, p, batch_size, mirror_average)
         truth = frames.markers_mm[pick] * (_MIRROR_Y if name == "control_flipped_vertically" else 1.0)
         err = np.linalg.norm(markers - truth, axis=-1)[:, 2]
         out[name] = {"uncertainty_tip_mm_median": float(np.median(unc[:, 2])),

@@ -120,7 +120,9 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
     # learnt to reach in 30 min (benchmarks/results/agent_choices.png): see the README.
     # Its perception is loop-A, the environments' default when it was trained.
     "sac-reach-perception": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
-                             "env_kwargs": {"randomize": False, "perception_model": "loop-A"}, "n_timesteps": 60_000, "seed": 0,
+                             "env_kwargs": {"randomize": False, "perception_model": "loop-A",
+                                            "perception_mirror_average": False},  # as shipped (before 0.14.0's default)
+                             "n_timesteps": 60_000, "seed": 0,
                              "eval_freq": 5000, "eval_episodes": 20},
 }
 

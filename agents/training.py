@@ -41,7 +41,7 @@ import yaml
 
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL
 
 from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
 
@@ -167,6 +167,7 @@ def resolve_config(
         # Recorded, so that the policy is evaluated, resumed and demonstrated on the
         # perception it was trained on even after the environments' default changes.
         kwargs.setdefault("perception_model", DEFAULT_PERCEPTION_MODEL)
+        kwargs.setdefault("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE)
     steps = int(n_timesteps if n_timesteps is not None else hp.get("n_timesteps", 100_000))
     envs = int(n_envs if n_envs is not None else hp.get("n_envs", 1))
     for name, value, low in (("n_timesteps", steps, 1), ("n_envs", envs, 1), ("eval_freq", eval_freq, 1),
@@ -210,6 +211,7 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
                                       perception_model=kwargs.get("perception_model", DEFAULT_PERCEPTION_MODEL),
                                       perception_threads=1,
                                       perception_backend=kwargs.get("perception_backend", DEFAULT_PERCEPTION_BACKEND),
+                                      perception_mirror_average=kwargs.get("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE),
                                       env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
         return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
@@ -416,7 +418,9 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     cfg = resolve_config(algo, env_id, **config)
     run_json = out / "run.json"
     if run_json.is_file():
-        diff = config_diff(json.loads(run_json.read_text()), cfg)
+        old = json.loads(run_json.read_text())
+        old["env_kwargs"] = with_legacy_perception(old.get("env_kwargs") or {})  # a run of an earlier version
+        diff = config_diff(old, cfg)
         if diff:
             raise ValueError(f"{out} holds a different run (was vs now: {diff}); choose another --out")
     if (out / "model.json").is_file() and (out / "model.zip").is_file():
@@ -503,19 +507,35 @@ def _wall_at(steps: int, rows: list[dict[str, float]], fallback: float) -> float
 LEGACY_PERCEPTION_MODEL = "loop-A"
 
 
-def trained_env_kwargs(meta: Mapping[str, Any]) -> dict[str, Any]:
-    """The env keywords a trained agent saw, less its randomisation: those of its metadata,
-    plus, for the perceived observation, the perception model (`LEGACY_PERCEPTION_MODEL`
-    for a run made before the metadata recorded it)."""
-    kw = {k: v for k, v in dict(meta.get("env_kwargs") or {}).items() if k != "randomize"}
+def with_legacy_perception(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """Env keywords of a run's metadata or run.json, with what a run made before they
+    were recorded used: `LEGACY_PERCEPTION_MODEL` before 0.12.0, each frame read once
+    (no mirror averaging) before 0.14.0."""
+    kw = dict(env_kwargs)
     if kw.get("obs_mode", "perception") == "perception":
         kw.setdefault("perception_model", LEGACY_PERCEPTION_MODEL)
+        kw.setdefault("perception_mirror_average", False)
     return kw
+
+
+def trained_env_kwargs(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The env keywords a trained agent saw, less its randomisation: those of its metadata,
+    with the perception of its time where the metadata is older than the keyword
+    (`with_legacy_perception`)."""
+    return with_legacy_perception({k: v for k, v in dict(meta.get("env_kwargs") or {}).items() if k != "randomize"})
 
 
 def resolve_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
     """A shipped policy name ("sac-reach-perception"), a run folder or a model .zip ->
-    (the .zip, its metadata)."""
+    (the .zip, its metadata, whose env keywords name the perception of the run's time
+    where it is older than them: `with_legacy_perception`)."""
+    path, meta = _find_agent(name_or_path)
+    if meta.get("env_kwargs") is not None:
+        meta = {**meta, "env_kwargs": with_legacy_perception(meta["env_kwargs"])}
+    return path, meta
+
+
+def _find_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
     p = Path(name_or_path)
     shipped = POLICIES_DIR / (str(name_or_path).replace("-", "_") + ".zip")
     if not p.exists() and shipped.is_file():

@@ -20,7 +20,7 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
-from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver,
+from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL, PERCEPTION_KWARGS, Perceiver,
                                           check_perception_settings)
 
 
@@ -28,8 +28,9 @@ class VecPerceived(VecEnvWrapper):
     """An SB3 `VecEnv` of softfinger envs in `obs_mode="image"`, observed through the CNN."""
 
     def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
-        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
+                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
+                 perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
         self.perceiver.set_sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
 
@@ -71,6 +72,7 @@ def make_perceived_sb3_vec(
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
+    perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,
@@ -80,11 +82,10 @@ def make_perceived_sb3_vec(
     inherit its GL context) and import softfinger_env through the "module:id" form.
     `wrapper_class` wraps each worker's env (SB3's make_vec_env keyword; it must keep the
     `image` entry, which is perceived here)."""
-    env_kwargs = {k: v for k, v in (env_kwargs or {}).items()
-                  if k not in ("perception_model", "perception_threads", "perception_backend")}
+    env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in PERCEPTION_KWARGS}
     if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
         raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
-    check_perception_settings(perception_threads, perception_backend)  # before any worker starts
+    check_perception_settings(perception_threads, perception_backend, perception_mirror_average)  # before any worker starts
     env_kwargs["obs_mode"] = "image"
     vec_env_kwargs = dict(vec_env_kwargs or {})
     if vec_env_cls is SubprocVecEnv:
@@ -93,7 +94,7 @@ def make_perceived_sb3_vec(
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
                         env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs, wrapper_class=wrapper_class)
     try:
-        return VecPerceived(venv, perception_model, perception_threads, perception_backend)
+        return VecPerceived(venv, perception_model, perception_threads, perception_backend, perception_mirror_average)
     except Exception:
         venv.close()  # its workers, made here, must not outlive a refusal
         raise

@@ -249,6 +249,7 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
         ("`perception_model='nope'`", lambda: gym.make("SoftFingerReach-v0", perception_model="nope")),
         ("`perception_backend='onnx'`", lambda: gym.make("SoftFingerReach-v0", perception_backend="onnx")),
         ("`perception_threads=-1`", lambda: gym.make("SoftFingerReach-v0", perception_threads=-1)),
+        ("`perception_mirror_average='yes'`", lambda: gym.make("SoftFingerReach-v0", perception_mirror_average="yes")),
         ("`make_perceived_vec(..., perception_backend='tf')` (refused before any worker starts)",
          lambda: make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_backend="tf")),
         ("a push of 1e7 N (physics diverges)", huge_push),

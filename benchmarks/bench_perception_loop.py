@@ -1,6 +1,9 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-AP48k] [--steps 300] [--repeats 5]
+    python benchmarks/bench_perception_loop.py [--model loop-AP48k] [--steps 300] [--repeats 5] [--mirror-average]
+
+`--mirror-average` measures the perception reading every frame with its three mirror
+images (the envs' `perception_mirror_average=True`: four CNN readings a frame).
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
   CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
@@ -50,9 +53,10 @@ def _frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(out), np.array(pressure)
 
 
-def cnn_latency(model: str, frames: np.ndarray, pressures: np.ndarray, backend: str) -> dict[str, float]:
+def cnn_latency(model: str, frames: np.ndarray, pressures: np.ndarray, backend: str,
+                mirror_average: bool = False) -> dict[str, float]:
     """Both the CNN and the reference workload on one thread (`pressures`: kPa, one row per frame)."""
-    perceiver = Perceiver(model, num_threads=1, backend=backend)
+    perceiver = Perceiver(model, num_threads=1, backend=backend, mirror_average=mirror_average)
     a = torch.randn(256, 256)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -77,15 +81,16 @@ def cnn_latency(model: str, frames: np.ndarray, pressures: np.ndarray, backend: 
 
 
 def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int = 1,
-                    backend: str = DEFAULT_PERCEPTION_BACKEND) -> float:
+                    backend: str = DEFAULT_PERCEPTION_BACKEND, mirror_average: bool = False) -> float:
     """`threads`: the CNN's threads in perception mode (0: the runtime's default)."""
-    kw = ({"perception_model": model, "perception_threads": threads, "perception_backend": backend}
-          if mode == "perception" else {})
+    kw = ({"perception_model": model, "perception_threads": threads, "perception_backend": backend,
+           "perception_mirror_average": mirror_average} if mode == "perception" else {})
     return env_steps_per_s(mode, steps, seed, **kw)
 
 
-def batched_rate(model: str, num_envs: int, steps: int, seed: int) -> float:
-    venv = make_perceived_vec("softfinger_env:SoftFingerReach-v0", num_envs=num_envs, perception_model=model)
+def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_average: bool = False) -> float:
+    venv = make_perceived_vec("softfinger_env:SoftFingerReach-v0", num_envs=num_envs, perception_model=model,
+                              perception_mirror_average=mirror_average)
     venv.reset(seed=seed)
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
     venv.step(actions[0])  # warm-up
@@ -103,34 +108,38 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)
+    ap.add_argument("--mirror-average", action="store_true", help="each frame read with its three mirror images")
     args = ap.parse_args()
+    mirror = args.mirror_average
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     frames, pressures = _frames(200, seed=0)
 
     # One pinned core for the single-env figures, as an RL loop of one env would use.
     if cores:
         os.sched_setaffinity(0, {cores[0]})
-    latency = cnn_latency(args.model, frames, pressures, DEFAULT_PERCEPTION_BACKEND)
-    latency_torch = cnn_latency(args.model, frames, pressures, "torch")
+    latency = cnn_latency(args.model, frames, pressures, DEFAULT_PERCEPTION_BACKEND, mirror)
+    latency_torch = cnn_latency(args.model, frames, pressures, "torch", mirror)
     single: dict[str, list[float]] = {"image": [], "perception": [], "perception_torch": []}
     for r in range(args.repeats):
         single["image"].append(single_env_rate("image", args.model, args.steps, seed=r))
-        single["perception"].append(single_env_rate("perception", args.model, args.steps, seed=r))
+        single["perception"].append(single_env_rate("perception", args.model, args.steps, seed=r, mirror_average=mirror))
         single["perception_torch"].append(single_env_rate("perception", args.model, args.steps, seed=r,
-                                                          backend="torch"))
+                                                          backend="torch", mirror_average=mirror))
     if cores:
         os.sched_setaffinity(0, set(cores))
     # The batched path uses the whole machine: workers render in parallel.
-    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r) for r in range(args.repeats)]
+    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror)
+               for r in range(args.repeats)]
     # The single perceived env again, unpinned and with the runtime's default threads as the
     # batched path has, as its baseline.
-    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0)
+    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0, mirror_average=mirror)
                        for r in range(args.repeats)]
 
     med = {k: statistics.median(v) for k, v in single.items()}
     b, s = statistics.median(batched), statistics.median(single_unpinned)
     print(json.dumps({
         "model": args.model,
+        "mirror_average": mirror,
         "cores": len(cores) if cores else os.cpu_count(),
         "backend": DEFAULT_PERCEPTION_BACKEND,
         **latency,

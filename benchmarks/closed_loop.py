@@ -3,6 +3,7 @@ and on perceived markers, nominal and with a softer finger.
 
     python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-AP48k and loop-A
     python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
+    python benchmarks/closed_loop.py --models loop-AP48k --mirror-average --trust-mm 0   # also each frame with its mirror images
 
 Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
 feedback), the table plus an integral term on the observed markers (by default each
@@ -66,6 +67,8 @@ def main() -> None:
     ap.add_argument("--trust-mm", type=float, default=1.0,
                     help="also run the integral weighted by the model's predicted error (0: off; models with an uncertainty head)")
     ap.add_argument("--table", default=None, help="cache file for the steady-state table (built if missing)")
+    ap.add_argument("--mirror-average", action="store_true",
+                    help="also put each model in the loop reading every frame with its mirror images (perception_mirror_average=True)")
     args = ap.parse_args()
     if args.table and Path(args.table).exists():
         table = pickle.loads(Path(args.table).read_bytes())
@@ -91,6 +94,12 @@ def main() -> None:
             if args.trust_mm and Perceiver(m).has_uncertainty:
                 results[cond][f"lookup + uncertainty-weighted integral (trust {args.trust_mm} mm), perceived ({m})"] = run(
                     kw, ClosedLoopController(table, trust_mm=args.trust_mm, uncertainty_floor_mm=None), args.episodes)
+            if args.mirror_average:
+                mkw = {**kw, "perception_mirror_average": True}
+                results[cond][f"lookup + integral, perceived ({m}, mirror-averaged)"] = run(
+                    mkw, ClosedLoopController(table), args.episodes)
+                results[cond][f"lookup + integral, equal marker weights, perceived ({m}, mirror-averaged)"] = run(
+                    mkw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes)
         print(json.dumps({cond: results[cond]}), flush=True)
     print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
 

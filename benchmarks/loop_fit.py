@@ -26,7 +26,8 @@ from agents.perception_eval import forward_batches, rollout_frames
 from perception.colour import YELLOW, ChannelRelation
 from perception.dataset import load_dataset
 from perception.inference import BendingPerception
-from perception.train import mirror_batch, mirror_pressure
+from perception.directions import mirror_pressure
+from perception.train import mirror_batch
 
 
 def _forward(model: BendingPerception, images: np.ndarray,

@@ -35,3 +35,20 @@ def direction_class(displacement_mm: np.ndarray, min_displacement_mm: float = 2.
 def direction_name(index: int) -> str:
     """The name of a direction class, "none" for -1."""
     return DIRECTIONS[index] if index >= 0 else "none"
+
+
+# Direction indices under a left-right and an up-down mirror of the view (up, down, left,
+# right; -1, a straight finger, stays). The chambers are in the directions' order
+# (perception.model.CHAMBERS), so a mirror permutes them the same way. Each is its own inverse.
+MIRROR_LEFT_RIGHT = np.array([0, 1, 3, 2, -1])
+MIRROR_UP_DOWN = np.array([1, 0, 2, 3, -1])
+
+
+def mirror_pressure(pressure: np.ndarray, flip_h: np.ndarray, flip_v: np.ndarray) -> np.ndarray:
+    """Chamber pressures (N, 4: up, down, left, right) of the mirrored fingers: left and
+    right swapped where `flip_h`, up and down where `flip_v`. A copy."""
+    p = np.array(pressure, copy=True)
+    flip_h, flip_v = np.asarray(flip_h, bool), np.asarray(flip_v, bool)
+    p[flip_h] = p[flip_h][:, MIRROR_LEFT_RIGHT[:4]]
+    p[flip_v] = p[flip_v][:, MIRROR_UP_DOWN[:4]]
+    return p

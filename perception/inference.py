@@ -18,14 +18,14 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 import torch
 
 from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
-from .directions import DIRECTIONS
+from .directions import DIRECTIONS, MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN, mirror_pressure
 from .model import CHAMBERS, N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
 from .preprocess import CropScale, preprocessor
 
@@ -77,6 +77,54 @@ NOVELTY_LIMIT = 1.5
 # measure 2.3 at least (max over channels, as `blank` samples them;
 # benchmarks/results/unreadable_frames.json, `spread_min`), a black or white frame 0.
 BLANK_STD = 1.0
+
+
+# The views `mirror_averaged` reads a frame in: (left-right, up-down) flips of the CNN's
+# input. The finger is symmetric about both planes, so a mirrored view is the view of the
+# mirrored pose (tests/test_train_options.py renders it), whose markers, mirrored back,
+# are the frame's own.
+MIRRORS = ((False, False), (True, False), (False, True), (True, True))
+
+Forward = Callable[[Any, Any], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`forward`'s outputs (probabilities (N, 4), markers (N, 3, 3) mm, uncertainty (N, 3)
+    mm, novelty (N,)) averaged over each preprocessed frame (N, C, H, W) and its three
+    mirror images (`MIRRORS`), each mapped back to the frame's own pose: markers' x
+    negated for a left-right flip, y for an up-down flip, the direction probabilities and
+    the chamber pressures permuted. Four readings of each frame whose errors partly
+    cancel, for four times the CNN's work. The uncertainty is the mean of the four
+    views' own (each is an estimate for one view, so it overstates the average's error),
+    the novelty the mean of theirs.
+    `forward` is `BendingPerception.forward_full` or `perception.runtime.OnnxCNN`; the
+    frames as they are go first and alone, so bad input is refused naming its own frame."""
+    n = len(x)
+    p = None if pressure_kpa is None else np.asarray(pressure_kpa, dtype=np.float64)
+    if p is not None and p.shape == (N_CHAMBERS,) and n == 1:
+        p = p[None]
+    outs = [forward(x, p)]
+    flips = MIRRORS[1:]
+    # The mirror images are made in numpy, on this thread: torch ops here would run on
+    # torch's thread pool, which the ONNX Runtime path leaves at one per core (spinning
+    # threads on a process pinned to one core cost far more than the flips).
+    arr = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    views: Any = np.concatenate([np.flip(arr, [d for d, f in ((3, h), (2, v)) if f]) for h, v in flips])
+    if isinstance(x, torch.Tensor):
+        views = torch.from_numpy(views)
+    pv = None if p is None else np.concatenate([mirror_pressure(p, np.full(n, h), np.full(n, v)) for h, v in flips])
+    probs_m, markers_m, unc_m, nov_m = forward(views, pv)
+    for k, (h, v) in enumerate(flips):
+        sl = slice(k * n, (k + 1) * n)
+        probs, markers = probs_m[sl], np.array(markers_m[sl], copy=True)
+        if h:
+            markers[..., 0] *= -1
+            probs = probs[:, MIRROR_LEFT_RIGHT[:4]]
+        if v:
+            markers[..., 1] *= -1
+            probs = probs[:, MIRROR_UP_DOWN[:4]]
+        outs.append((probs, markers, unc_m[sl], nov_m[sl]))
+    return tuple(np.mean([o[i] for o in outs], axis=0).astype(outs[0][i].dtype) for i in range(4))  # type: ignore[return-value]
 
 
 def blank(images: np.ndarray) -> np.ndarray:
@@ -228,8 +276,12 @@ class BendingPerception:
         return probs, markers, unc
 
     @torch.inference_mode()
-    def forward_full(self, x: torch.Tensor, pressure_kpa: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def forward_full(self, x: torch.Tensor, pressure_kpa: Any = None,
+                     mirror_average: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`forward_all` plus each frame's novelty (N,) (NaN without the head).
+        `mirror_average`: read each frame and its three mirror images and average them
+        (`mirror_averaged`: about a quarter less marker error on the environments'
+        rollouts for four times the work).
 
         The uncertainty is the head's predicted RMS error plus, where the novelty exceeds
         1, (novelty - 1) times the marker's spread over the training frames (the error of
@@ -238,6 +290,8 @@ class BendingPerception:
         unlike them, whose features lie outside the training features' distribution
         (`BendingNet.novelty`). On 99 % of training frames it is the head's alone.
         """
+        if mirror_average:
+            return mirror_averaged(self.forward_full, x, pressure_kpa)
         h = self.net.features(x, self.pressure_input(pressure_kpa, len(x)))
         logits, markers, log_var = self.net.heads(h)
         n = len(markers)
@@ -249,7 +303,7 @@ class BendingPerception:
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov
 
     def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False,
-                pressure_kpa: Any = None) -> PerceptionOutput:
+                pressure_kpa: Any = None, mirror_average: bool = False) -> PerceptionOutput:
         """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3): 640x480 endoscope
         frames or the 224x115 CNN view. A model that reads the chamber pressures
         (`reads_pressure`, `loop-AP`) needs `pressure_kpa`, the measured pressures when
@@ -257,7 +311,9 @@ class BendingPerception:
         scales them to 640x480 first (on purpose: a camera of another size or aspect is
         not the one the model was trained on). `plausible` flags outputs that cannot be
         the finger's and frames the model cannot read (`plausible()`: a blank frame, or
-        features unlike the training frames' for a model with the uncertainty head)."""
+        features unlike the training frames' for a model with the uncertainty head).
+        `mirror_average`: average each frame's reading with its three mirror images'
+        (`mirror_averaged`; four times the CNN's work)."""
         arr = np.asarray(images)
         single = arr.ndim == 3
         if single:
@@ -274,7 +330,7 @@ class BendingPerception:
             full = self.preprocessor.crop.full_px
             arr = np.stack([cv2.resize(im, tuple(full), interpolation=cv2.INTER_AREA) for im in arr])
         self.pressure_input(pressure_kpa, len(arr))  # refuse bad pressures before preprocessing the frames
-        probs, markers, unc, nov = self.forward_full(self.preprocess(arr), pressure_kpa)
+        probs, markers, unc, nov = self.forward_full(self.preprocess(arr), pressure_kpa, mirror_average)
         points = np.concatenate([np.zeros((len(markers), 1, 3)), markers], axis=1)
         curve = bezier_curve(points, curve_points)
         names = [DIRECTIONS[i] for i in probs.argmax(axis=1)]

@@ -27,7 +27,7 @@ import torch
 from .checkpoint import save_weights
 from .dataset import Dataset, concat_datasets, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
-from .directions import DIRECTIONS
+from .directions import DIRECTIONS, MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN, mirror_pressure
 from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
@@ -158,22 +158,8 @@ class Augmentation:
         return np.clip(x * gain + offset + noise, 0.0, 1.0)
 
 
-# Direction indices under a left-right and an up-down mirror (DIRECTIONS: up, down, left, right;
-# -1, a straight finger, stays).
-_MIRROR_H = np.array([0, 1, 3, 2, -1])
-_MIRROR_V = np.array([1, 0, 2, 3, -1])
-
-
-def mirror_pressure(pressure: np.ndarray, flip_h: np.ndarray, flip_v: np.ndarray) -> np.ndarray:
-    """Chamber pressures (N, 4: up, down, left, right) of the mirrored fingers of
-    `mirror_batch`: left and right swapped where `flip_h`, up and down where `flip_v`. A copy."""
-    p = np.array(pressure, copy=True)
-    flip_h, flip_v = np.asarray(flip_h, bool), np.asarray(flip_v, bool)
-    # The chambers are in the directions' order (perception.model.CHAMBERS), so a mirror
-    # permutes them as it permutes the direction classes.
-    p[flip_h] = p[flip_h][:, _MIRROR_H[:4]]
-    p[flip_v] = p[flip_v][:, _MIRROR_V[:4]]
-    return p
+# Direction indices under a left-right and an up-down mirror (perception.directions).
+_MIRROR_H, _MIRROR_V = MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN
 
 
 def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, flip_h: np.ndarray,

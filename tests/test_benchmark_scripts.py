@@ -48,7 +48,7 @@ def test_loop_fit_mirrors_the_pressures_with_the_frame_for_a_model_that_reads_th
         def preprocess(self, images):
             return images
 
-        def forward_full(self, x, pressure_kpa):
+        def forward_full(self, x, pressure_kpa, mirror_average=False):
             up, down, left, right = np.asarray(pressure_kpa, dtype=np.float64).T
             markers = np.stack([right - left, down - up, np.full_like(up, 50.0)], axis=1)[:, None, :].repeat(3, 1)
             n = len(markers)

@@ -509,7 +509,9 @@ def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_
             env.reset(seed=0)
         finally:
             del env._perceiver.model.net.features
-        assert seen == [1] and torch.get_num_threads() == before
+        # Two forwards, each on one thread: the frame, then its three mirror images (the
+        # default perception_mirror_average).
+        assert seen == [1, 1] and torch.get_num_threads() == before
         env.close()
         two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
         assert two._perceiver.num_threads == 2

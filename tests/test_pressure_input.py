@@ -13,7 +13,8 @@ import torch
 from perception.inference import BendingPerception
 from perception.model import PRESSURE_SCALE_KPA, BendingNet, NetConfig
 from perception.runtime import OnnxCNN
-from perception.train import TrainConfig, _initial_weights, mirror_batch, mirror_pressure, train
+from perception.directions import mirror_pressure
+from perception.train import TrainConfig, _initial_weights, mirror_batch, train
 
 from .test_datasets import small_dataset  # noqa: F401  (module fixture)
 
@@ -146,11 +147,11 @@ def test_the_environment_and_both_vector_paths_pass_the_measured_pressures(press
     for a in actions:
         obs, _, _, _, info = env.step(a)
         view, *_ = img.step(a)
-        expected = model.predict(view["image"], pressure_kpa=info["pressure_kpa"]).markers_mm
+        expected = model.predict(view["image"], pressure_kpa=info["pressure_kpa"], mirror_average=True).markers_mm  # the envs' default
         np.testing.assert_allclose(info["markers_pred_mm"], expected, atol=2e-3)  # ONNX Runtime against torch
         single.append(info["markers_pred_mm"])
     # The pressures are what the env measured: the same frame with other pressures reads otherwise.
-    other = model.predict(view["image"], pressure_kpa=info["pressure_kpa"][::-1].copy()).markers_mm
+    other = model.predict(view["image"], pressure_kpa=info["pressure_kpa"][::-1].copy(), mirror_average=True).markers_mm
     assert np.abs(other - info["markers_pred_mm"]).max() > 1e-2
     env.close()
     img.close()

@@ -37,6 +37,11 @@ from perception.runtime import BACKENDS, check_num_threads
 # on the environments' rollouts 0.83 / 0.89 mm mean (nominal / randomised) against
 # loop-AP's 0.92 / 0.94 and loop-A's 1.19 / 1.20 (README).
 DEFAULT_PERCEPTION_MODEL = "loop-AP48k"
+# The environments read each frame with its three mirror images and average the four
+# readings (perception.inference.mirror_averaged): on loop-AP48k's rollouts 0.59 / 0.64 mm
+# mean against 0.83 / 0.89 read once, and the closed loop at 100 % / 88 % (nominal / a
+# 20 % softer finger) against 94 % / 80 %, for four CNN readings a frame (README).
+DEFAULT_PERCEPTION_MIRROR_AVERAGE = True
 # Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
@@ -90,12 +95,19 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
     return out
 
 
-def check_perception_settings(num_threads: Any, backend: Any) -> None:
-    """Refuse a thread count or backend that `Perceiver` cannot use, naming the value
-    (vector-env makers call it before they start workers)."""
+# The env keywords that configure the perception: a vector wrapper runs it for its
+# sub-envs, which render, so they are not passed to them.
+PERCEPTION_KWARGS = ("perception_model", "perception_threads", "perception_backend", "perception_mirror_average")
+
+
+def check_perception_settings(num_threads: Any, backend: Any, mirror_average: Any = False) -> None:
+    """Refuse a thread count, backend or mirror setting that `Perceiver` cannot use,
+    naming the value (vector-env makers call it before they start workers)."""
     check_num_threads(num_threads, "perception_threads", zero="the backend's default")
     if backend not in PERCEPTION_BACKENDS:
         raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
+    if not isinstance(mirror_average, (bool, np.bool_)):
+        raise ValueError(f"perception_mirror_average must be True or False, got {mirror_average!r}")
 
 
 class Perceiver:
@@ -108,13 +120,16 @@ class Perceiver:
     runs it on "onnxruntime" (the default: the same network and weights, exported in
     memory, a frame in about 0.7 of torch's time on one thread; `perception.runtime`) or
     on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
-    and restored after it)."""
+    and restored after it); `mirror_average` reads each frame and its three mirror images
+    and averages them (`perception.inference.mirror_averaged`: about a quarter less marker
+    error on the environments' rollouts, four times the CNN's work)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
-                 backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
+                 backend: str = DEFAULT_PERCEPTION_BACKEND, mirror_average: bool = False) -> None:
         from perception.inference import resolve_weights
 
-        check_perception_settings(num_threads, backend)
+        check_perception_settings(num_threads, backend, mirror_average)
+        self.mirror_average = bool(mirror_average)
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
         self.name = str(model)  # as the user gave it, for messages
         self.num_threads = int(num_threads)
@@ -160,17 +175,18 @@ class Perceiver:
         frames). `pressure_kpa`: the measured chamber pressures (N, 4) when the frames
         were rendered, kPa; a model that reads them (`reads_pressure`, `loop-AP`) needs
         them, the others do not look at them."""
-        from perception.inference import plausible
+        from perception.inference import mirror_averaged, plausible
 
         m = self.model
         images = np.asarray(images)
         x = m.preprocess(images)
         p = pressure_kpa if self.reads_pressure else None  # the model refuses a missing one, naming the shape
         if self.backend == "onnxruntime":
-            probs, markers, unc, nov = _onnx(self.path, self.num_threads)(x, p)
+            forward = _onnx(self.path, self.num_threads)
+            probs, markers, unc, nov = mirror_averaged(forward, x, p) if self.mirror_average else forward(x, p)
         else:
             with _torch_threads(self.num_threads):
-                probs, markers, unc, nov = m.forward_full(x, p)
+                probs, markers, unc, nov = m.forward_full(x, p, self.mirror_average)
         return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images)
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
@@ -254,7 +270,8 @@ class PerceivedVectorEnv(VectorWrapper):
     """
 
     def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND) -> None:
+                 perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
+                 perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
@@ -262,7 +279,7 @@ class PerceivedVectorEnv(VectorWrapper):
                 f"PerceivedVectorEnv supports Gymnasium's default autoreset mode NEXT_STEP, got {mode!r}: "
                 "build the vector env without autoreset_mode"
             )
-        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend)
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
         self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -319,6 +336,7 @@ def make_perceived_vec(
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
+    perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
     vector_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> PerceivedVectorEnv:
@@ -327,19 +345,18 @@ def make_perceived_vec(
     process that has rendered would inherit its GL context."""
     if "obs_mode" in env_kwargs and env_kwargs["obs_mode"] not in ("perception", "image"):
         raise ValueError(f"make_perceived_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
-    check_perception_settings(perception_threads, perception_backend)  # before any worker starts
-    env_kwargs = {k: v for k, v in env_kwargs.items()
-                  if k not in ("obs_mode", "perception_model", "perception_threads", "perception_backend")}
+    check_perception_settings(perception_threads, perception_backend, perception_mirror_average)  # before any worker starts
+    env_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("obs_mode", *PERCEPTION_KWARGS)}
     vector_kwargs = dict(vector_kwargs or {})
     if vectorization_mode == "async":
         vector_kwargs.setdefault("context", "forkserver")
     venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
                         vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
     try:
-        return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend)
+        return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend, perception_mirror_average)
     except Exception:
         venv.close()  # its workers, made here, must not outlive a refusal
         raise
 
 
-__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]
+__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MIRROR_AVERAGE", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PERCEPTION_KWARGS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]

@@ -1,0 +1,136 @@
+"""Mirror averaging: each frame read as it is and as its three mirror images, the four
+readings mapped back to the frame's own pose and averaged."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import softfinger_env  # noqa: F401
+from perception.inference import MIRRORS, BendingPerception, mirror_averaged
+from softfinger_env.envs.perceived import Perceiver
+
+
+def _dot_reader(x, pressure_kpa):
+    """A stand-in CNN that reads a pose off the frame: marker x and y from where the one
+    bright pixel sits (columns right of centre: +x; rows below: +y) plus a tenth of the
+    net pressure (right - left, down - up), the direction from the dot's side, a
+    frame-dependent uncertainty and novelty. A mirror image of a frame is then the
+    mirrored pose, as for the real finger."""
+    arr = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    n, _, h, w = arr.shape
+    flat = arr[:, 0].reshape(n, -1).argmax(axis=1)
+    row, col = np.divmod(flat, w)
+    dx, dy = col - (w - 1) / 2, row - (h - 1) / 2
+    if pressure_kpa is not None:
+        up, down, left, right = np.asarray(pressure_kpa, dtype=np.float64).T
+        dx, dy = dx + 0.1 * (right - left), dy + 0.1 * (down - up)
+    markers = np.stack([dx, dy, np.full(n, 50.0)], axis=1)[:, None, :] * np.array([1.0, 2.0, 3.0])[None, :, None]
+    probs = np.zeros((n, 4), np.float32)
+    probs[np.arange(n), np.where(np.abs(dx) >= np.abs(dy), np.where(dx > 0, 3, 2), np.where(dy > 0, 1, 0))] = 1.0
+    unc = np.abs(markers[:, :, 0]) / 10.0  # the same for a frame and its mirror images
+    return probs, markers.astype(np.float32), unc, np.hypot(dx, dy)
+
+
+@pytest.mark.parametrize("as_tensor", [True, False])
+def test_each_mirror_image_maps_back_to_the_frames_own_pose(as_tensor):
+    x = np.zeros((3, 1, 9, 12), np.float32)
+    x[0, 0, 1, 10] = 1.0  # up and right
+    x[1, 0, 7, 2] = 1.0  # down and left
+    x[2, 0, 4, 3] = 1.0  # left
+    pressure = np.array([[10.0, 0.0, 0.0, 60.0], [0.0, 30.0, 20.0, 0.0], [0.0, 0.0, 5.0, 0.0]])
+    as_is = _dot_reader(x, pressure)
+    seen = []
+
+    def forward(v, p):
+        seen.append(len(v))
+        return _dot_reader(v, p)
+
+    got = mirror_averaged(forward, torch.from_numpy(x) if as_tensor else x, pressure)
+    assert seen == [3, 9]  # the frames alone first, then their three mirror images in one batch
+    for a, b, name in zip(got, as_is, ("probabilities", "markers", "uncertainty", "novelty")):
+        np.testing.assert_allclose(a, b, atol=1e-5, err_msg=name)
+    # right; down (the dot's 3 rows down plus 3 kPa net, against 3.5 columns left plus 2); left
+    assert got[0].argmax(axis=1).tolist() == [3, 1, 2]
+
+
+def test_without_pressures_and_with_one_frames_pressures():
+    x = np.zeros((1, 1, 5, 6), np.float32)
+    x[0, 0, 0, 5] = 1.0
+    np.testing.assert_allclose(mirror_averaged(_dot_reader, x)[1], _dot_reader(x, None)[1])
+    p = np.array([0.0, 0.0, 0.0, 40.0])  # (4,) for one frame, as predict takes it
+    np.testing.assert_allclose(mirror_averaged(_dot_reader, x, p)[1], _dot_reader(x, p[None])[1], atol=1e-5)
+
+
+def test_the_average_of_four_disagreeing_readings_is_their_mean():
+    """Where the views disagree (a reader that is not mirror-symmetric) the result is the
+    plain mean of the four mapped-back readings."""
+    x = np.zeros((1, 1, 5, 6), np.float32)
+    x[0, 0, 1, 4] = 1.0
+
+    def biased(v, p):
+        probs, markers, unc, nov = _dot_reader(v, p)
+        return probs, markers + np.float32(1.0), unc, nov  # +1 mm on every axis in every view
+
+    got = mirror_averaged(biased, x)[1]
+    base = _dot_reader(x, None)[1]
+    # x: +1 as is and up-down, -1 mapped back from the two left-right flips; the same for y.
+    np.testing.assert_allclose(got - base, np.broadcast_to([0.0, 0.0, 1.0], base.shape), atol=1e-6)
+    assert MIRRORS[0] == (False, False) and len(set(MIRRORS)) == 4
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """CNN views and what was true of a random-step rollout of the default env."""
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    obs, info = env.reset(seed=11)
+    views, pressures, truths = [], [], []
+    for a in np.random.default_rng(11).uniform(-1, 1, (40, 4)).astype(np.float32):
+        obs, _, _, _, info = env.step(a)
+        views.append(obs["image"])
+        pressures.append(info["pressure_kpa"])
+        truths.append(info["markers_true_mm"])
+    env.close()
+    return np.stack(views), np.stack(pressures), np.stack(truths)
+
+
+def test_both_backends_mirror_average_the_same_and_the_shipped_model_reads_closer(rollout):
+    views, pressures, truths = rollout
+    torch_p = Perceiver("loop-AP48k", num_threads=1, backend="torch", mirror_average=True)
+    onnx_p = Perceiver("loop-AP48k", num_threads=1, backend="onnxruntime", mirror_average=True)
+    m_t, probs_t, unc_t, ok_t = torch_p(views, pressures)
+    m_o, probs_o, unc_o, ok_o = onnx_p(views, pressures)
+    np.testing.assert_allclose(m_o, m_t, atol=2e-3)
+    np.testing.assert_allclose(probs_o, probs_t, atol=1e-4)
+    np.testing.assert_allclose(unc_o, unc_t, rtol=1e-3, atol=1e-3)
+    assert ok_t.all() and ok_o.all()
+    model = BendingPerception.load("loop-AP48k")
+    plain = model.predict(views, pressure_kpa=pressures).markers_mm
+    averaged = model.predict(views, pressure_kpa=pressures, mirror_average=True).markers_mm
+    np.testing.assert_allclose(averaged, m_t, atol=1e-4)
+    err = {name: float(np.linalg.norm(m - truths, axis=-1).mean()) for name, m in (("plain", plain), ("mirror", averaged))}
+    # Measured on these 40 frames (seed 11): the average reads closer than the frame alone.
+    assert err["mirror"] < 0.9 * err["plain"], err
+
+
+def test_the_environments_take_it_as_a_keyword_and_refuse_a_non_bool():
+    """The perceived env with the keyword reads what the mirror-averaging Perceiver reads
+    of the same rendered view (an image-mode env on the same seed renders it)."""
+    action = np.array([0.5, -1.0, -1.0, 0.2], np.float32)
+    seen = gym.make("SoftFingerReach-v0", obs_mode="image")
+    seen.reset(seed=4)
+    obs, _, _, _, truth = seen.step(action)
+    seen.close()
+    env = gym.make("SoftFingerReach-v0", perception_mirror_average=True, perception_backend="torch")
+    env.reset(seed=4)
+    _, _, _, _, info = env.step(action)
+    env.close()
+    pressure = truth["pressure_kpa"][None]
+    mirrored = Perceiver("loop-AP48k", 1, "torch", mirror_average=True)(obs["image"][None], pressure)[0][0]
+    plain = Perceiver("loop-AP48k", 1, "torch")(obs["image"][None], pressure)[0][0]
+    np.testing.assert_allclose(info["markers_pred_mm"], mirrored, atol=1e-4)
+    assert np.abs(mirrored - plain).max() > 0.01  # the keyword changed the reading
+    with pytest.raises(ValueError, match="perception_mirror_average must be True or False, got 'yes'"):
+        gym.make("SoftFingerReach-v0", perception_mirror_average="yes")

@@ -71,12 +71,12 @@ class ControllerSpec:
 
 def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
     """The benchmark's controllers: scripted ones, the shipped SAC, and `agents` (name -> path)."""
-    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL, resolve_mirror_average
 
     from .training import POLICIES_DIR, resolve_agent, trained_env_kwargs
 
     perceived = {"obs_mode": "perception", "perception_model": DEFAULT_PERCEPTION_MODEL,
-                 "perception_mirror_average": DEFAULT_PERCEPTION_MIRROR_AVERAGE}
+                 "perception_mirror_average": resolve_mirror_average(DEFAULT_PERCEPTION_MODEL, DEFAULT_PERCEPTION_MIRROR_AVERAGE)}
     specs = [
         ControllerSpec("open loop", "open_loop", {"obs_mode": "state"}, note="calibrated map, never looks"),
         ControllerSpec("closed loop (perceived)", "closed_loop", dict(perceived),

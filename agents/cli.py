@@ -119,7 +119,8 @@ def _eval(args: argparse.Namespace) -> int:
             out[key]["rollouts"] = {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
                                     "lighting": args.lighting, "frames": int(len(frames.images)), "mirror_average": mirror}
             if args.out:
-                png = Path(args.out) / f"heatmap_{Path(str(w)).name}{'_mirror' if mirror else ''}.png"
+                png = (Path(args.out) / f"heatmap_{Path(str(w)).name}{'_mirror' if mirror else ''}_"
+                       f"{'randomised' if args.randomize else 'nominal'}.png")
                 plot_heatmap(out[key], png)
                 out[key]["heatmap_png"] = str(png)
     else:

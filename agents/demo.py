@@ -69,6 +69,9 @@ class DemoConfig:
     gif_seconds: float = 8.0
     gif_fps: int = 10
     table: str | None = None
+    # Each frame read with its mirror images (None: as the perception model's metadata
+    # says, or for a trained policy as it was trained); run_demo records the bool.
+    mirror_average: bool | None = None
 
     def __post_init__(self) -> None:
         from softfinger_env.envs.track import TRAJECTORIES
@@ -80,6 +83,8 @@ class DemoConfig:
             raise ValueError(f"segments must not repeat (each is one summary row), got {list(self.segments)!r}")
         if self.seconds is not None and not (math.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"seconds must be a positive number of seconds per segment (or None: 10 s), got {self.seconds!r}")
+        if self.mirror_average is not None and not isinstance(self.mirror_average, bool):
+            raise ValueError(f"mirror_average must be True, False or None (the model's own default), got {self.mirror_average!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if not (isinstance(self.fps, int) and 1 <= self.fps <= 120):
@@ -354,6 +359,14 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         if cfg.controller not in SCRIPTED:  # its metadata, without loading the policy
             weights = trained_env_kwargs(resolve_agent(cfg.controller)[1]).get("perception_model", weights)
         cfg = dataclasses.replace(cfg, weights=weights)
+    if cfg.mirror_average is None:  # the model's own default, or for a trained policy its training's
+        from softfinger_env.envs.perceived import resolve_mirror_average
+
+        from .training import resolve_agent, trained_env_kwargs
+
+        mirror = (trained_env_kwargs(resolve_agent(cfg.controller)[1]).get("perception_mirror_average")
+                  if cfg.controller not in SCRIPTED else None)
+        cfg = dataclasses.replace(cfg, mirror_average=resolve_mirror_average(cfg.weights, mirror))
     out = Path(out)
     done = out / "summary.json"
     if done.is_file():
@@ -380,12 +393,14 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         if cfg.weights != model_of and resolve_weights(cfg.weights) != resolve_weights(model_of):
             raise ValueError(f"{cfg.controller} was trained on the perception model {model_of!r}, not {cfg.weights!r}; "
                              f"use --weights {model_of}")
-        env_kwargs: dict[str, Any] = {**trained, "obs_mode": "perception", "perception_model": cfg.weights}
+        env_kwargs: dict[str, Any] = {**trained, "obs_mode": "perception", "perception_model": cfg.weights,
+                                      "perception_mirror_average": cfg.mirror_average}
         from .evaluation import wrapper_from_spec
 
         wrap = wrapper_from_spec(meta.get("env_wrapper"))
     else:
-        env_kwargs, wrap = {"obs_mode": "perception", "perception_model": cfg.weights}, None
+        env_kwargs, wrap = {"obs_mode": "perception", "perception_model": cfg.weights,
+                            "perception_mirror_average": cfg.mirror_average}, None
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
     if cfg.controller in SCRIPTED:

@@ -362,6 +362,8 @@ def uncertainty_on_unfamiliar_frames(model: BendingPerception, frames: RolloutFr
         "control_flipped_vertically": base[:, ::-1].copy(),
         "control_ten_times_darker": (base // 10).astype(np.uint8),
     }
+    if mirror_average:  # the flipped frame's four readings are the frame's own: no control
+        del variants["control_flipped_vertically"]
     out: dict[str, Any] = {}
     for name, imgs in variants.items():
         p = pressure

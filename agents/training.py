@@ -41,7 +41,8 @@ import yaml
 
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL
+from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL,
+                                          resolve_mirror_average)
 
 from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
 
@@ -167,7 +168,9 @@ def resolve_config(
         # Recorded, so that the policy is evaluated, resumed and demonstrated on the
         # perception it was trained on even after the environments' default changes.
         kwargs.setdefault("perception_model", DEFAULT_PERCEPTION_MODEL)
-        kwargs.setdefault("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE)
+        # Recorded as the bool it resolves to (None: the model's own default), for the same reason.
+        kwargs["perception_mirror_average"] = resolve_mirror_average(
+            kwargs["perception_model"], kwargs.get("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE))
     steps = int(n_timesteps if n_timesteps is not None else hp.get("n_timesteps", 100_000))
     envs = int(n_envs if n_envs is not None else hp.get("n_envs", 1))
     for name, value, low in (("n_timesteps", steps, 1), ("n_envs", envs, 1), ("eval_freq", eval_freq, 1),
@@ -417,13 +420,23 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     out = Path(out)
     cfg = resolve_config(algo, env_id, **config)
     run_json = out / "run.json"
+    finished = (out / "model.json").is_file() and (out / "model.zip").is_file()
     if run_json.is_file():
         old = json.loads(run_json.read_text())
-        old["env_kwargs"] = with_legacy_perception(old.get("env_kwargs") or {})  # a run of an earlier version
+        recorded = dict(old.get("env_kwargs") or {})
+        old["env_kwargs"] = with_legacy_perception(recorded)  # a run of an earlier version
         diff = config_diff(old, cfg)
-        if diff:
-            raise ValueError(f"{out} holds a different run (was vs now: {diff}); choose another --out")
-    if (out / "model.json").is_file() and (out / "model.zip").is_file():
+        # Keys the run's version did not record yet, which today's defaults set otherwise.
+        unrecorded = {k: v for k, v in old["env_kwargs"].items() if k not in recorded}
+        was, now = diff.get("env_kwargs") or ({}, {})
+        differing = {k for k in set(was or {}) | set(now or {}) if (was or {}).get(k) != (now or {}).get(k)}
+        only_new_defaults = bool(diff) and set(diff) == {"env_kwargs"} and differing <= set(unrecorded)
+        if diff and not (finished and only_new_defaults):
+            hint = ("; it was made before these keys were recorded: to resume it, give its values ("
+                    + ", ".join(f"--env-kwarg {k}={json.dumps(unrecorded[k])}" for k in sorted(differing)) + ")"
+                    if only_new_defaults else "; choose another --out")
+            raise ValueError(f"{out} holds a different run (was vs now: {diff}){hint}")
+    if finished:
         final = json.loads((out / "model.json").read_text())["final_eval"]
         say(f"{out}: already finished ({final['success_rate']:.0%} success, median final marker error "
             f"{final['marker_error_median_mm']:.2f} mm on held-out seeds); nothing to do")
@@ -562,6 +575,32 @@ def load_agent(name_or_path: str | os.PathLike[str]) -> Any:
     """An SB3 model from a shipped name, a run folder or a .zip (with its metadata
     beside it); `model.softfinger` holds that metadata (env id and keywords it was trained on)."""
     path, meta = resolve_agent(name_or_path)
-    model = _algo_class(meta["algo"]).load(path, device="cpu")
+    model = _algo_class(meta["algo"]).load(path, device="cpu", custom_objects=_legacy_policy_kwargs(path))
     model.softfinger = meta
     return model
+
+
+# PerceptionExtractor's max_kpa before 0.14.0 defaulted to this (FingerConfig's P_max, kPa),
+# so a policy saved then without it was trained on that scale.
+LEGACY_EXTRACTOR_MAX_KPA = 100.0
+
+
+def _legacy_policy_kwargs(path: Path) -> dict[str, Any] | None:
+    """SB3 `custom_objects` for a policy saved before PerceptionExtractor required
+    `max_kpa` (0.14.0): its saved extractor keywords plus the scale it then assumed;
+    None for every other policy."""
+    import zipfile
+
+    from stable_baselines3.common.save_util import json_to_data
+
+    from .features import PerceptionExtractor
+
+    with zipfile.ZipFile(path) as z:
+        data = json_to_data(z.read("data").decode())
+    policy_kwargs = data.get("policy_kwargs") or {}
+    cls = policy_kwargs.get("features_extractor_class")
+    extractor = dict(policy_kwargs.get("features_extractor_kwargs") or {})
+    if not (isinstance(cls, type) and issubclass(cls, PerceptionExtractor)) or extractor.get("max_kpa") is not None:
+        return None
+    extractor["max_kpa"] = LEGACY_EXTRACTOR_MAX_KPA
+    return {"policy_kwargs": {**policy_kwargs, "features_extractor_kwargs": extractor}}

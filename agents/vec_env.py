@@ -29,7 +29,7 @@ class VecPerceived(VecEnvWrapper):
 
     def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-                 perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
+                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
         self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
         self.perceiver.set_sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
@@ -72,7 +72,7 @@ def make_perceived_sb3_vec(
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-    perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+    perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,

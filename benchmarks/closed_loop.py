@@ -85,7 +85,8 @@ def main() -> None:
                                                    ClosedLoopController(table), args.episodes),
         }
         for m in args.models:
-            kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k}
+            # Each frame read once here; --mirror-average adds the mirror-averaged rows.
+            kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k, "perception_mirror_average": False}
             # The controller's default weighs each marker by the CNN's predicted error
             # (models with an uncertainty head); equal weights as the reference.
             results[cond][f"lookup + integral, perceived ({m})"] = run(kw, ClosedLoopController(table), args.episodes)

@@ -198,6 +198,14 @@ class BendingPerception:
         return self.net.uncertainty_head is not None
 
     @property
+    def mirror_average_default(self) -> bool:
+        """Whether this model is read mirror-averaged unless told otherwise
+        (`mirror_averaged`): its metadata's `mirror_average`, set where it was measured
+        to help (`loop-AP48k`); False for the others (on `loop-A` it raised the nominal
+        tip p95, README)."""
+        return bool(self.metadata.get("mirror_average", False))
+
+    @property
     def reads_pressure(self) -> bool:
         """True when the model reads the measured chamber pressures beside the frame
         (`loop-AP`): every forward and predict then needs them, in kPa."""

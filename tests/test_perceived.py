@@ -33,7 +33,8 @@ def test_perceived_markers_are_the_cnns_on_the_rendered_view_with_the_state_mode
     model = BendingPerception.load(name)
     for a in ACTIONS[:6]:
         obs, _, _, _, info = env.step(a)
-        pred = model.predict(env.unwrapped.sim.render_embedded_cnn(), mirror_average=True)  # the envs' default
+        # The envs read each model as its metadata says (these two: once).
+        pred = model.predict(env.unwrapped.sim.render_embedded_cnn(), mirror_average=model.mirror_average_default)
         np.testing.assert_allclose(obs["markers"], pred.markers_mm.ravel() / 100.0, atol=1e-6)
         np.testing.assert_allclose(obs["direction_probs"], pred.probabilities, atol=1e-6)
         np.testing.assert_allclose(info["markers_pred_mm"], pred.markers_mm, atol=1e-4)

@@ -147,11 +147,13 @@ def test_the_environment_and_both_vector_paths_pass_the_measured_pressures(press
     for a in actions:
         obs, _, _, _, info = env.step(a)
         view, *_ = img.step(a)
-        expected = model.predict(view["image"], pressure_kpa=info["pressure_kpa"], mirror_average=True).markers_mm  # the envs' default
+        expected = model.predict(view["image"], pressure_kpa=info["pressure_kpa"],
+                                 mirror_average=model.mirror_average_default).markers_mm  # as the envs read it
         np.testing.assert_allclose(info["markers_pred_mm"], expected, atol=2e-3)  # ONNX Runtime against torch
         single.append(info["markers_pred_mm"])
     # The pressures are what the env measured: the same frame with other pressures reads otherwise.
-    other = model.predict(view["image"], pressure_kpa=info["pressure_kpa"][::-1].copy(), mirror_average=True).markers_mm
+    other = model.predict(view["image"], pressure_kpa=info["pressure_kpa"][::-1].copy(),
+                          mirror_average=model.mirror_average_default).markers_mm
     assert np.abs(other - info["markers_pred_mm"]).max() > 1e-2
     env.close()
     img.close()
@@ -269,3 +271,44 @@ def test_pressures_outside_the_trained_range_are_refused_where_they_enter(pressu
         PerceptionExtractor(space, perception_model=str(pressure_model), max_kpa=150.0)
     # A frame-only model has no pressure range, and the finger's range does not concern it.
     gym.make("SoftFingerReach-v0", perception_model="loop-A", finger_config=finger).close()
+
+
+def test_a_policy_saved_before_the_extractor_needed_max_kpa_loads_with_the_scale_it_assumed(pressure_model, tmp_path):
+    """Before 0.14.0 PerceptionExtractor assumed 100 kPa when not told; a policy saved then
+    has no max_kpa in its extractor keywords, and load_agent gives it that scale back."""
+    import json
+    import zipfile
+
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.save_util import data_to_json, json_to_data
+
+    import softfinger_env  # noqa: F401
+    from agents.features import PerceptionExtractor
+    from agents.training import load_agent
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    model = SAC("MultiInputPolicy", env, buffer_size=10, learning_starts=10, batch_size=4, seed=0, device="cpu",
+                policy_kwargs={"features_extractor_class": PerceptionExtractor,
+                               "features_extractor_kwargs": {"perception_model": str(pressure_model), "max_kpa": 80.0}})
+    env.close()
+    path = tmp_path / "model.zip"
+    model.save(path)
+    with zipfile.ZipFile(path) as z:
+        entries = {n: z.read(n) for n in z.namelist()}
+    data = json_to_data(entries["data"].decode())
+    del data["policy_kwargs"]["features_extractor_kwargs"]["max_kpa"]  # as 0.13.0 saved it
+    entries["data"] = data_to_json(data).encode()
+    with zipfile.ZipFile(path, "w") as z:
+        for name, blob in entries.items():
+            z.writestr(name, blob)
+    (tmp_path / "model.json").write_text(json.dumps({"algo": "sac", "env_id": "SoftFingerReach-v0",
+                                                     "env_kwargs": {"obs_mode": "image"}}))
+    with pytest.raises(ValueError, match="does not carry"):
+        SAC.load(path, device="cpu")
+    loaded = load_agent(tmp_path)
+    assert loaded.actor.features_extractor.pressure_gain == pytest.approx(100.0 / PRESSURE_SCALE_KPA)
+    # One saved with max_kpa keeps its own.
+    model.save(tmp_path / "own" / "model.zip")
+    (tmp_path / "own" / "model.json").write_text((tmp_path / "model.json").read_text())
+    assert load_agent(tmp_path / "own").actor.features_extractor.pressure_gain == pytest.approx(80.0 / PRESSURE_SCALE_KPA)

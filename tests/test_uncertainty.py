@@ -86,7 +86,7 @@ def test_the_loop_model_reports_its_predicted_error_in_observation_and_info():
     for a in np.random.default_rng(1).uniform(-1, 1, (5, 4)).astype(np.float32):
         obs, _, _, _, info = env.step(a)
         pred = model.predict(env.unwrapped.sim.render_embedded_cnn(), pressure_kpa=info["pressure_kpa"],
-                             mirror_average=True)  # the envs' default
+                             mirror_average=True)  # as the envs read loop-AP48k (its metadata)
         assert env.observation_space.contains(obs)
         np.testing.assert_allclose(info["perception_uncertainty_mm"], pred.uncertainty_mm, rtol=1e-5)
         np.testing.assert_allclose(obs["uncertainty"], np.minimum(pred.uncertainty_mm / 100.0, MAX_UNCERTAINTY), rtol=1e-5)

@@ -273,7 +273,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `perception_model` | `"loop-AP48k"` | `"perception"` mode's CNN: a shipped name (`"loop-AP48k"`, trained on 48,000 frames of the states the environments visit, reading the frame and the measured chamber pressures; `"loop-AP"`, the same on the first 24,000; `"loop-A"`, the same from the frame alone; `"default-A"`, `"default-B"`, the paper-scale models), a model.pt or a training run folder |
     | `perception_threads` | 1 | CPU threads for that CNN's forward pass (0: one per CPU the process may run on with ONNX Runtime; torch's own setting with torch). One thread because environments usually run several to a machine (vector envs, one per worker): a thread per core in every worker oversubscribes the cores (torch's spinning threads then slow each forward many times over); a single frame gains little from a second thread |
     | `perception_backend` | `"onnxruntime"` | where that CNN runs: `"onnxruntime"` (the same network and weights exported in memory; a frame with its preprocessing in about 0.7 of torch's time on one thread, `benchmarks/bench_perception_loop.py`) or `"torch"` (`BendingPerception.forward_full`; torch's thread count set for each forward and restored after it) |
-    | `perception_mirror_average` | True | read each frame and its three mirror images (the finger is symmetric about both bending planes) and average the four readings mapped back (`perception.inference.mirror_averaged`): on `loop-AP48k`'s rollouts about a quarter less marker error, for four times the CNN's work |
+    | `perception_mirror_average` | None | True: read each frame and its three mirror images (the finger is symmetric about both bending planes) and average the four readings mapped back (`perception.inference.mirror_averaged`; on `loop-AP48k`'s rollouts 28-29 % less marker error, for four CNN readings a frame); False: read each frame once; None: as the model's metadata says (`loop-AP48k`, the default model: mirror-averaged; the other shipped models: once) |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
     """
 
@@ -299,7 +299,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
         perception_threads: int = 1,
         perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-        perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+        perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:

@@ -37,11 +37,24 @@ from perception.runtime import BACKENDS, check_num_threads
 # on the environments' rollouts 0.83 / 0.89 mm mean (nominal / randomised) against
 # loop-AP's 0.92 / 0.94 and loop-A's 1.19 / 1.20 (README).
 DEFAULT_PERCEPTION_MODEL = "loop-AP48k"
-# The environments read each frame with its three mirror images and average the four
-# readings (perception.inference.mirror_averaged): on loop-AP48k's rollouts 0.59 / 0.64 mm
+# None: each model as its metadata says (`BendingPerception.mirror_average_default`).
+# loop-AP48k, the default model, is read with its three mirror images and the four
+# readings averaged (perception.inference.mirror_averaged): on its rollouts 0.59 / 0.64 mm
 # mean against 0.83 / 0.89 read once, and the closed loop at 100 % / 88 % (nominal / a
 # 20 % softer finger) against 94 % / 80 %, for four CNN readings a frame (README).
-DEFAULT_PERCEPTION_MIRROR_AVERAGE = True
+DEFAULT_PERCEPTION_MIRROR_AVERAGE: bool | None = None
+
+
+def resolve_mirror_average(model: str | os.PathLike[str], mirror_average: bool | None) -> bool:
+    """`mirror_average` as given, or for None the model's own default (its metadata's
+    `mirror_average`), read from its metadata file without loading the network."""
+    if mirror_average is not None:
+        return bool(mirror_average)
+    import json
+
+    from perception.inference import resolve_weights
+
+    return bool(json.loads(resolve_weights(model).with_suffix(".json").read_text()).get("mirror_average", False))
 # Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
@@ -106,8 +119,9 @@ def check_perception_settings(num_threads: Any, backend: Any, mirror_average: An
     check_num_threads(num_threads, "perception_threads", zero="the backend's default")
     if backend not in PERCEPTION_BACKENDS:
         raise ValueError(f"perception_backend must be one of {PERCEPTION_BACKENDS}, got {backend!r}")
-    if not isinstance(mirror_average, (bool, np.bool_)):
-        raise ValueError(f"perception_mirror_average must be True or False, got {mirror_average!r}")
+    if mirror_average is not None and not isinstance(mirror_average, (bool, np.bool_)):
+        raise ValueError(f"perception_mirror_average must be True, False or None (the model's own default), "
+                         f"got {mirror_average!r}")
 
 
 class Perceiver:
@@ -121,15 +135,16 @@ class Perceiver:
     memory, a frame in about 0.7 of torch's time on one thread; `perception.runtime`) or
     on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
     and restored after it); `mirror_average` reads each frame and its three mirror images
-    and averages them (`perception.inference.mirror_averaged`: about a quarter less marker
-    error on the environments' rollouts, four times the CNN's work)."""
+    and averages them (`perception.inference.mirror_averaged`: on loop-AP48k's rollouts
+    28-29 % less marker error, four CNN readings a frame); None: as the model's metadata
+    says (`BendingPerception.mirror_average_default`: loop-AP48k yes, the others no)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
-                 backend: str = DEFAULT_PERCEPTION_BACKEND, mirror_average: bool = False) -> None:
+                 backend: str = DEFAULT_PERCEPTION_BACKEND,
+                 mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
         from perception.inference import resolve_weights
 
         check_perception_settings(num_threads, backend, mirror_average)
-        self.mirror_average = bool(mirror_average)
         self.path = str(resolve_weights(model))  # fails now, naming the model, if it does not exist
         self.name = str(model)  # as the user gave it, for messages
         self.num_threads = int(num_threads)
@@ -138,6 +153,7 @@ class Perceiver:
         self.input_hw = (int(meta["input_hw"][0]), int(meta["input_hw"][1]))
         self.has_uncertainty = bool(self.model.has_uncertainty)
         self.reads_pressure = bool(self.model.reads_pressure)
+        self.mirror_average = self.model.mirror_average_default if mirror_average is None else bool(mirror_average)
         # The envs' maximum pressure (kPa), which the observation's `pressure` is a fraction
         # of: `perceive_batch` turns it back into kPa for a model that reads pressures. The
         # vector wrappers set it from their sub-envs.
@@ -271,7 +287,7 @@ class PerceivedVectorEnv(VectorWrapper):
 
     def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-                 perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
+                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
@@ -336,7 +352,7 @@ def make_perceived_vec(
     perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-    perception_mirror_average: bool = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+    perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
     vector_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> PerceivedVectorEnv:
@@ -359,4 +375,4 @@ def make_perceived_vec(
         raise
 
 
-__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MIRROR_AVERAGE", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PERCEPTION_KWARGS", "check_perception_settings", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]
+__all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MIRROR_AVERAGE", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PERCEPTION_KWARGS", "check_perception_settings", "resolve_mirror_average", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]

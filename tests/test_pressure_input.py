@@ -309,6 +309,7 @@ def test_a_policy_saved_before_the_extractor_needed_max_kpa_loads_with_the_scale
     loaded = load_agent(tmp_path)
     assert loaded.actor.features_extractor.pressure_gain == pytest.approx(100.0 / PRESSURE_SCALE_KPA)
     # One saved with max_kpa keeps its own.
+    (tmp_path / "own").mkdir()
     model.save(tmp_path / "own" / "model.zip")
     (tmp_path / "own" / "model.json").write_text((tmp_path / "model.json").read_text())
     assert load_agent(tmp_path / "own").actor.features_extractor.pressure_gain == pytest.approx(80.0 / PRESSURE_SCALE_KPA)

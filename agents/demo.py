@@ -350,23 +350,19 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
     cfg = config or DemoConfig()
-    if cfg.weights is None:  # the env's default model, or the one a trained policy was trained on
-        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+    if cfg.weights is None or cfg.mirror_average is None:
+        # The env's default model and its mirror setting, or those a trained policy was
+        # trained on (its metadata, without loading the policy).
+        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, resolve_mirror_average
 
         from .training import resolve_agent, trained_env_kwargs
 
-        weights = DEFAULT_PERCEPTION_MODEL
-        if cfg.controller not in SCRIPTED:  # its metadata, without loading the policy
-            weights = trained_env_kwargs(resolve_agent(cfg.controller)[1]).get("perception_model", weights)
-        cfg = dataclasses.replace(cfg, weights=weights)
-    if cfg.mirror_average is None:  # the model's own default, or for a trained policy its training's
-        from softfinger_env.envs.perceived import resolve_mirror_average
-
-        from .training import resolve_agent, trained_env_kwargs
-
-        mirror = (trained_env_kwargs(resolve_agent(cfg.controller)[1]).get("perception_mirror_average")
-                  if cfg.controller not in SCRIPTED else None)
-        cfg = dataclasses.replace(cfg, mirror_average=resolve_mirror_average(cfg.weights, mirror))
+        trained = trained_env_kwargs(resolve_agent(cfg.controller)[1]) if cfg.controller not in SCRIPTED else {}
+        if cfg.weights is None:
+            cfg = dataclasses.replace(cfg, weights=trained.get("perception_model", DEFAULT_PERCEPTION_MODEL))
+        if cfg.mirror_average is None:
+            cfg = dataclasses.replace(cfg, mirror_average=resolve_mirror_average(
+                cfg.weights, trained.get("perception_mirror_average")))
     out = Path(out)
     done = out / "summary.json"
     if done.is_file():

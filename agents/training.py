@@ -386,20 +386,28 @@ def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] =
     return None
 
 
+def _perception_extractor_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """A copy of the features_extractor_kwargs of policy keywords whose extractor is a
+    `PerceptionExtractor`; None for any other policy."""
+    from .features import PerceptionExtractor
+
+    cls = (policy_kwargs or {}).get("features_extractor_class")
+    if not (isinstance(cls, type) and issubclass(cls, PerceptionExtractor)):
+        return None
+    return dict((policy_kwargs or {}).get("features_extractor_kwargs") or {})
+
+
 def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
     """A `PerceptionExtractor` reads obs["pressure"] as a fraction of the training envs'
     maximum pressure: give it theirs, or refuse a `max_kpa` the hyperparameters set
     that differs from it (the extractor would scale every pressure wrongly)."""
-    from .features import PerceptionExtractor
-
     policy_kwargs = kw.get("policy_kwargs") or {}
-    cls = policy_kwargs.get("features_extractor_class")
-    if not (isinstance(cls, type) and issubclass(cls, PerceptionExtractor)):
+    extractor_kwargs = _perception_extractor_kwargs(policy_kwargs)
+    if extractor_kwargs is None:
         return
     from softfinger_env.envs.perceived import sub_env_max_kpa
 
     envs_kpa = sub_env_max_kpa(env.get_attr("max_kpa"), "train-agent")
-    extractor_kwargs = dict(policy_kwargs.get("features_extractor_kwargs") or {})
     given = extractor_kwargs.get("max_kpa")
     if given is not None and given != envs_kpa:
         raise ValueError(f"features_extractor_kwargs max_kpa is {given!r} kPa, but the training envs' maximum "
@@ -428,8 +436,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
         diff = config_diff(old, cfg)
         # Keys the run's version did not record yet, which today's defaults set otherwise.
         unrecorded = {k: v for k, v in old["env_kwargs"].items() if k not in recorded}
-        was, now = diff.get("env_kwargs") or ({}, {})
-        differing = {k for k in set(was or {}) | set(now or {}) if (was or {}).get(k) != (now or {}).get(k)}
+        was, now = (d or {} for d in diff.get("env_kwargs", ({}, {})))
+        differing = {k for k in set(was) | set(now) if was.get(k) != now.get(k)}
         only_new_defaults = bool(diff) and set(diff) == {"env_kwargs"} and differing <= set(unrecorded)
         if diff and not (finished and only_new_defaults):
             hint = ("; it was made before these keys were recorded: to resume it, give its values ("
@@ -593,14 +601,11 @@ def _legacy_policy_kwargs(path: Path) -> dict[str, Any] | None:
 
     from stable_baselines3.common.save_util import json_to_data
 
-    from .features import PerceptionExtractor
-
     with zipfile.ZipFile(path) as z:
         data = json_to_data(z.read("data").decode())
     policy_kwargs = data.get("policy_kwargs") or {}
-    cls = policy_kwargs.get("features_extractor_class")
-    extractor = dict(policy_kwargs.get("features_extractor_kwargs") or {})
-    if not (isinstance(cls, type) and issubclass(cls, PerceptionExtractor)) or extractor.get("max_kpa") is not None:
+    extractor = _perception_extractor_kwargs(policy_kwargs)
+    if extractor is None or extractor.get("max_kpa") is not None:
         return None
     extractor["max_kpa"] = LEGACY_EXTRACTOR_MAX_KPA
     return {"policy_kwargs": {**policy_kwargs, "features_extractor_kwargs": extractor}}

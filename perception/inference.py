@@ -127,6 +127,13 @@ def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple
     return tuple(np.mean([o[i] for o in outs], axis=0).astype(outs[0][i].dtype) for i in range(4))  # type: ignore[return-value]
 
 
+def mirror_average_default(metadata: dict[str, Any]) -> bool:
+    """Whether a model (its metadata) is read mirror-averaged unless told otherwise
+    (`mirror_averaged`): its `mirror_average`, set where that was measured in full
+    (`loop-AP48k`: rollouts nominal and randomised, the closed loop); False otherwise."""
+    return bool(metadata.get("mirror_average", False))
+
+
 def blank(images: np.ndarray) -> np.ndarray:
     """(N,) True where a frame (N, H, W, 3) holds no structure (`BLANK_STD`), judged on
     every 8th row and column (a blank frame is blank there too; 64 times cheaper)."""
@@ -199,11 +206,8 @@ class BendingPerception:
 
     @property
     def mirror_average_default(self) -> bool:
-        """Whether this model is read mirror-averaged unless told otherwise
-        (`mirror_averaged`): its metadata's `mirror_average`, set where it was measured
-        to help (`loop-AP48k`); False for the others (on `loop-A` it raised the nominal
-        tip p95, README)."""
-        return bool(self.metadata.get("mirror_average", False))
+        """Whether this model is read mirror-averaged unless told otherwise: `mirror_average_default`."""
+        return mirror_average_default(self.metadata)
 
     @property
     def reads_pressure(self) -> bool:

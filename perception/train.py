@@ -158,10 +158,6 @@ class Augmentation:
         return np.clip(x * gain + offset + noise, 0.0, 1.0)
 
 
-# Direction indices under a left-right and an up-down mirror (perception.directions).
-_MIRROR_H, _MIRROR_V = MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN
-
-
 def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, flip_h: np.ndarray,
                  flip_v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mirror the frames where `flip_h` (left-right: image columns reversed, marker x negated,
@@ -177,8 +173,8 @@ def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, fli
     x[flip_v] = x[flip_v][:, ::-1]
     markers[flip_h, :, 0] *= -1
     markers[flip_v, :, 1] *= -1
-    directions[flip_h] = _MIRROR_H[directions[flip_h]]
-    directions[flip_v] = _MIRROR_V[directions[flip_v]]
+    directions[flip_h] = MIRROR_LEFT_RIGHT[directions[flip_h]]
+    directions[flip_v] = MIRROR_UP_DOWN[directions[flip_v]]
     return x, markers, directions
 
 

@@ -52,9 +52,9 @@ def resolve_mirror_average(model: str | os.PathLike[str], mirror_average: bool |
         return bool(mirror_average)
     import json
 
-    from perception.inference import resolve_weights
+    from perception.inference import mirror_average_default, resolve_weights
 
-    return bool(json.loads(resolve_weights(model).with_suffix(".json").read_text()).get("mirror_average", False))
+    return mirror_average_default(json.loads(resolve_weights(model).with_suffix(".json").read_text()))
 # Where the CNN runs (`Perceiver`). perception.runtime loads onnxruntime only when a session is made.
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
@@ -113,7 +113,7 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
 PERCEPTION_KWARGS = ("perception_model", "perception_threads", "perception_backend", "perception_mirror_average")
 
 
-def check_perception_settings(num_threads: Any, backend: Any, mirror_average: Any = False) -> None:
+def check_perception_settings(num_threads: Any, backend: Any, mirror_average: Any = None) -> None:
     """Refuse a thread count, backend or mirror setting that `Perceiver` cannot use,
     naming the value (vector-env makers call it before they start workers)."""
     check_num_threads(num_threads, "perception_threads", zero="the backend's default")

@@ -97,24 +97,29 @@ def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple
     cancel, for four times the CNN's work. The uncertainty is the mean of the four
     views' own (each is an estimate for one view, so it overstates the average's error),
     the novelty the mean of theirs.
-    `forward` is `BendingPerception.forward_full` or `perception.runtime.OnnxCNN`; the
-    frames as they are go first and alone, so bad input is refused naming its own frame."""
-    n = len(x)
+    `forward` is `BendingPerception.forward_full` or `perception.runtime.OnnxCNN`, called
+    once on the frames followed by their mirror images (one batch of 4N: one call's
+    overhead instead of two), so a value it refuses is named by its own frame's index."""
+    arr = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if arr.ndim != 4:
+        raise ValueError(f"expected a preprocessed batch (N, C, H, W) to mirror, got shape {arr.shape}")
+    n = len(arr)
     p = None if pressure_kpa is None else np.asarray(pressure_kpa, dtype=np.float64)
     if p is not None and p.shape == (N_CHAMBERS,) and n == 1:
         p = p[None]
-    outs = [forward(x, p)]
+    if p is not None and p.shape != (n, N_CHAMBERS):
+        raise ValueError(f"pressure_kpa must be chamber pressures in kPa of shape ({n}, {N_CHAMBERS}), got {p.shape}")
     flips = MIRRORS[1:]
     # The mirror images are made in numpy, on this thread: torch ops here would run on
     # torch's thread pool, which the ONNX Runtime path leaves at one per core (spinning
     # threads on a process pinned to one core cost far more than the flips).
-    arr = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-    views: Any = np.concatenate([np.flip(arr, [d for d, f in ((3, h), (2, v)) if f]) for h, v in flips])
+    views: Any = np.concatenate([arr] + [np.flip(arr, [d for d, f in ((3, h), (2, v)) if f]) for h, v in flips])
     if isinstance(x, torch.Tensor):
         views = torch.from_numpy(views)
-    pv = None if p is None else np.concatenate([mirror_pressure(p, np.full(n, h), np.full(n, v)) for h, v in flips])
+    pv = None if p is None else np.concatenate([p] + [mirror_pressure(p, np.full(n, h), np.full(n, v)) for h, v in flips])
     probs_m, markers_m, unc_m, nov_m = forward(views, pv)
-    for k, (h, v) in enumerate(flips):
+    outs = []
+    for k, (h, v) in enumerate(MIRRORS):
         sl = slice(k * n, (k + 1) * n)
         probs, markers = probs_m[sl], np.array(markers_m[sl], copy=True)
         if h:

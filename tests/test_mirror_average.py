@@ -49,7 +49,7 @@ def test_each_mirror_image_maps_back_to_the_frames_own_pose(as_tensor):
         return _dot_reader(v, p)
 
     got = mirror_averaged(forward, torch.from_numpy(x) if as_tensor else x, pressure)
-    assert seen == [3, 9]  # the frames alone first, then their three mirror images in one batch
+    assert seen == [12]  # one batch: the frames first, then their three mirror images
     for a, b, name in zip(got, as_is, ("probabilities", "markers", "uncertainty", "novelty")):
         np.testing.assert_allclose(a, b, atol=1e-5, err_msg=name)
     # right; down (the dot's 3 rows down plus 3 kPa net, against 3.5 columns left plus 2); left
@@ -62,6 +62,19 @@ def test_without_pressures_and_with_one_frames_pressures():
     np.testing.assert_allclose(mirror_averaged(_dot_reader, x)[1], _dot_reader(x, None)[1])
     p = np.array([0.0, 0.0, 0.0, 40.0])  # (4,) for one frame, as predict takes it
     np.testing.assert_allclose(mirror_averaged(_dot_reader, x, p)[1], _dot_reader(x, p[None])[1], atol=1e-5)
+
+
+def test_bad_input_is_refused_naming_its_own_frame_and_shape():
+    model = BendingPerception.load("loop-AP48k")
+    x = torch.zeros((3, 3, 115, 224))
+    p = np.zeros((3, 4))
+    p[2, 1] = 500.0  # frame 2's down chamber, above the range trained on
+    with pytest.raises(ValueError, match=r"500 kPa \(down chamber, frame 2\)"):
+        model.forward_full(x, p, mirror_average=True)
+    with pytest.raises(ValueError, match=r"shape \(3, 4\), got \(3, 3\)"):
+        model.forward_full(x, np.zeros((3, 3)), mirror_average=True)
+    with pytest.raises(ValueError, match=r"\(N, C, H, W\) to mirror, got shape \(3, 115, 224\)"):
+        mirror_averaged(_dot_reader, np.zeros((3, 115, 224), np.float32))
 
 
 def test_the_average_of_four_disagreeing_readings_is_their_mean():

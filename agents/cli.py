@@ -239,7 +239,7 @@ def _eval_agent(args: argparse.Namespace) -> int:
     else:
         from agents.training import load_agent, trained_env_kwargs
 
-        policy = load_agent(args.agent)
+        policy = load_agent(args.agent, trust_code=args.trust_code)
         kw = trained_env_kwargs(policy.softfinger)
         if policy.softfinger["env_id"] != args.env:
             print(f"note: {args.agent} was trained on {policy.softfinger['env_id']}, evaluated on {args.env}", file=sys.stderr)
@@ -531,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")
     p.add_argument("--agent", required=True,
                    help="a shipped policy (sac-reach-perception), a train-agent run folder or .zip, or open-loop / closed-loop")
+    p.add_argument("--trust-code", action="store_true",
+                   help="load a model file that holds pickled code (a lambda schedule) as SB3 does; only for a file "
+                        "you trust (default: refused, since loading it would run that code)")
     p.add_argument("--env", choices=envs, default="SoftFingerReach-v0")
     p.add_argument("--condition", default="nominal", help="one of agents.evaluation.CONDITIONS (default: %(default)s)")
     p.add_argument("--n", "--episodes", dest="episodes", type=int, default=100, help="episodes (default: %(default)s)")

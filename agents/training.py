@@ -107,10 +107,12 @@ def _eval_kwargs(text: str) -> dict[str, Any]:
 
 
 def _schedule(value: Any) -> Any:
-    """rl-zoo3's "lin_0.001": a learning rate falling linearly to 0."""
+    """rl-zoo3's "lin_0.001": a learning rate falling linearly to 0 (SB3's LinearSchedule,
+    a class, so the saved model holds no pickled code: agents.policy_files)."""
     if isinstance(value, str) and (m := re.fullmatch(r"lin_([0-9.eE+-]+)", value)):
-        start = float(m.group(1))
-        return lambda progress_remaining: progress_remaining * start
+        from stable_baselines3.common.utils import LinearSchedule
+
+        return LinearSchedule(float(m.group(1)), 0.0, 1.0)
     return value
 
 
@@ -579,11 +581,20 @@ def _find_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, A
     raise ValueError(f"{p} has no metadata beside it ({meta_path.name}) nor a run.json of a train-agent run above it")
 
 
-def load_agent(name_or_path: str | os.PathLike[str]) -> Any:
+def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -> Any:
     """An SB3 model from a shipped name, a run folder or a .zip (with its metadata
-    beside it); `model.softfinger` holds that metadata (env id and keywords it was trained on)."""
+    beside it); `model.softfinger` holds that metadata (env id and keywords it was trained on).
+    The file's pickled attributes are read without running code from them
+    (`agents.policy_files.saved_data`: a file that names anything but spaces, arrays,
+    schedules and SB3's policy, buffer and noise classes is refused); `trust_code=True`
+    unpickles them as SB3 does, for a file you trust that holds code (a lambda schedule)."""
+    from .policy_files import saved_data
+
     path, meta = resolve_agent(name_or_path)
-    model = _algo_class(meta["algo"]).load(path, device="cpu", custom_objects=_legacy_policy_kwargs(path))
+    data, pickled = saved_data(path, trust_code=trust_code)
+    custom = {k: data[k] for k in pickled}
+    custom.update(_legacy_policy_kwargs(data) or {})
+    model = _algo_class(meta["algo"]).load(path, device="cpu", custom_objects=custom)
     model.softfinger = meta
     return model
 
@@ -593,16 +604,10 @@ def load_agent(name_or_path: str | os.PathLike[str]) -> Any:
 LEGACY_EXTRACTOR_MAX_KPA = 100.0
 
 
-def _legacy_policy_kwargs(path: Path) -> dict[str, Any] | None:
+def _legacy_policy_kwargs(data: dict[str, Any]) -> dict[str, Any] | None:
     """SB3 `custom_objects` for a policy saved before PerceptionExtractor required
-    `max_kpa` (0.14.0): its saved extractor keywords plus the scale it then assumed;
-    None for every other policy."""
-    import zipfile
-
-    from stable_baselines3.common.save_util import json_to_data
-
-    with zipfile.ZipFile(path) as z:
-        data = json_to_data(z.read("data").decode())
+    `max_kpa` (0.14.0), from its saved attributes (`agents.policy_files.saved_data`): its
+    saved extractor keywords plus the scale it then assumed; None for every other policy."""
     policy_kwargs = data.get("policy_kwargs") or {}
     extractor = _perception_extractor_kwargs(policy_kwargs)
     if extractor is None or extractor.get("max_kpa") is not None:

@@ -591,10 +591,11 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
     from .policy_files import saved_data
 
     path, meta = resolve_agent(name_or_path)
-    data, pickled = saved_data(path, trust_code=trust_code)
+    blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
+    data, pickled = saved_data(blob, trust_code=trust_code, where=str(path))
     custom = {k: data[k] for k in pickled}
     custom.update(_legacy_policy_kwargs(data) or {})
-    model = _algo_class(meta["algo"]).load(path, device="cpu", custom_objects=custom)
+    model = _algo_class(meta["algo"]).load(io.BytesIO(blob), device="cpu", custom_objects=custom)
     model.softfinger = meta
     return model
 

@@ -101,14 +101,14 @@ def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple
     once on the frames followed by their mirror images (one batch of 4N: one call's
     overhead instead of two), so a value it refuses is named by its own frame's index."""
     arr = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-    if arr.ndim != 4:
-        raise ValueError(f"expected a preprocessed batch (N, C, H, W) to mirror, got shape {arr.shape}")
-    n = len(arr)
     p = None if pressure_kpa is None else np.asarray(pressure_kpa, dtype=np.float64)
-    if p is not None and p.shape == (N_CHAMBERS,) and n == 1:
+    if p is not None and p.shape == (N_CHAMBERS,) and arr.ndim == 4 and len(arr) == 1:
         p = p[None]
-    if p is not None and p.shape != (n, N_CHAMBERS):
-        raise ValueError(f"pressure_kpa must be chamber pressures in kPa of shape ({n}, {N_CHAMBERS}), got {p.shape}")
+    if arr.ndim != 4 or (p is not None and p.shape != (len(arr), N_CHAMBERS)):
+        forward(x, pressure_kpa)  # the frames alone: `forward` refuses them, naming their own shape
+        raise ValueError(f"expected a preprocessed batch (N, C, H, W) and pressures (N, {N_CHAMBERS}) to mirror, "
+                         f"got {arr.shape} and {None if p is None else p.shape}")
+    n = len(arr)
     flips = MIRRORS[1:]
     # The mirror images are made in numpy, on this thread: torch ops here would run on
     # torch's thread pool, which the ONNX Runtime path leaves at one per core (spinning
@@ -117,7 +117,11 @@ def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple
     if isinstance(x, torch.Tensor):
         views = torch.from_numpy(views)
     pv = None if p is None else np.concatenate([p] + [mirror_pressure(p, np.full(n, h), np.full(n, v)) for h, v in flips])
-    probs_m, markers_m, unc_m, nov_m = forward(views, pv)
+    try:
+        probs_m, markers_m, unc_m, nov_m = forward(views, pv)
+    except ValueError:
+        forward(x, p)  # refused: the frames alone say it with their own shape and index
+        raise
     outs = []
     for k, (h, v) in enumerate(MIRRORS):
         sl = slice(k * n, (k + 1) * n)

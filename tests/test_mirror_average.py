@@ -71,10 +71,16 @@ def test_bad_input_is_refused_naming_its_own_frame_and_shape():
     p[2, 1] = 500.0  # frame 2's down chamber, above the range trained on
     with pytest.raises(ValueError, match=r"500 kPa \(down chamber, frame 2\)"):
         model.forward_full(x, p, mirror_average=True)
-    with pytest.raises(ValueError, match=r"shape \(3, 4\), got \(3, 3\)"):
+    with pytest.raises(ValueError, match=r"shape \(3, 4\), got float64 \(3, 3\)"):
         model.forward_full(x, np.zeros((3, 3)), mirror_average=True)
-    with pytest.raises(ValueError, match=r"\(N, C, H, W\) to mirror, got shape \(3, 115, 224\)"):
-        mirror_averaged(_dot_reader, np.zeros((3, 115, 224), np.float32))
+    with pytest.raises(ValueError, match=r"pass pressure_kpa, shape \(3, 4\)"):  # the frames' count, not 12
+        model.forward_full(x, None, mirror_average=True)
+    with pytest.raises(ValueError, match=r"with non-finite values"):
+        model.forward_full(x, np.full((3, 4), np.nan), mirror_average=True)
+    with pytest.raises(ValueError, match=r"reads the frame alone"):
+        BendingPerception.load("loop-A").forward_full(x, np.zeros((3, 3)), mirror_average=True)
+    with pytest.raises(ValueError, match=r"\(N, C, H, W\) and pressures \(N, 4\) to mirror, got \(3, 115, 224\)"):
+        mirror_averaged(lambda v, p: None, np.zeros((3, 115, 224), np.float32))  # a reader that checks nothing
 
 
 def test_the_average_of_four_disagreeing_readings_is_their_mean():

@@ -112,3 +112,35 @@ def test_damaged_files_say_what_is_wrong(tmp_path, damage):
         want = r"its saved 'lr_schedule' cannot be read \(UnpicklingError"
     with pytest.raises(PolicyFileError, match=want):
         saved_data(path)
+
+
+def _text(x):
+    b = x.encode()
+    return b"X" + len(b).to_bytes(4, "little") + b
+
+
+def test_a_class_cannot_be_rewritten_by_the_file(tmp_path):
+    """BUILD on a class object would set its attributes for the whole process (here a
+    subclass hook that makes every class pass an issubclass check); it is refused."""
+    from stable_baselines3.common.noise import ActionNoise
+
+    hook = (b"\x80\x02cstable_baselines3.common.noise\nActionNoise\n"
+            b"N}" + _text("__subclasshook__") + b"cnumpy._core.numeric\n_frombuffer\ns\x86b.")
+    with pytest.raises(PolicyFileError, match=r"names new attributes for ActionNoise"):
+        load_agent(_with_entry(tmp_path, "lr_schedule", hook))
+    assert "__subclasshook__" not in vars(ActionNoise)
+
+
+def test_nothing_is_imported_because_a_file_names_it(tmp_path):
+    """Importing a module runs it (numpy.f2py.__main__ runs f2py on the process's argv)."""
+    import sys
+
+    named = b"\x80\x02cnumpy.f2py.__main__\nmain\n."
+    with pytest.raises(PolicyFileError, match=r"names numpy\.f2py\.__main__\.main"):
+        saved_data(_with_entry(tmp_path, "lr_schedule", named))
+    assert "numpy.f2py.__main__" not in sys.modules
+    # A class re-exported by an allowed package is not that package's own (subprocess.Popen).
+    for module in ("subprocess", "stable_baselines3.common.utils"):
+        blob = b"\x80\x02c" + module.encode() + b"\nPopen\n."
+        with pytest.raises(PolicyFileError, match=r"names " + module.replace(".", r"\.") + r"\.Popen"):
+            saved_data(_with_entry(tmp_path, "lr_schedule", blob, name=module))

@@ -141,28 +141,29 @@ class _SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         self.key, self.where = key, where
         self._named: set[int] = set()  # what find_class handed out: classes and functions, never to be changed
 
-    def _refuse(self, what: str) -> PolicyFileError:
+    def _refuse(self, what: str, why: str = "which loading would import and run") -> PolicyFileError:
         return PolicyFileError(
-            f"{self.where}: its saved {self.key!r} names {what}, which loading would import and run; an SB3 model "
+            f"{self.where}: its saved {self.key!r} {what}, {why}; an SB3 model "
             "file holds only spaces, arrays, schedules and policy, buffer and noise classes. Load it with "
             "load_agent(..., trust_code=True) (eval-agent --trust-code) only if you trust whoever made it")
 
     def find_class(self, module: str, name: str) -> Any:
         obj = _allowed(module, name)
         if obj is None:
-            raise self._refuse(f"{module}.{name}")
+            raise self._refuse(f"names {module}.{name}")
         self._named.add(id(obj))
         return obj
 
     def persistent_load(self, pid: Any) -> Any:
-        raise self._refuse(f"a persistent object {pid!r}")
+        raise self._refuse(f"names a persistent object {pid!r}")
 
     def _load_build(self) -> None:
         # BUILD sets attributes on the object below its state; on a class or function
         # that would change it for the whole process (its methods, its subclass hooks).
         target = self.stack[-2]
         if isinstance(target, type) or id(target) in self._named:
-            raise self._refuse(f"new attributes for {getattr(target, '__qualname__', type(target).__name__)}")
+            raise self._refuse(f"sets attributes on {getattr(target, '__qualname__', type(target).__name__)}",
+                               "which would change it for the whole process")
         pickle._Unpickler.load_build(self)  # type: ignore[attr-defined]
 
     dispatch[pickle.BUILD[0]] = _load_build

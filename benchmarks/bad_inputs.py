@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import re
 import shutil
 import subprocess
@@ -44,6 +45,51 @@ def _cli(*argv: str, cwd: str) -> str:
     out = [line for line in p.stdout.replace("\r", "\n").splitlines() if line.strip()]
     said = re.findall(r"softfinger [\w-]+: error: .*", "\n".join(err)) or err[-1:] or out[-1:] or [""]
     return f"exit {p.returncode}, stderr: {said[-1].strip()}"
+
+
+class _Opens:
+    """A pickle that opens (creates) a file as it is read: a stand-in for any call."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+
+    def __reduce__(self) -> Any:
+        return open, (self.path, "w")
+
+
+def _sent_policy(tmp: Path, key: str, blob: bytes, name: str) -> Path:
+    """A copy of the shipped SAC (and its metadata) whose saved `key` is the pickle `blob`."""
+    import base64
+    import json
+    import zipfile
+
+    from agents.training import POLICIES_DIR
+
+    shipped = POLICIES_DIR / "sac_reach_perception.zip"
+    out = tmp / f"{name}.zip"
+    with zipfile.ZipFile(shipped) as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "data":
+                entries = json.loads(data)
+                entries[key] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(blob).decode()}
+                data = json.dumps(entries).encode()
+            dst.writestr(item, data)
+    shutil.copy(shipped.with_suffix(".json"), out.with_suffix(".json"))
+    return out
+
+
+def _load_sent(tmp: Path, key: str, blob: bytes, name: str) -> Any:
+    from agents.training import load_agent
+
+    marker = tmp / "ran"
+    marker.unlink(missing_ok=True)
+    try:
+        load_agent(_sent_policy(tmp, key, blob, name))
+    finally:
+        if marker.exists():
+            raise RuntimeError("the file's code ran")
+    return "loaded"
 
 
 def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
@@ -253,6 +299,15 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
         ("`make_perceived_vec(..., perception_backend='tf')` (refused before any worker starts)",
          lambda: make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_backend="tf")),
         ("a push of 1e7 N (physics diverges)", huge_push),
+        ("a policy .zip whose saved schedule opens a file as it is unpickled (`load_agent`; SB3's `SAC.load` runs it)",
+         lambda: _load_sent(tmp, "lr_schedule", pickle.dumps(_Opens(tmp / "ran")), "opens")),
+        ("a policy .zip whose schedule is a lambda (code)",
+         lambda: _load_sent(tmp, "lr_schedule", __import__("cloudpickle").dumps(lambda _: 3e-4), "lambda")),
+        ("a policy .zip that rewrites `ActionNoise.__subclasshook__` as it is unpickled",
+         lambda: _load_sent(tmp, "lr_schedule", b"\x80\x02cstable_baselines3.common.noise\nActionNoise\nN}X\x10\x00\x00\x00"
+                            b"__subclasshook__cnumpy._core.numeric\n_frombuffer\ns\x86b.", "hook")),
+        ("a policy .zip that names `numpy.f2py.__main__` (importing it runs f2py)",
+         lambda: _load_sent(tmp, "lr_schedule", b"\x80\x02cnumpy.f2py.__main__\nmain\n.", "import")),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),
         ("CLI: `softfinger eval-agent --agent closed-loop --damping -1`",

@@ -126,7 +126,7 @@ def test_a_class_cannot_be_rewritten_by_the_file(tmp_path):
 
     hook = (b"\x80\x02cstable_baselines3.common.noise\nActionNoise\n"
             b"N}" + _text("__subclasshook__") + b"cnumpy._core.numeric\n_frombuffer\ns\x86b.")
-    with pytest.raises(PolicyFileError, match=r"names new attributes for ActionNoise"):
+    with pytest.raises(PolicyFileError, match=r"sets attributes on ActionNoise, which would change it for the whole process"):
         load_agent(_with_entry(tmp_path, "lr_schedule", hook))
     assert "__subclasshook__" not in vars(ActionNoise)
 

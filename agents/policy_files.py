@@ -1,20 +1,28 @@
-"""Reading a Stable-Baselines3 model file without running code from it.
+"""Reading a Stable-Baselines3 model file without running anything from it.
 
-An SB3 `.zip` keeps the model's weights as tensors (read with `torch.load(weights_only=True)`)
-and its other attributes as JSON, where what JSON cannot hold (the spaces, the policy
-class, the learning-rate schedule, the replay buffer's class) is a base64 cloudpickle.
-`SAC.load` unpickles those with `cloudpickle.loads`, which runs whatever a crafted file
-names: a policy someone sent you could run any command as it loads. `saved_data` reads
-them with an unpickler that hands out only named classes and functions such entries are
-made of (gymnasium spaces, numpy arrays, scalars and generators, SB3's schedules and
-train-frequency types, and, by their own class hierarchy, SB3's policies, buffers, noise
-and feature extractors, torch activations and optimisers, each defined in the module
-named), looks them up only in modules it imported itself (a file never makes it import
-one: importing runs the module), refuses to set attributes on a class or function (which
-would change it for the whole process) and refuses anything else, naming the entry and the
-global. `load_agent` reads the file once and hands SB3 the same bytes with the result as
-`custom_objects`, so SB3 unpickles nothing itself. A file that holds code (a lambda
-schedule, a class defined in a script) loads only with `trust_code=True`.
+An SB3 `.zip` keeps the model's weights as tensors and its other attributes as JSON,
+where what JSON cannot hold (the spaces, the policy class, schedules, the train
+frequency, the replay buffer's class) is a base64 cloudpickle. `SAC.load` unpickles those
+with `cloudpickle.loads`, which runs whatever a crafted file names: a policy someone sent
+you could run any command as it loads. Restricting what an unpickler may call is not
+enough (numpy's own array and dtype reconstruction, called with crafted arguments,
+corrupts memory), so nothing here is unpickled at all:
+
+- `parse` reads a pickle's opcodes (`pickletools.genops`, which executes nothing) into
+  inert nodes: plain values, `Ref(module, name)` for a global, `Call` for what a REDUCE or
+  NEWOBJ would have called, with the state a BUILD would have set.
+- `decode` turns the nodes of the few shapes SB3 writes into fresh objects made by this
+  module's own calls with checked plain arguments: gymnasium spaces, numeric numpy arrays
+  and dtypes, SB3's schedules, train frequency and action noise, and classes by exact
+  name (SB3's policies and buffers, this package's feature extractors, torch activations
+  and optimisers). Anything else is refused, naming the entry.
+- `checked_zip` also refuses tensor files and variable names other than the algorithm's
+  own (SB3's loader sets attributes by the names it finds in them).
+
+What a loaded model does not need to act is not read: the last observations, the episode
+buffers and the learning-rate schedule SB3 remakes from the learning rate. A file that
+holds code (a lambda schedule, a class defined in a script) loads only with
+`load_agent(path, trust_code=True)`, which lets SB3 unpickle it as it normally does.
 """
 
 from __future__ import annotations
@@ -22,10 +30,10 @@ from __future__ import annotations
 import base64
 import io
 import json
-import os
-import pickle
+import pickletools
 import zipfile
-from pathlib import Path
+from collections import OrderedDict
+from dataclasses import dataclass, field
 from typing import Any
 
 
@@ -33,187 +41,521 @@ class PolicyFileError(ValueError):
     """A model file that cannot be read safely, or not at all."""
 
 
-# Functions (not classes) that numpy's and copyreg's own pickles call to rebuild arrays,
-# scalars, dtypes and random generators.
-_FUNCTIONS = {
-    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "scalar"), ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer"),
-    ("numpy.random._pickle", "__generator_ctor"), ("numpy.random._pickle", "__bit_generator_ctor"),
-    ("numpy.random._pickle", "__randomstate_ctor"), ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
-    ("copyreg", "_reconstructor"),
-}
-# Classes by exact name. Only modules this list names are looked up, and only once they
-# are loaded (`_allowed`): nothing is imported because a pickle names it, since importing
-# a module runs it.
-_CLASSES = {
-    ("collections", "OrderedDict"), ("collections", "deque"),
-    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "slice"), ("builtins", "complex"),
-    ("builtins", "object"),
-    ("numpy", "dtype"), ("numpy", "ndarray"),
-    ("numpy.random._pcg64", "PCG64"), ("numpy.random._mt19937", "MT19937"), ("numpy.random._philox", "Philox"),
-    ("numpy.random._sfc64", "SFC64"), ("numpy.random.bit_generator", "SeedSequence"),
-    ("numpy.random._generator", "Generator"), ("numpy.random.mtrand", "RandomState"),
-    ("gymnasium.spaces.box", "Box"), ("gymnasium.spaces.dict", "Dict"), ("gymnasium.spaces.discrete", "Discrete"),
-    ("gymnasium.spaces.multi_discrete", "MultiDiscrete"), ("gymnasium.spaces.multi_binary", "MultiBinary"),
-    ("gymnasium.spaces.tuple", "Tuple"),
-    ("stable_baselines3.common.utils", "FloatSchedule"), ("stable_baselines3.common.utils", "ConstantSchedule"),
-    ("stable_baselines3.common.utils", "LinearSchedule"),
-    ("stable_baselines3.common.type_aliases", "TrainFreq"), ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
-}
-# Modules whose classes of these kinds (by their own __mro__, which a pickle cannot
-# change: BUILD on a class is refused) are allowed: policies, buffers, noise, extractors,
-# torch activations and optimisers. Each class must be defined in the module named.
-_KIND_MODULES = (
-    "stable_baselines3.common.policies", "stable_baselines3.common.buffers", "stable_baselines3.common.noise",
-    "stable_baselines3.common.torch_layers", "stable_baselines3.sac.policies", "stable_baselines3.td3.policies",
-    "stable_baselines3.ppo.policies", "stable_baselines3.a2c.policies", "stable_baselines3.dqn.policies",
-    "stable_baselines3.ddpg.policies", "agents.features", "torch.nn.modules.activation",
-)
+@dataclass(frozen=True)
+class Ref:
+    """A global a pickle names (never imported by `parse`)."""
+
+    module: str
+    name: str
+
+    def __str__(self) -> str:
+        return f"{self.module}.{self.name}"
 
 
-def _kinds() -> tuple[type, ...]:
+@dataclass(eq=False)
+class Call:
+    """What a REDUCE or NEWOBJ would have done: `func(*args)`, then BUILD's `state`,
+    SETITEMS' `items` and APPENDS' `elements`."""
+
+    func: Any
+    args: Any
+    state: Any = None
+    items: list[tuple[Any, Any]] = field(default_factory=list)
+    elements: list[Any] = field(default_factory=list)
+
+
+_CONSTANTS = {"INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1", "LONG4", "FLOAT", "BINFLOAT", "UNICODE",
+              "BINUNICODE", "SHORT_BINUNICODE", "BINUNICODE8", "BINBYTES", "SHORT_BINBYTES", "BINBYTES8",
+              "BINSTRING", "SHORT_BINSTRING", "STRING"}
+
+
+def parse(blob: bytes, what: str = "the pickle") -> Any:
+    """The value a pickle describes, as inert nodes (`Ref`, `Call`) and plain values;
+    nothing is imported, called or constructed but lists, dicts, tuples and sets."""
+    stack: list[Any] = []
+    marks: list[list[Any]] = []
+    memo: dict[int, Any] = {}
+
+    def pop_mark() -> list[Any]:
+        nonlocal stack
+        items, stack = stack, marks.pop()
+        return items
+
+    def refuse(why: str) -> PolicyFileError:
+        return PolicyFileError(f"{what}: {why}")
+
+    try:
+        ops = list(pickletools.genops(blob))
+    except Exception as exc:  # truncated or not a pickle
+        raise refuse(f"not a readable pickle ({exc.__class__.__name__}: {exc})") from exc
+    for op, arg, _ in ops:
+        name = op.name
+        if name in ("PROTO", "FRAME"):
+            continue
+        if name == "STOP":
+            if len(stack) != 1 or marks:
+                raise refuse("a malformed pickle")
+            return stack[0]
+        if name in _CONSTANTS:
+            stack.append(arg)
+        elif name == "NONE":
+            stack.append(None)
+        elif name in ("NEWTRUE", "NEWFALSE"):
+            stack.append(name == "NEWTRUE")
+        elif name == "BYTEARRAY8":
+            stack.append(bytes(arg))
+        elif name == "MARK":
+            marks.append(stack)
+            stack = []
+        elif name == "EMPTY_DICT":
+            stack.append({})
+        elif name == "EMPTY_LIST":
+            stack.append([])
+        elif name == "EMPTY_TUPLE":
+            stack.append(())
+        elif name == "EMPTY_SET":
+            stack.append(set())
+        elif name == "TUPLE":  # pop_mark() first: it rebinds `stack`
+            items = pop_mark()
+            stack.append(tuple(items))
+        elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
+            n = int(name[-1])
+            if len(stack) < n:
+                raise refuse("a malformed pickle")
+            items = stack[-n:]
+            del stack[-n:]
+            stack.append(tuple(items))
+        elif name == "LIST":
+            items = pop_mark()
+            stack.append(items)
+        elif name == "DICT":
+            items = pop_mark()
+            stack.append(_pairs(items, refuse))
+        elif name == "FROZENSET":
+            items = pop_mark()
+            stack.append(frozenset(_hashable(v, refuse) for v in items))
+        elif name in ("SETITEM", "SETITEMS"):
+            items = [stack.pop(), stack.pop()][::-1] if name == "SETITEM" else pop_mark()
+            target = stack[-1]
+            pairs = list(zip(items[::2], items[1::2]))
+            if isinstance(target, dict):
+                target.update((_hashable(k, refuse), v) for k, v in pairs)
+            elif isinstance(target, Call):
+                target.items.extend(pairs)
+            else:
+                raise refuse("sets items on something that is not a dict")
+        elif name in ("APPEND", "APPENDS", "ADDITEMS"):
+            items = [stack.pop()] if name == "APPEND" else pop_mark()
+            target = stack[-1]
+            if isinstance(target, list) and name != "ADDITEMS":
+                target.extend(items)
+            elif isinstance(target, set) and name == "ADDITEMS":
+                target.update(_hashable(v, refuse) for v in items)
+            elif isinstance(target, Call):
+                target.elements.extend(items)
+            else:
+                raise refuse("appends to something that is not a list")
+        elif name == "GLOBAL":
+            module, _, qual = str(arg).partition(" ")
+            stack.append(Ref(module, qual))
+        elif name == "STACK_GLOBAL":
+            qual, module = stack.pop(), stack.pop()
+            if not (isinstance(module, str) and isinstance(qual, str)):
+                raise refuse("a malformed global")
+            stack.append(Ref(module, qual))
+        elif name in ("REDUCE", "NEWOBJ"):
+            args, func = stack.pop(), stack.pop()
+            if not isinstance(args, tuple):
+                raise refuse(f"{name} with arguments that are not a tuple")
+            stack.append(Call(func, args))
+        elif name == "NEWOBJ_EX":
+            kwargs, args, func = stack.pop(), stack.pop(), stack.pop()
+            if not (isinstance(args, tuple) and isinstance(kwargs, dict) and not kwargs):
+                raise refuse("NEWOBJ_EX with keyword arguments")
+            stack.append(Call(func, args))
+        elif name == "BUILD":
+            state = stack.pop()
+            target = stack[-1]
+            if not isinstance(target, Call) or target.state is not None:
+                raise refuse("sets the state of something it did not construct")
+            target.state = state
+        elif name in ("MEMOIZE",):
+            memo[len(memo)] = stack[-1]
+        elif name in ("PUT", "BINPUT", "LONG_BINPUT"):
+            memo[int(arg)] = stack[-1]
+        elif name in ("GET", "BINGET", "LONG_BINGET"):
+            if int(arg) not in memo:
+                raise refuse("a malformed pickle")
+            stack.append(memo[int(arg)])
+        elif name == "POP":
+            stack.pop()
+        elif name == "POP_MARK":
+            pop_mark()
+        elif name == "DUP":
+            stack.append(stack[-1])
+        else:  # INST, OBJ, PERSID, BINPERSID, EXT1-4, NEXT_BUFFER, READONLY_BUFFER
+            raise refuse(f"uses the {name} opcode, which SB3's files do not")
+    raise refuse("a pickle without its end")
+
+
+def _hashable(v: Any, refuse: Any) -> Any:
+    try:
+        hash(v)
+    except TypeError:
+        raise refuse("a dict key or set item that is not a plain value") from None
+    return v
+
+
+def _pairs(items: list[Any], refuse: Any) -> dict[Any, Any]:
+    return {_hashable(k, refuse): v for k, v in zip(items[::2], items[1::2])}
+
+
+# --- decoding: SB3's shapes into objects made here -------------------------------------
+
+_NUMERIC = {"b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8"}
+_DTYPE_KINDS = {"?": "b1"}
+
+
+class _Decoder:
+    def __init__(self, key: str, where: str) -> None:
+        self.key, self.where = key, where
+
+    def refuse(self, what: str) -> PolicyFileError:
+        return PolicyFileError(
+            f"{self.where}: its saved {self.key!r} {what}; SB3's own loader would unpickle it, running what it "
+            "names. Load it with load_agent(..., trust_code=True) (eval-agent --trust-code) only if you trust "
+            "whoever made it")
+
+    # classes by exact name
+    def cls(self, node: Any) -> type:
+        if not isinstance(node, Ref):
+            raise self.refuse(f"holds {type(node).__name__} where a class belongs")
+        obj = _allowed_class(node)
+        if obj is None:
+            raise self.refuse(f"names {node}")
+        return obj
+
+    def dtype(self, node: Any) -> Any:
+        import numpy as np
+
+        if not (isinstance(node, Call) and node.func == Ref("numpy", "dtype") and len(node.args) == 3
+                and isinstance(node.args[0], str)):
+            raise self.refuse("holds a dtype of an unknown form")
+        code = _DTYPE_KINDS.get(node.args[0], node.args[0])
+        if code not in _NUMERIC:
+            raise self.refuse(f"holds a numpy dtype {node.args[0]!r}, not a plain number type")
+        dt = np.dtype(code)
+        state = node.state
+        if state is not None:
+            if not (isinstance(state, tuple) and len(state) >= 2 and state[1] in ("<", ">", "|", "=")
+                    and all(s is None for s in state[2:5])):
+                raise self.refuse("holds a structured or object dtype")
+            if state[1] in ("<", ">") and dt.itemsize > 1:
+                dt = dt.newbyteorder(state[1])
+        return dt
+
+    def array(self, node: Any) -> Any:
+        if not isinstance(node, Call) or not isinstance(node.func, Ref):
+            raise self.refuse("holds an array of an unknown form")
+        f = node.func
+        if f.name == "_frombuffer" and f.module in ("numpy._core.numeric", "numpy.core.numeric") and len(node.args) == 4:
+            buf, dt, shape, order = node.args
+            return self._from_bytes(buf, self.dtype(dt), shape, order)
+        if f.name == "_reconstruct" and f.module in ("numpy._core.multiarray", "numpy.core.multiarray"):
+            st = node.state
+            if not (isinstance(st, tuple) and len(st) == 5):
+                raise self.refuse("holds an array of an unknown form")
+            _, shape, dt, fortran, raw = st
+            return self._from_bytes(raw, self.dtype(dt), shape, "F" if fortran else "C")
+        if f.name == "scalar" and f.module in ("numpy._core.multiarray", "numpy.core.multiarray") and len(node.args) == 2:
+            dt = self.dtype(node.args[0])
+            return self._from_bytes(node.args[1], dt, (), "C")[()]
+        raise self.refuse(f"names {f}")
+
+    def _from_bytes(self, buf: Any, dt: Any, shape: Any, order: Any) -> Any:
+        import numpy as np
+
+        if not (isinstance(buf, (bytes, bytearray)) and isinstance(shape, tuple)
+                and all(isinstance(s, int) and s >= 0 for s in shape) and order in ("C", "F")):
+            raise self.refuse("holds an array of an unknown form")
+        n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        if n * dt.itemsize != len(buf):
+            raise self.refuse(f"holds an array whose {len(buf)} bytes are not its shape {shape} of {dt}")
+        return np.frombuffer(bytes(buf), dtype=dt).reshape(shape, order=order).copy()
+
+    def number_or_array(self, node: Any) -> Any:
+        if isinstance(node, (int, float)) and not isinstance(node, bool):
+            return node
+        return self.array(node)
+
+    def _class_of(self, node: Any) -> Ref | None:
+        """The class a constructed object's node makes: NEWOBJ(cls, ()) or
+        copyreg.__reduce_ex__'s _reconstructor(cls, object, None)."""
+        if not isinstance(node, Call):
+            return None
+        if isinstance(node.func, Ref) and node.func == Ref("copyreg", "_reconstructor"):
+            if len(node.args) == 3 and isinstance(node.args[0], Ref) and node.args[1] == Ref("builtins", "object"):
+                return node.args[0]
+            return None
+        return node.func if isinstance(node.func, Ref) else None
+
+    def space(self, node: Any) -> Any:
+        from gymnasium import spaces
+
+        ref = self._class_of(node)
+        st = node.state if isinstance(node, Call) else None
+        if ref is None or not isinstance(st, dict):
+            raise self.refuse("holds a space of an unknown form")
+        name = (ref.module, ref.name)
+        if name == ("gymnasium.spaces.box", "Box"):
+            dt = self.dtype(st["dtype"]) if isinstance(st.get("dtype"), Call) else None
+            low, high = self.array(st["low"]), self.array(st["high"])
+            return spaces.Box(low=low, high=high, shape=tuple(low.shape), dtype=dt if dt is not None else low.dtype)
+        if name == ("gymnasium.spaces.dict", "Dict"):
+            sub = st.get("spaces")
+            pairs = self._mapping(sub)
+            return spaces.Dict(OrderedDict((str(k), self.space(v)) for k, v in pairs))
+        if name == ("gymnasium.spaces.discrete", "Discrete"):
+            return spaces.Discrete(int(self.number_or_array(st["n"])), start=int(self.number_or_array(st.get("start", 0))))
+        if name == ("gymnasium.spaces.multi_discrete", "MultiDiscrete"):
+            return spaces.MultiDiscrete(self.array(st["nvec"]))
+        if name == ("gymnasium.spaces.multi_binary", "MultiBinary"):
+            n = st["n"]
+            return spaces.MultiBinary(int(n) if isinstance(n, int) else [int(v) for v in n])
+        if name == ("gymnasium.spaces.tuple", "Tuple"):
+            return spaces.Tuple([self.space(v) for v in st["spaces"]])
+        raise self.refuse(f"names {ref}")
+
+    def _mapping(self, node: Any) -> list[tuple[Any, Any]]:
+        if isinstance(node, dict):
+            return list(node.items())
+        if isinstance(node, Call) and node.func == Ref("collections", "OrderedDict"):
+            pairs = list(node.items)
+            for arg in node.args:  # OrderedDict([(k, v), ...])
+                if not isinstance(arg, list) or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in arg):
+                    raise self.refuse("holds a mapping of an unknown form")
+                pairs.extend((p[0], p[1]) for p in arg)
+            return pairs
+        raise self.refuse("holds a mapping of an unknown form")
+
+    def schedule(self, node: Any) -> Any:
+        from stable_baselines3.common import utils
+
+        if isinstance(node, (int, float)) and not isinstance(node, bool):
+            return float(node)
+        ref = self._class_of(node)
+        st = node.state if isinstance(node, Call) else None
+        if ref is None or ref.module != "stable_baselines3.common.utils" or not isinstance(st, dict):
+            raise self.refuse("holds a schedule of an unknown form (a schedule written as a function is code)")
+
+        def num(k: str) -> float:
+            v = st.get(k)
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise self.refuse(f"holds a {ref.name} whose {k} is not a number")
+            return float(v)
+
+        if ref.name == "LinearSchedule":
+            return utils.LinearSchedule(num("start"), num("end"), num("end_fraction"))
+        if ref.name == "ConstantSchedule":
+            return utils.ConstantSchedule(num("val"))
+        if ref.name == "FloatSchedule":
+            return utils.FloatSchedule(self.schedule(st.get("value_schedule")))
+        raise self.refuse(f"names {ref}")
+
+    def train_freq(self, node: Any) -> Any:
+        from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+        if isinstance(node, Call) and node.func == Ref("stable_baselines3.common.type_aliases", "TrainFreq") \
+                and len(node.args) == 2 and isinstance(node.args[0], int):
+            unit = node.args[1]
+            if isinstance(unit, Call) and unit.func == Ref("stable_baselines3.common.type_aliases", "TrainFrequencyUnit") \
+                    and len(unit.args) == 1 and unit.args[0] in ("step", "episode"):
+                return TrainFreq(node.args[0], TrainFrequencyUnit(unit.args[0]))
+        raise self.refuse("holds a train frequency of an unknown form")
+
+    def noise(self, node: Any) -> Any:
+        from stable_baselines3.common import noise
+
+        if node is None:
+            return None
+        ref = self._class_of(node)
+        st = node.state if isinstance(node, Call) else None
+        if ref is None or ref.module != "stable_baselines3.common.noise" or not isinstance(st, dict):
+            raise self.refuse("holds action noise of an unknown form")
+        dtype = self.float_type(st.get("_dtype", Ref("numpy", "float32")))
+        if ref.name == "NormalActionNoise":
+            return noise.NormalActionNoise(self.array(st["_mu"]), self.array(st["_sigma"]), dtype=dtype)
+        if ref.name == "OrnsteinUhlenbeckActionNoise":
+            init = st.get("initial_noise")
+            return noise.OrnsteinUhlenbeckActionNoise(
+                self.array(st["_mu"]), self.array(st["_sigma"]), theta=float(st["_theta"]), dt=float(st["_dt"]),
+                initial_noise=None if init is None else self.array(init), dtype=dtype)
+        if ref.name == "VectorizedActionNoise":
+            return noise.VectorizedActionNoise(self.noise(st["_base_noise"]), int(st["n_envs"]))
+        raise self.refuse(f"names {ref}")
+
+    def float_type(self, node: Any) -> Any:
+        import numpy as np
+
+        names = {"float16": np.float16, "float32": np.float32, "float64": np.float64}
+        if isinstance(node, Ref) and node.module == "numpy" and node.name in names:
+            return names[node.name]
+        raise self.refuse("holds a noise dtype that is not a float type")
+
+    def policy_kwargs(self, node: Any) -> dict[str, Any]:
+        if not isinstance(node, dict):
+            raise self.refuse("holds policy keywords that are not a dict")
+        return {str(k): self.plain_or_class(v) for k, v in node.items()}
+
+    def plain_or_class(self, node: Any) -> Any:
+        if isinstance(node, Ref):
+            return self.cls(node)
+        if isinstance(node, (str, int, float, bool, type(None), bytes)):
+            return node
+        if isinstance(node, list):
+            return [self.plain_or_class(v) for v in node]
+        if isinstance(node, tuple):
+            return tuple(self.plain_or_class(v) for v in node)
+        if isinstance(node, dict):
+            return {k: self.plain_or_class(v) for k, v in node.items()}
+        raise self.refuse("holds a value that is not plain data or a class")
+
+
+def _allowed_class(ref: Ref) -> type | None:
+    """The class `ref` names if it is one SB3 stores by reference: a policy or buffer of
+    SB3's, a feature extractor of SB3's or this package's, a torch activation or
+    optimiser; defined in the module named. Only those modules are imported."""
+    import importlib
+
     import torch
     from stable_baselines3.common.buffers import BaseBuffer
-    from stable_baselines3.common.noise import ActionNoise
     from stable_baselines3.common.policies import BasePolicy
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-    return (BasePolicy, BaseBuffer, ActionNoise, BaseFeaturesExtractor, torch.nn.Module, torch.optim.Optimizer)
-
-
-def _loaded_modules() -> None:
-    """Import what the allowlists name (fixed here, never taken from a file)."""
-    import importlib
-
-    for name in {m for m, _ in _CLASSES | _FUNCTIONS} | set(_KIND_MODULES) | {"numpy.dtypes"}:
-        try:
-            importlib.import_module(name)
-        except ImportError:  # another numpy or SB3 layout: that entry is simply absent
-            pass
-
-
-def _allowed(module: str, name: str) -> Any:
-    """The object a pickle names, if it is on the allowlists; None otherwise."""
+    kinds = {
+        "stable_baselines3.common.policies": (BasePolicy,), "stable_baselines3.sac.policies": (BasePolicy,),
+        "stable_baselines3.td3.policies": (BasePolicy,), "stable_baselines3.ppo.policies": (BasePolicy,),
+        "stable_baselines3.a2c.policies": (BasePolicy,), "stable_baselines3.dqn.policies": (BasePolicy,),
+        "stable_baselines3.ddpg.policies": (BasePolicy,), "stable_baselines3.common.buffers": (BaseBuffer,),
+        "stable_baselines3.her.her_replay_buffer": (BaseBuffer,),
+        "stable_baselines3.common.torch_layers": (BaseFeaturesExtractor,), "agents.features": (BaseFeaturesExtractor,),
+        "torch.nn.modules.activation": (torch.nn.Module,), "torch.nn.modules.linear": (torch.nn.Module,),
+    }
     import sys
 
-    mod = sys.modules.get(module)
-    if mod is None or "." in name:
+    # torch's optimisers live one module each (torch.optim.adam.Adam), loaded with torch.
+    optim = ref.module.startswith("torch.optim.") and ref.module.count(".") == 2 and ref.module in sys.modules
+    if ref.module not in kinds and not optim:
         return None
-    obj = getattr(mod, name, None)
-    if obj is None:
+    if "." in ref.name or ref.name.startswith("_"):
         return None
-    if (module, name) in _FUNCTIONS:
-        return obj
-    if not isinstance(obj, type):
+    try:
+        obj = getattr(importlib.import_module(ref.module), ref.name, None)
+    except ImportError:
         return None
-    if (module, name) in _CLASSES:
-        return obj
-    kinds = _kinds()
-    own = getattr(obj, "__module__", None) == module
-    if own and module in _KIND_MODULES and any(k in obj.__mro__ for k in kinds):
-        return obj
-    # torch's optimisers live one module each (torch.optim.adam.Adam).
-    if own and module.startswith("torch.optim.") and _torch_optimizer(obj):
-        return obj
-    import numpy as np
-
-    # numpy's scalar types (numpy.float32) and dtype classes (numpy.dtypes.Float32DType).
-    if (module == "numpy" and np.generic in obj.__mro__) or (module == "numpy.dtypes" and np.dtype in obj.__mro__):
+    bases = (torch.optim.Optimizer,) if optim else kinds[ref.module]
+    if isinstance(obj, type) and obj.__module__ == ref.module and any(b in obj.__mro__ for b in bases):
         return obj
     return None
 
 
-def _torch_optimizer(obj: type) -> bool:
+# Attributes SB3 pickles, and how each is read. What acting does not need is not read:
+# SB3 remakes lr_schedule from learning_rate, and the last observations and episode
+# buffers matter only to a learn() that continues the same run.
+_NOT_READ = {"lr_schedule": None, "_last_obs": None, "_last_original_obs": None, "_last_episode_starts": None,
+             "ep_info_buffer": None, "ep_success_buffer": None}
+
+
+def _decode(key: str, node: Any, d: _Decoder) -> Any:
+    if key in ("observation_space", "action_space"):
+        return d.space(node)
+    if key in ("policy_class", "replay_buffer_class", "rollout_buffer_class"):
+        return d.cls(node)
+    if key in ("learning_rate", "clip_range", "clip_range_vf", "exploration_schedule"):
+        return d.schedule(node)
+    if key == "train_freq":
+        return d.train_freq(node)
+    if key == "action_noise":
+        return d.noise(node)
+    if key in ("policy_kwargs", "replay_buffer_kwargs", "rollout_buffer_kwargs"):
+        return d.policy_kwargs(node)
+    raise d.refuse("is a pickled attribute SB3's SAC, TD3, PPO, A2C and DQN do not save")
+
+
+# Tensor files and variables SB3 saves for each algorithm (`_get_torch_save_params`):
+# SB3's loader sets attributes by the names it finds, so no other name is let through.
+_TORCH_FILES = {
+    "sac": ({"policy", "actor.optimizer", "critic.optimizer", "ent_coef_optimizer"}, {"log_ent_coef"}),
+    "td3": ({"policy", "actor.optimizer", "critic.optimizer"}, set()),
+    "ppo": ({"policy", "policy.optimizer"}, set()),
+    "a2c": ({"policy", "policy.optimizer"}, set()),
+    "dqn": ({"policy", "policy.optimizer"}, set()),
+}
+_OTHER_FILES = {"data", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt"}
+
+
+def checked_zip(blob: bytes, algo: str, where: str, trust_code: bool = False) -> dict[str, Any]:
+    """SB3 `custom_objects` for a model file's bytes (`blob`, as read once: SB3 is then
+    handed the same bytes): every pickled attribute decoded by `decode` or left out, after
+    checking that its tensor files and variables are the algorithm's own. `trust_code`:
+    {} (SB3 unpickles the file itself)."""
     import torch
 
-    return torch.optim.Optimizer in obj.__mro__
-
-
-class _SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
-    """The pure-Python unpickler (its BUILD step can be refused on classes, which the C
-    one cannot) with `find_class` limited to the allowlists."""
-
-    dispatch = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
-
-    def __init__(self, file: io.BytesIO, key: str, where: str) -> None:
-        super().__init__(file)
-        self.key, self.where = key, where
-        self._named: set[int] = set()  # what find_class handed out: classes and functions, never to be changed
-
-    def _refuse(self, what: str, why: str = "which loading would import and run") -> PolicyFileError:
-        return PolicyFileError(
-            f"{self.where}: its saved {self.key!r} {what}, {why}; an SB3 model "
-            "file holds only spaces, arrays, schedules and policy, buffer and noise classes. Load it with "
-            "load_agent(..., trust_code=True) (eval-agent --trust-code) only if you trust whoever made it")
-
-    def find_class(self, module: str, name: str) -> Any:
-        obj = _allowed(module, name)
-        if obj is None:
-            raise self._refuse(f"names {module}.{name}")
-        self._named.add(id(obj))
-        return obj
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise self._refuse(f"names a persistent object {pid!r}")
-
-    def _load_build(self) -> None:
-        # BUILD sets attributes on the object below its state; on a class or function
-        # that would change it for the whole process (its methods, its subclass hooks).
-        target = self.stack[-2]
-        if isinstance(target, type) or id(target) in self._named:
-            raise self._refuse(f"sets attributes on {getattr(target, '__qualname__', type(target).__name__)}",
-                               "which would change it for the whole process")
-        pickle._Unpickler.load_build(self)  # type: ignore[attr-defined]
-
-    dispatch[pickle.BUILD[0]] = _load_build
-
-
-def saved_data(file: str | os.PathLike[str] | bytes, trust_code: bool = False,
-               where: str | None = None) -> tuple[dict[str, Any], set[str]]:
-    """The attributes saved in an SB3 model `.zip` (a path, or its bytes: read it once and
-    hand SB3 the same bytes) and the names of those that were pickled, each unpickled
-    without importing or calling anything but what such entries are made of
-    (`trust_code`: with cloudpickle, as SB3 itself does). `where` names the file in errors."""
-    if isinstance(file, bytes):
-        src: Any = io.BytesIO(file)
-        where = where or "the model file"
-    else:
-        src = Path(file)
-        where = where or str(src)
     try:
-        with zipfile.ZipFile(src) as z:
-            raw = z.read("data").decode()
+        z = zipfile.ZipFile(io.BytesIO(blob))
+        names = set(z.namelist())
+        raw = z.read("data").decode()
     except (zipfile.BadZipFile, KeyError, OSError, UnicodeDecodeError) as exc:
         raise PolicyFileError(f"{where} is not a readable SB3 model file ({exc.__class__.__name__}: {exc})") from exc
+    if trust_code:
+        return {}
+    files, variables = _TORCH_FILES.get(algo, (set(), set()))
+    extra = sorted(n for n in names - _OTHER_FILES if not (n.endswith(".pth") and n[:-4] in files))
+    if extra:
+        raise PolicyFileError(f"{where} holds {extra}, which an SB3 {algo.upper()} file does not "
+                              f"(expected {sorted(f + '.pth' for f in files)} and {sorted(_OTHER_FILES)})")
+    if "pytorch_variables.pth" in names:
+        try:
+            found = torch.load(io.BytesIO(z.read("pytorch_variables.pth")), map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise PolicyFileError(f"{where}: its pytorch_variables.pth cannot be read ({exc.__class__.__name__})") from exc
+        if not isinstance(found, dict) or not set(found) <= variables:
+            raise PolicyFileError(f"{where}: its pytorch_variables.pth names {sorted(map(str, found))}, "
+                                  f"not {algo.upper()}'s own {sorted(variables)}")
     try:
         entries = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise PolicyFileError(f"{where}: its saved attributes are not JSON ({exc})") from exc
     if not isinstance(entries, dict):
         raise PolicyFileError(f"{where}: its saved attributes are not a JSON object")
-    if not trust_code:
-        _loaded_modules()
-    out: dict[str, Any] = {}
-    pickled: set[str] = set()
+    custom: dict[str, Any] = {}
     for key, item in entries.items():
         if not (isinstance(item, dict) and ":serialized:" in item):
-            out[key] = item
             continue
-        pickled.add(key)
+        if key in _NOT_READ:
+            custom[key] = _NOT_READ[key]
+            continue
+        d = _Decoder(key, where)
         try:
-            blob = base64.b64decode(str(item[":serialized:"]).encode(), validate=True)
-            if trust_code:
-                import cloudpickle
-
-                out[key] = cloudpickle.loads(blob)
-            else:
-                out[key] = _SafeUnpickler(io.BytesIO(blob), key, where).load()
+            blob_k = base64.b64decode(str(item[":serialized:"]).encode(), validate=True)
+        except Exception as exc:
+            raise PolicyFileError(f"{where}: its saved {key!r} is not base64 ({exc})") from exc
+        node = parse(blob_k, f"{where}: its saved {key!r}")
+        try:
+            custom[key] = _decode(key, node, d)
         except PolicyFileError:
             raise
-        except Exception as exc:  # a damaged entry
-            raise PolicyFileError(f"{where}: its saved {key!r} cannot be read ({exc.__class__.__name__}: {exc})") from exc
-    return out, pickled
+        except Exception as exc:  # a missing field, a wrong type: not SB3's shape
+            raise d.refuse(f"has an unexpected form ({exc.__class__.__name__}: {exc})") from exc
+    return custom
 
 
-__all__ = ["PolicyFileError", "saved_data"]
+def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str, Any]:
+    """`checked_zip` on the file at `path`."""
+    from pathlib import Path
+
+    p = Path(path)
+    return checked_zip(p.read_bytes(), algo, str(p), trust_code=trust_code)
+
+
+__all__ = ["Call", "PolicyFileError", "Ref", "checked_zip", "parse", "saved_attributes"]

@@ -584,17 +584,22 @@ def _find_agent(name_or_path: str | os.PathLike[str]) -> tuple[Path, dict[str, A
 def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -> Any:
     """An SB3 model from a shipped name, a run folder or a .zip (with its metadata
     beside it); `model.softfinger` holds that metadata (env id and keywords it was trained on).
-    The file's pickled attributes are read without running code from them
-    (`agents.policy_files.saved_data`: a file that names anything but spaces, arrays,
-    schedules and SB3's policy, buffer and noise classes is refused); `trust_code=True`
-    unpickles them as SB3 does, for a file you trust that holds code (a lambda schedule)."""
-    from .policy_files import saved_data
+    Nothing in the file is unpickled (`agents.policy_files.checked_zip`: its pickled
+    attributes are parsed, not run, and remade from the shapes SB3 writes; a file with
+    anything else is refused); `trust_code=True` lets SB3 unpickle it as it normally does,
+    for a file you trust that holds code (a lambda schedule)."""
+    from .policy_files import PolicyFileError, checked_zip
 
     path, meta = resolve_agent(name_or_path)
     blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
-    data, pickled = saved_data(blob, trust_code=trust_code, where=str(path))
-    custom = {k: data[k] for k in pickled}
-    custom.update(_legacy_policy_kwargs(data) or {})
+    custom = checked_zip(blob, str(meta["algo"]), str(path), trust_code=trust_code)
+    saved_kw = custom["policy_kwargs"] if "policy_kwargs" in custom else _plain_attribute(blob, "policy_kwargs")
+    if saved_kw is None and trust_code:  # pickled: read it the safe way for the legacy check alone
+        try:
+            saved_kw = checked_zip(blob, str(meta["algo"]), str(path)).get("policy_kwargs")
+        except PolicyFileError:
+            pass
+    custom.update(_legacy_policy_kwargs(saved_kw) or {})
     model = _algo_class(meta["algo"]).load(io.BytesIO(blob), device="cpu", custom_objects=custom)
     model.softfinger = meta
     return model
@@ -605,11 +610,22 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
 LEGACY_EXTRACTOR_MAX_KPA = 100.0
 
 
-def _legacy_policy_kwargs(data: dict[str, Any]) -> dict[str, Any] | None:
+def _plain_attribute(blob: bytes, key: str) -> Any:
+    """An attribute a model file saved as plain JSON (None if absent or pickled)."""
+    import zipfile
+
+    with zipfile.ZipFile(io.BytesIO(blob)) as z:
+        item = json.loads(z.read("data")).get(key)
+    return None if isinstance(item, dict) and ":serialized:" in item else item
+
+
+def _legacy_policy_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dict[str, Any] | None:
     """SB3 `custom_objects` for a policy saved before PerceptionExtractor required
-    `max_kpa` (0.14.0), from its saved attributes (`agents.policy_files.saved_data`): its
-    saved extractor keywords plus the scale it then assumed; None for every other policy."""
-    policy_kwargs = data.get("policy_kwargs") or {}
+    `max_kpa` (0.14.0), from its saved policy keywords: its saved extractor keywords plus
+    the scale it then assumed; None for every other policy (and for keywords not read)."""
+    if not isinstance(policy_kwargs, Mapping):
+        return None
+    policy_kwargs = dict(policy_kwargs)
     extractor = _perception_extractor_kwargs(policy_kwargs)
     if extractor is None or extractor.get("max_kpa") is not None:
         return None

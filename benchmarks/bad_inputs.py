@@ -89,7 +89,7 @@ def _load_sent(tmp: Path, key: str, blob: bytes, name: str) -> Any:
     finally:
         if marker.exists():
             raise RuntimeError("the file's code ran")
-    return "loaded"
+    return "loads; nothing from the file ran"
 
 
 def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
@@ -299,15 +299,17 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
         ("`make_perceived_vec(..., perception_backend='tf')` (refused before any worker starts)",
          lambda: make_perceived_vec("SoftFingerReach-v0", num_envs=2, perception_backend="tf")),
         ("a push of 1e7 N (physics diverges)", huge_push),
-        ("a policy .zip whose saved schedule opens a file as it is unpickled (`load_agent`; SB3's `SAC.load` runs it)",
-         lambda: _load_sent(tmp, "lr_schedule", pickle.dumps(_Opens(tmp / "ran")), "opens")),
-        ("a policy .zip whose schedule is a lambda (code)",
-         lambda: _load_sent(tmp, "lr_schedule", __import__("cloudpickle").dumps(lambda _: 3e-4), "lambda")),
+        ("a policy .zip whose saved observation space opens a file as it is unpickled (`load_agent`)",
+         lambda: _load_sent(tmp, "observation_space", pickle.dumps(_Opens(tmp / "ran")), "opens")),
+        ("a policy .zip whose saved lr_schedule opens a file (SB3's `SAC.load` runs it; SB3 remakes the schedule)",
+         lambda: _load_sent(tmp, "lr_schedule", pickle.dumps(_Opens(tmp / "ran")), "opens-lr")),
+        ("a policy .zip whose learning rate is a lambda (code)",
+         lambda: _load_sent(tmp, "learning_rate", __import__("cloudpickle").dumps(lambda _: 3e-4), "lambda")),
         ("a policy .zip that rewrites `ActionNoise.__subclasshook__` as it is unpickled",
-         lambda: _load_sent(tmp, "lr_schedule", b"\x80\x02cstable_baselines3.common.noise\nActionNoise\nN}X\x10\x00\x00\x00"
+         lambda: _load_sent(tmp, "action_noise", b"\x80\x02cstable_baselines3.common.noise\nActionNoise\nN}X\x10\x00\x00\x00"
                             b"__subclasshook__cnumpy._core.numeric\n_frombuffer\ns\x86b.", "hook")),
         ("a policy .zip that names `numpy.f2py.__main__` (importing it runs f2py)",
-         lambda: _load_sent(tmp, "lr_schedule", b"\x80\x02cnumpy.f2py.__main__\nmain\n.", "import")),
+         lambda: _load_sent(tmp, "observation_space", b"\x80\x02cnumpy.f2py.__main__\nmain\n.", "import")),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),
         ("CLI: `softfinger eval-agent --agent closed-loop --damping -1`",

@@ -1,34 +1,41 @@
-"""A model file someone sent you is read without running code from it (agents.policy_files)."""
+"""A model file someone sent you is loaded without unpickling anything from it
+(agents.policy_files): its pickled attributes are parsed, not run, and remade."""
 
 from __future__ import annotations
 
 import base64
+import io
 import json
 import pickle
 import shutil
+import sys
 import zipfile
 
 import numpy as np
 import pytest
+import torch
 from stable_baselines3 import SAC
 
 from agents.cli import main
-from agents.policy_files import PolicyFileError, saved_data
+from agents.policy_files import PolicyFileError, parse, saved_attributes
 from agents.training import POLICIES_DIR, algo_kwargs, load_agent
 
 SHIPPED = POLICIES_DIR / "sac_reach_perception.zip"
 
 
-def _with_entry(tmp_path, key, blob, name="sent"):
-    """A copy of the shipped policy (and its metadata) whose saved `key` is the pickle `blob`."""
+def _with_entry(tmp_path, key, blob, name="sent", member=None):
+    """A copy of the shipped policy (and its metadata) whose saved `key` is the pickle
+    `blob` (or, with `member`, whose zip member of that name is `blob`)."""
     out = tmp_path / f"{name}.zip"
     with zipfile.ZipFile(SHIPPED) as src, zipfile.ZipFile(out, "w") as dst:
         for item in src.infolist():
             data = src.read(item.filename)
-            if item.filename == "data":
+            if item.filename == "data" and member is None:
                 entries = json.loads(data)
                 entries[key] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(blob).decode()}
                 data = json.dumps(entries).encode()
+            if item.filename == member:
+                data = blob
             dst.writestr(item, data)
     shutil.copy(SHIPPED.with_suffix(".json"), out.with_suffix(".json"))
     return out
@@ -44,53 +51,57 @@ class _Opens:
         return open, (self.path, "w")
 
 
-def test_the_shipped_policy_loads_without_unpickling_code_and_acts_as_sb3_loads_it():
-    data, pickled = saved_data(SHIPPED)
-    assert {"observation_space", "action_space", "lr_schedule", "policy_class"} <= pickled
-    assert data["gamma"] == 0.9 and data["lr_schedule"](0.5) == pytest.approx(3e-4)
+def test_the_shipped_policy_loads_remade_and_acts_as_sb3_loads_it():
+    custom = saved_attributes(SHIPPED, "sac")
+    assert {"observation_space", "action_space", "policy_class", "train_freq"} <= set(custom)
     ours, theirs = load_agent("sac-reach-perception"), SAC.load(SHIPPED, device="cpu")
-    obs = {k: np.asarray(v) for k, v in ours.observation_space.sample().items()}
-    for k in obs:
-        obs[k] = np.clip(obs[k], -0.5, 0.5).astype(ours.observation_space[k].dtype)
+    assert ours.observation_space == theirs.observation_space and ours.action_space == theirs.action_space
+    assert ours.train_freq == theirs.train_freq and type(ours.policy) is type(theirs.policy)
+    obs = {k: np.clip(v, -0.5, 0.5).astype(ours.observation_space[k].dtype)
+           for k, v in ours.observation_space.sample().items()}
     np.testing.assert_array_equal(ours.predict(obs, deterministic=True)[0], theirs.predict(obs, deterministic=True)[0])
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")  # the file SB3's loader leaves open
-def test_a_file_that_would_run_a_call_is_refused_before_it_runs(tmp_path):
+def test_a_file_that_would_run_a_call_is_refused_and_nothing_runs(tmp_path):
     marker = tmp_path / "ran"
-    sent = _with_entry(tmp_path, "lr_schedule", pickle.dumps(_Opens(marker)))
-    with pytest.raises(PolicyFileError, match=r"its saved 'lr_schedule' names io\.open, which loading would "
-                                              r"import and run.*trust_code=True"):
+    sent = _with_entry(tmp_path, "observation_space", pickle.dumps(_Opens(marker)))
+    with pytest.raises(PolicyFileError, match=r"its saved 'observation_space' holds a space of an unknown form; "
+                                              r"SB3's own loader would unpickle it.*trust_code=True"):
         load_agent(sent)
     assert not marker.exists()
-    # What SB3's own loader does with the same file: it runs the call.
-    SAC.load(sent, device="cpu")  # SB3 remakes the schedule, so nothing shows that a file was opened
+    # What SB3's own loader does with such a file: it runs the call.
+    lr = _with_entry(tmp_path, "lr_schedule", pickle.dumps(_Opens(marker)), name="lr")
+    SAC.load(lr, device="cpu")  # SB3 remakes the schedule, so nothing shows that a file was opened
     assert marker.exists()
+    marker.unlink()
+    load_agent(lr)  # an attribute that is not read is not parsed either
+    assert not marker.exists()
 
 
 def test_eval_agent_refuses_it_in_one_line(tmp_path, capsys):
-    sent = _with_entry(tmp_path, "observation_space", pickle.dumps(_Opens(tmp_path / "ran")))
+    sent = _with_entry(tmp_path, "action_space", pickle.dumps(_Opens(tmp_path / "ran")))
     assert main(["eval-agent", "--agent", str(sent), "--n", "1", "--out", str(tmp_path / "ev")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "'observation_space' names io.open" in err and "--trust-code" in err
+    assert err.count("\n") == 1 and "'action_space' holds a space of an unknown form" in err and "--trust-code" in err
     assert not (tmp_path / "ran").exists()
 
 
 def test_a_lambda_is_code_and_loads_only_when_trusted(tmp_path):
     import cloudpickle
 
-    sent = _with_entry(tmp_path, "lr_schedule", cloudpickle.dumps(lambda progress_remaining: 3e-4))
-    with pytest.raises(PolicyFileError, match=r"'lr_schedule' names cloudpickle\."):
+    sent = _with_entry(tmp_path, "learning_rate", cloudpickle.dumps(lambda progress_remaining: 3e-4))
+    with pytest.raises(PolicyFileError, match=r"'learning_rate' holds a schedule of an unknown form \(a schedule "
+                                              r"written as a function is code\)"):
         load_agent(sent)
     assert load_agent(sent, trust_code=True).lr_schedule(1.0) == pytest.approx(3e-4)
 
 
-def test_rl_zoo_linear_schedules_save_as_classes_so_the_model_loads_safely(tmp_path):
-    kw = algo_kwargs("sac", {"learning_rate": "lin_0.001"})
-    lr = kw["learning_rate"]
+def test_rl_zoo_linear_schedules_save_as_classes_and_are_remade(tmp_path):
+    lr = algo_kwargs("sac", {"learning_rate": "lin_0.001"})["learning_rate"]
     assert [lr(1.0), lr(0.5), lr(0.0)] == pytest.approx([1e-3, 5e-4, 0.0])
-    blob = pickle.dumps(lr)
-    assert saved_data(_with_entry(tmp_path, "learning_rate", blob))[0]["learning_rate"](0.25) == pytest.approx(2.5e-4)
+    remade = saved_attributes(_with_entry(tmp_path, "learning_rate", pickle.dumps(lr)), "sac")["learning_rate"]
+    assert type(remade) is type(lr) and remade(0.25) == pytest.approx(2.5e-4)
 
 
 @pytest.mark.parametrize("damage", ["not a zip", "no data", "bad json", "bad pickle"])
@@ -108,10 +119,10 @@ def test_damaged_files_say_what_is_wrong(tmp_path, damage):
             z.writestr("data", "{")
         want = "its saved attributes are not JSON"
     else:
-        path = _with_entry(tmp_path, "lr_schedule", pickle.dumps(1.0)[:-3])
-        want = r"its saved 'lr_schedule' cannot be read \(UnpicklingError"
+        path = _with_entry(tmp_path, "observation_space", pickle.dumps(1.0)[:-3])
+        want = r"its saved 'observation_space': (not a readable pickle|a pickle without its end)"
     with pytest.raises(PolicyFileError, match=want):
-        saved_data(path)
+        saved_attributes(path, "sac")
 
 
 def _text(x):
@@ -119,28 +130,39 @@ def _text(x):
     return b"X" + len(b).to_bytes(4, "little") + b
 
 
-def test_a_class_cannot_be_rewritten_by_the_file(tmp_path):
-    """BUILD on a class object would set its attributes for the whole process (here a
-    subclass hook that makes every class pass an issubclass check); it is refused."""
+def test_what_earlier_restricted_unpicklers_let_through_is_refused(tmp_path):
+    """Found in review: BUILD on a class (rewriting ActionNoise's subclass hook for the
+    whole process), a file naming a module whose import runs it, a REDUCE whose
+    arguments are an array (the start of a numpy memory-corruption chain), and an object
+    dtype over raw bytes."""
     from stable_baselines3.common.noise import ActionNoise
 
     hook = (b"\x80\x02cstable_baselines3.common.noise\nActionNoise\n"
             b"N}" + _text("__subclasshook__") + b"cnumpy._core.numeric\n_frombuffer\ns\x86b.")
-    with pytest.raises(PolicyFileError, match=r"sets attributes on ActionNoise, which would change it for the whole process"):
-        load_agent(_with_entry(tmp_path, "lr_schedule", hook))
+    with pytest.raises(PolicyFileError, match=r"sets the state of something it did not construct"):
+        parse(hook)
     assert "__subclasshook__" not in vars(ActionNoise)
-
-
-def test_nothing_is_imported_because_a_file_names_it(tmp_path):
-    """Importing a module runs it (numpy.f2py.__main__ runs f2py on the process's argv)."""
-    import sys
-
-    named = b"\x80\x02cnumpy.f2py.__main__\nmain\n."
-    with pytest.raises(PolicyFileError, match=r"names numpy\.f2py\.__main__\.main"):
-        saved_data(_with_entry(tmp_path, "lr_schedule", named))
+    with pytest.raises(PolicyFileError, match=r"'observation_space' holds a space of an unknown form"):
+        saved_attributes(_with_entry(tmp_path, "observation_space", b"\x80\x02cnumpy.f2py.__main__\nmain\n."), "sac")
     assert "numpy.f2py.__main__" not in sys.modules
-    # A class re-exported by an allowed package is not that package's own (subprocess.Popen).
-    for module in ("subprocess", "stable_baselines3.common.utils"):
-        blob = b"\x80\x02c" + module.encode() + b"\nPopen\n."
-        with pytest.raises(PolicyFileError, match=r"names " + module.replace(".", r"\.") + r"\.Popen"):
-            saved_data(_with_entry(tmp_path, "lr_schedule", blob, name=module))
+    not_a_tuple = b"\x80\x02cnumpy\ndtype\n]R."  # dtype(*[]) : REDUCE over a list
+    with pytest.raises(PolicyFileError, match=r"REDUCE with arguments that are not a tuple"):
+        parse(not_a_tuple)
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    noise = NormalActionNoise(np.zeros(2), np.ones(2))
+    noise._mu = np.zeros(2, dtype=object)  # an object array: its elements would be pointers
+    with pytest.raises(PolicyFileError, match=r"holds a numpy dtype 'O8', not a plain number type"):
+        saved_attributes(_with_entry(tmp_path, "action_noise", pickle.dumps(noise), name="obj"), "sac")
+
+
+def test_only_the_algorithms_own_attributes_files_and_variables_are_let_through(tmp_path):
+    with pytest.raises(PolicyFileError, match=r"its saved 'extra_note' is a pickled attribute SB3's SAC, TD3, PPO"):
+        saved_attributes(_with_entry(tmp_path, "extra_note", pickle.dumps(0.5)), "sac")
+    buf = io.BytesIO()
+    torch.save({"log_ent_coef": torch.zeros(1), "log_ent_coef.__class__": torch.zeros(1)}, buf)
+    with pytest.raises(PolicyFileError, match=r"pytorch_variables.pth names \['log_ent_coef', 'log_ent_coef.__class__'\]"):
+        saved_attributes(_with_entry(tmp_path, None, buf.getvalue(), name="vars", member="pytorch_variables.pth"), "sac")
+    with pytest.raises(PolicyFileError, match=r"holds \['actor.optimizer.pth', 'critic.optimizer.pth', "
+                                              r"'ent_coef_optimizer.pth'\], which an SB3 PPO file does not"):
+        saved_attributes(SHIPPED, "ppo")

@@ -76,6 +76,48 @@ def wrapper_from_spec(spec: WrapperSpec) -> Callable[[gym.Env], gym.Env] | None:
     return functools.partial(cls, **kwargs)
 
 
+# Where a wrapper named by a file someone sent (a policy's metadata) may come from: importing
+# a module runs it, and calling anything but a wrapper class could run anything.
+TRUSTED_WRAPPER_MODULES = ("agents.wrappers", "gymnasium.wrappers")
+
+
+def check_wrapper_spec(spec: WrapperSpec, where: str) -> None:
+    """Refuse an `env_wrapper` from a loaded file (`where`) unless each entry is a
+    `gymnasium.Wrapper` subclass defined in `TRUSTED_WRAPPER_MODULES` (or a submodule)
+    with plain keyword values; nothing is imported that is not already one of those."""
+    import sys
+
+    def plain(v: Any) -> bool:
+        if isinstance(v, (str, int, float, bool, type(None))):
+            return True
+        if isinstance(v, (list, tuple)):
+            return all(plain(x) for x in v)
+        return isinstance(v, Mapping) and all(isinstance(k, str) and plain(x) for k, x in v.items())
+
+    if spec is None:
+        return
+    for one in spec if isinstance(spec, list) else [spec]:
+        if isinstance(one, str):
+            path, kwargs = one, {}
+        elif isinstance(one, Mapping) and len(one) == 1:
+            path, kwargs = next(iter(one.items()))
+        else:
+            raise ValueError(f"{where}: env_wrapper must be 'module.Class' or {{'module.Class': {{kwargs}}}}, got {one!r}")
+        module, _, name = str(path).rpartition(".")
+        ok_module = any(module == m or module.startswith(m + ".") for m in TRUSTED_WRAPPER_MODULES)
+        for m in TRUSTED_WRAPPER_MODULES:
+            importlib.import_module(m)
+        cls = getattr(sys.modules.get(module), name, None) if ok_module else None
+        home = getattr(cls, "__module__", "") or ""
+        if not (isinstance(cls, type) and gym.Wrapper in cls.__mro__
+                and any(home == m or home.startswith(m + ".") for m in TRUSTED_WRAPPER_MODULES)
+                and (kwargs is None or (isinstance(kwargs, Mapping) and plain(kwargs)))):
+            raise ValueError(f"{where}: its env_wrapper names {path!r}, which is not a gymnasium.Wrapper of "
+                             f"{' or '.join(TRUSTED_WRAPPER_MODULES)} with plain keywords; a wrapper of your own "
+                             "loads only with load_agent(..., trust_code=True) (eval-agent --trust-code), "
+                             "since applying it imports and calls what the file names")
+
+
 def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_wrapper: WrapperSpec = None) -> gym.Env:
     """`gym.make(env_id, **env_kwargs)`, wrapped as the agent was trained."""
     env = gym.make(env_id, **dict(env_kwargs or {}))

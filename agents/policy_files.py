@@ -84,11 +84,13 @@ def parse(blob: bytes, what: str = "the pickle") -> Any:
     def refuse(why: str) -> PolicyFileError:
         return PolicyFileError(f"{what}: {why}")
 
-    try:
-        ops = list(pickletools.genops(blob))
-    except Exception as exc:  # truncated or not a pickle
-        raise refuse(f"not a readable pickle ({exc.__class__.__name__}: {exc})") from exc
-    for op, arg, _ in ops:
+    if len(blob) > MAX_ENTRY_BYTES:
+        raise refuse(f"{len(blob)} bytes, more than the {MAX_ENTRY_BYTES} an SB3 attribute takes")
+    count = 0
+    for op, arg, _ in pickletools.genops(blob):
+        count += 1
+        if count > MAX_OPCODES:
+            raise refuse(f"more than {MAX_OPCODES} pickle opcodes")
         name = op.name
         if name in ("PROTO", "FRAME"):
             continue
@@ -199,10 +201,9 @@ def parse(blob: bytes, what: str = "the pickle") -> Any:
 
 
 def _hashable(v: Any, refuse: Any) -> Any:
-    try:
-        hash(v)
-    except TypeError:
-        raise refuse("a dict key or set item that is not a plain value") from None
+    # Scalars only: hashing a deeply nested or self-doubling tuple recurses in C.
+    if not isinstance(v, (str, int, float, bool, bytes, type(None))):
+        raise refuse("a dict key or set item that is not a plain value")
     return v
 
 
@@ -212,6 +213,14 @@ def _pairs(items: list[Any], refuse: Any) -> dict[Any, Any]:
 
 # --- decoding: SB3's shapes into objects made here -------------------------------------
 
+# Limits far above what SB3 writes, so that a tiny file cannot make this reader (or SB3,
+# which builds the networks the spaces imply) run out of memory or time.
+MAX_DATA_BYTES = 16 * 2**20  # the zip's "data" JSON
+MAX_ENTRY_BYTES = 2**20  # one pickled attribute
+MAX_OPCODES = 200_000
+MAX_NODES = 100_000  # values the decoder visits, counting shared ones each time
+MAX_SPACE_SIZE = 10_000_000  # elements of a Box, categories of a Discrete, bits of a MultiBinary
+
 _NUMERIC = {"b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8"}
 _DTYPE_KINDS = {"?": "b1"}
 
@@ -219,6 +228,12 @@ _DTYPE_KINDS = {"?": "b1"}
 class _Decoder:
     def __init__(self, key: str, where: str) -> None:
         self.key, self.where = key, where
+        self.visits = 0
+
+    def visit(self) -> None:
+        self.visits += 1
+        if self.visits > MAX_NODES:
+            raise self.refuse(f"expands to more than {MAX_NODES} values")
 
     def refuse(self, what: str) -> PolicyFileError:
         return PolicyFileError(
@@ -278,6 +293,8 @@ class _Decoder:
         if not (isinstance(buf, (bytes, bytearray)) and isinstance(shape, tuple)
                 and all(isinstance(s, int) and s >= 0 for s in shape) and order in ("C", "F")):
             raise self.refuse("holds an array of an unknown form")
+        if len(shape) > 32 or any(s > MAX_SPACE_SIZE for s in shape):
+            raise self.refuse(f"holds an array of shape {shape[:8]}, larger than any SB3 writes")
         n = int(np.prod(shape, dtype=np.int64)) if shape else 1
         if n * dt.itemsize != len(buf):
             raise self.refuse(f"holds an array whose {len(buf)} bytes are not its shape {shape} of {dt}")
@@ -302,6 +319,7 @@ class _Decoder:
     def space(self, node: Any) -> Any:
         from gymnasium import spaces
 
+        self.visit()
         ref = self._class_of(node)
         st = node.state if isinstance(node, Call) else None
         if ref is None or not isinstance(st, dict):
@@ -310,21 +328,40 @@ class _Decoder:
         if name == ("gymnasium.spaces.box", "Box"):
             dt = self.dtype(st["dtype"]) if isinstance(st.get("dtype"), Call) else None
             low, high = self.array(st["low"]), self.array(st["high"])
+            self._size(low.size)
             return spaces.Box(low=low, high=high, shape=tuple(low.shape), dtype=dt if dt is not None else low.dtype)
         if name == ("gymnasium.spaces.dict", "Dict"):
             sub = st.get("spaces")
             pairs = self._mapping(sub)
             return spaces.Dict(OrderedDict((str(k), self.space(v)) for k, v in pairs))
         if name == ("gymnasium.spaces.discrete", "Discrete"):
-            return spaces.Discrete(int(self.number_or_array(st["n"])), start=int(self.number_or_array(st.get("start", 0))))
+            n = int(self.number_or_array(st["n"]))
+            self._size(n)
+            return spaces.Discrete(n, start=int(self.number_or_array(st.get("start", 0))))
         if name == ("gymnasium.spaces.multi_discrete", "MultiDiscrete"):
-            return spaces.MultiDiscrete(self.array(st["nvec"]))
+            nvec = self.array(st["nvec"])
+            self._size(int(nvec.max(initial=0)))
+            start = st.get("start")
+            return spaces.MultiDiscrete(nvec, start=None if start is None else self.array(start))
         if name == ("gymnasium.spaces.multi_binary", "MultiBinary"):
+            import numpy as np
+
             n = st["n"]
-            return spaces.MultiBinary(int(n) if isinstance(n, int) else [int(v) for v in n])
+            if isinstance(n, int) and not isinstance(n, bool):
+                dims = [n]
+            elif isinstance(n, (list, tuple)):
+                dims = [int(v) for v in n]
+            else:
+                dims = [int(v) for v in np.atleast_1d(self.array(n))]
+            self._size(int(np.prod(dims, dtype=np.int64)) if all(0 <= d <= MAX_SPACE_SIZE for d in dims) else -1)
+            return spaces.MultiBinary(n if isinstance(n, int) else dims)
         if name == ("gymnasium.spaces.tuple", "Tuple"):
             return spaces.Tuple([self.space(v) for v in st["spaces"]])
         raise self.refuse(f"names {ref}")
+
+    def _size(self, n: int) -> None:
+        if not 0 <= n <= MAX_SPACE_SIZE:
+            raise self.refuse(f"holds a space of size {n}, beyond the {MAX_SPACE_SIZE} this reader takes")
 
     def _mapping(self, node: Any) -> list[tuple[Any, Any]]:
         if isinstance(node, dict):
@@ -408,6 +445,9 @@ class _Decoder:
         return {str(k): self.plain_or_class(v) for k, v in node.items()}
 
     def plain_or_class(self, node: Any) -> Any:
+        self.visit()
+        if isinstance(node, Call) and isinstance(node.func, Ref) and node.func.name == "scalar":
+            return self.array(node)  # a numpy scalar (log_std_init=np.float32(-1))
         if isinstance(node, Ref):
             return self.cls(node)
         if isinstance(node, (str, int, float, bool, type(None), bytes)):
@@ -440,6 +480,7 @@ def _allowed_class(ref: Ref) -> type | None:
         "stable_baselines3.her.her_replay_buffer": (BaseBuffer,),
         "stable_baselines3.common.torch_layers": (BaseFeaturesExtractor,), "agents.features": (BaseFeaturesExtractor,),
         "torch.nn.modules.activation": (torch.nn.Module,), "torch.nn.modules.linear": (torch.nn.Module,),
+        "stable_baselines3.common.sb2_compat.rmsprop_tf_like": (torch.optim.Optimizer,),
     }
     import sys
 
@@ -460,9 +501,10 @@ def _allowed_class(ref: Ref) -> type | None:
 
 
 # Attributes SB3 pickles, and how each is read. What acting does not need is not read:
-# SB3 remakes lr_schedule from learning_rate, and the last observations and episode
-# buffers matter only to a learn() that continues the same run.
-_NOT_READ = {"lr_schedule": None, "_last_obs": None, "_last_original_obs": None, "_last_episode_starts": None,
+# SB3 remakes lr_schedule from learning_rate, and the last observations, episode buffers
+# and exploration noise matter only to a learn() that continues the same run (pass
+# action_noise= again for that).
+_NOT_READ = {"lr_schedule": None, "action_noise": None, "_last_obs": None, "_last_original_obs": None, "_last_episode_starts": None,
              "ep_info_buffer": None, "ep_success_buffer": None}
 
 
@@ -485,7 +527,7 @@ def _decode(key: str, node: Any, d: _Decoder) -> Any:
 # Tensor files and variables SB3 saves for each algorithm (`_get_torch_save_params`):
 # SB3's loader sets attributes by the names it finds, so no other name is let through.
 _TORCH_FILES = {
-    "sac": ({"policy", "actor.optimizer", "critic.optimizer", "ent_coef_optimizer"}, {"log_ent_coef"}),
+    "sac": ({"policy", "actor.optimizer", "critic.optimizer", "ent_coef_optimizer"}, {"log_ent_coef", "ent_coef_tensor"}),
     "td3": ({"policy", "actor.optimizer", "critic.optimizer"}, set()),
     "ppo": ({"policy", "policy.optimizer"}, set()),
     "a2c": ({"policy", "policy.optimizer"}, set()),
@@ -494,17 +536,41 @@ _TORCH_FILES = {
 _OTHER_FILES = {"data", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt"}
 
 
+# Attributes SB3 never saves (`_excluded_save_params` of its algorithms): as plain JSON in
+# a file they would replace the live objects SB3's loader builds (`env` would even make
+# an environment from an id that names any module).
+_NEVER_SAVED = {"env", "policy", "device", "replay_buffer", "rollout_buffer", "_vec_normalize_env", "_logger",
+                "_custom_logger", "actor", "critic", "critic_target", "actor_target", "q_net", "q_net_target"}
+_PLAIN_LIMITS = {"buffer_size": 10_000_000, "batch_size": 1_000_000, "n_steps": 10_000_000, "n_envs": 10_000}
+
+
 def checked_zip(blob: bytes, algo: str, where: str, trust_code: bool = False) -> dict[str, Any]:
     """SB3 `custom_objects` for a model file's bytes (`blob`, as read once: SB3 is then
     handed the same bytes): every pickled attribute decoded by `decode` or left out, after
-    checking that its tensor files and variables are the algorithm's own. `trust_code`:
-    {} (SB3 unpickles the file itself)."""
+    checking that its tensor files and variables are the algorithm's own and its plain
+    attributes plain values of attributes SB3 saves. `trust_code`: {} (SB3 unpickles the
+    file itself). Any problem is a PolicyFileError naming the file."""
+    try:
+        return _checked_zip(blob, algo, where, trust_code)
+    except PolicyFileError:
+        raise
+    except Exception as exc:  # anything else a damaged or crafted file provokes (zlib, recursion, memory)
+        raise PolicyFileError(f"{where} is not a readable SB3 model file ({exc.__class__.__name__}: {exc})") from exc
+
+
+def _checked_zip(blob: bytes, algo: str, where: str, trust_code: bool) -> dict[str, Any]:
     import torch
 
     try:
         z = zipfile.ZipFile(io.BytesIO(blob))
         names = set(z.namelist())
+        size = z.getinfo("data").file_size
+        if size > MAX_DATA_BYTES:
+            raise PolicyFileError(f"{where}: its saved attributes take {size} bytes, more than the {MAX_DATA_BYTES} "
+                                  "SB3 writes")
         raw = z.read("data").decode()
+    except PolicyFileError:
+        raise
     except (zipfile.BadZipFile, KeyError, OSError, UnicodeDecodeError) as exc:
         raise PolicyFileError(f"{where} is not a readable SB3 model file ({exc.__class__.__name__}: {exc})") from exc
     if trust_code:
@@ -520,17 +586,24 @@ def checked_zip(blob: bytes, algo: str, where: str, trust_code: bool = False) ->
         except Exception as exc:
             raise PolicyFileError(f"{where}: its pytorch_variables.pth cannot be read ({exc.__class__.__name__})") from exc
         if not isinstance(found, dict) or not set(found) <= variables:
-            raise PolicyFileError(f"{where}: its pytorch_variables.pth names {sorted(map(str, found))}, "
-                                  f"not {algo.upper()}'s own {sorted(variables)}")
+            said = sorted(map(str, found)) if isinstance(found, dict) else type(found).__name__
+            raise PolicyFileError(f"{where}: its pytorch_variables.pth holds {said}, not {algo.upper()}'s own "
+                                  f"variables {sorted(variables)}")
     try:
         entries = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise PolicyFileError(f"{where}: its saved attributes are not JSON ({exc})") from exc
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise PolicyFileError(f"{where}: its saved attributes are not JSON SB3 writes ({exc.__class__.__name__})") from exc
     if not isinstance(entries, dict):
         raise PolicyFileError(f"{where}: its saved attributes are not a JSON object")
+    algo_cls = _sb3_class(algo)
     custom: dict[str, Any] = {}
     for key, item in entries.items():
-        if not (isinstance(item, dict) and ":serialized:" in item):
+        serialized = isinstance(item, dict) and ":serialized:" in item
+        if key in _NEVER_SAVED and not (serialized and key in _NOT_READ):
+            raise PolicyFileError(f"{where}: its saved attributes set {key!r}, which SB3 never saves: it would "
+                                  "replace what SB3's loader builds")
+        if not serialized:
+            _check_plain(key, item, algo_cls, where)
             continue
         if key in _NOT_READ:
             custom[key] = _NOT_READ[key]
@@ -540,14 +613,33 @@ def checked_zip(blob: bytes, algo: str, where: str, trust_code: bool = False) ->
             blob_k = base64.b64decode(str(item[":serialized:"]).encode(), validate=True)
         except Exception as exc:
             raise PolicyFileError(f"{where}: its saved {key!r} is not base64 ({exc})") from exc
-        node = parse(blob_k, f"{where}: its saved {key!r}")
         try:
+            node = parse(blob_k, f"{where}: its saved {key!r}")
             custom[key] = _decode(key, node, d)
         except PolicyFileError:
             raise
-        except Exception as exc:  # a missing field, a wrong type: not SB3's shape
+        except Exception as exc:  # a malformed pickle, a missing field, a wrong type: not SB3's shape
             raise d.refuse(f"has an unexpected form ({exc.__class__.__name__}: {exc})") from exc
     return custom
+
+
+def _sb3_class(algo: str) -> type | None:
+    import stable_baselines3 as sb3
+
+    return {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN}.get(algo)
+
+
+def _check_plain(key: str, value: Any, algo_cls: type | None, where: str) -> None:
+    """A plain JSON attribute must not shadow a method or property of the algorithm
+    (SB3's loader sets every saved key on the model) and must be within sane sizes."""
+    attr = getattr(algo_cls, key, None) if algo_cls is not None else None
+    if attr is not None and (callable(attr) or isinstance(attr, property)):
+        raise PolicyFileError(f"{where}: its saved attributes set {key!r}, a method of {algo_cls.__name__}")
+    if key.startswith("__"):
+        raise PolicyFileError(f"{where}: its saved attributes set {key!r}")
+    limit = _PLAIN_LIMITS.get(key)
+    if limit is not None and not (isinstance(value, int) and not isinstance(value, bool) and 0 < value <= limit):
+        raise PolicyFileError(f"{where}: its saved {key} is {value!r}; this reader takes integers in 1-{limit}")
 
 
 def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str, Any]:

@@ -590,7 +590,11 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
     for a file you trust that holds code (a lambda schedule)."""
     from .policy_files import PolicyFileError, checked_zip
 
+    from .evaluation import check_wrapper_spec
+
     path, meta = resolve_agent(name_or_path)
+    if not trust_code:
+        check_wrapper_spec(meta.get("env_wrapper"), str(path))
     blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
     custom = checked_zip(blob, str(meta["algo"]), str(path), trust_code=trust_code)
     saved_kw = custom["policy_kwargs"] if "policy_kwargs" in custom else _plain_attribute(blob, "policy_kwargs")

@@ -120,7 +120,7 @@ def test_damaged_files_say_what_is_wrong(tmp_path, damage):
         want = "its saved attributes are not JSON"
     else:
         path = _with_entry(tmp_path, "observation_space", pickle.dumps(1.0)[:-3])
-        want = r"its saved 'observation_space': (not a readable pickle|a pickle without its end)"
+        want = r"its saved 'observation_space'(: a pickle without its end| has an unexpected form)"
     with pytest.raises(PolicyFileError, match=want):
         saved_attributes(path, "sac")
 
@@ -148,12 +148,12 @@ def test_what_earlier_restricted_unpicklers_let_through_is_refused(tmp_path):
     not_a_tuple = b"\x80\x02cnumpy\ndtype\n]R."  # dtype(*[]) : REDUCE over a list
     with pytest.raises(PolicyFileError, match=r"REDUCE with arguments that are not a tuple"):
         parse(not_a_tuple)
-    from stable_baselines3.common.noise import NormalActionNoise
+    from gymnasium import spaces
 
-    noise = NormalActionNoise(np.zeros(2), np.ones(2))
-    noise._mu = np.zeros(2, dtype=object)  # an object array: its elements would be pointers
+    box = spaces.Box(0.0, 1.0, (2,))
+    box.low = np.zeros(2, dtype=object)  # an object array: its elements would be pointers
     with pytest.raises(PolicyFileError, match=r"holds a numpy dtype 'O8', not a plain number type"):
-        saved_attributes(_with_entry(tmp_path, "action_noise", pickle.dumps(noise), name="obj"), "sac")
+        saved_attributes(_with_entry(tmp_path, "observation_space", pickle.dumps(box), name="obj"), "sac")
 
 
 def test_only_the_algorithms_own_attributes_files_and_variables_are_let_through(tmp_path):
@@ -161,8 +161,82 @@ def test_only_the_algorithms_own_attributes_files_and_variables_are_let_through(
         saved_attributes(_with_entry(tmp_path, "extra_note", pickle.dumps(0.5)), "sac")
     buf = io.BytesIO()
     torch.save({"log_ent_coef": torch.zeros(1), "log_ent_coef.__class__": torch.zeros(1)}, buf)
-    with pytest.raises(PolicyFileError, match=r"pytorch_variables.pth names \['log_ent_coef', 'log_ent_coef.__class__'\]"):
+    with pytest.raises(PolicyFileError, match=r"pytorch_variables.pth holds \['log_ent_coef', 'log_ent_coef.__class__'\]"):
         saved_attributes(_with_entry(tmp_path, None, buf.getvalue(), name="vars", member="pytorch_variables.pth"), "sac")
     with pytest.raises(PolicyFileError, match=r"holds \['actor.optimizer.pth', 'critic.optimizer.pth', "
                                               r"'ent_coef_optimizer.pth'\], which an SB3 PPO file does not"):
         saved_attributes(SHIPPED, "ppo")
+
+
+def _with_plain(tmp_path, key, value, name):
+    out = tmp_path / f"{name}.zip"
+    with zipfile.ZipFile(SHIPPED) as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "data":
+                entries = json.loads(data)
+                entries[key] = value
+                data = json.dumps(entries).encode()
+            dst.writestr(item, data)
+    shutil.copy(SHIPPED.with_suffix(".json"), out.with_suffix(".json"))
+    return out
+
+
+@pytest.mark.parametrize("key, value, want", [
+    ("env", "this:Nothing-v0", r"set 'env', which SB3 never saves"),  # gym.make would import `this`
+    ("device", "meta", r"set 'device', which SB3 never saves"),
+    ("predict", 1, r"set 'predict', a method of SAC"),
+    ("buffer_size", 10**13, r"buffer_size is 10000000000000; this reader takes integers in 1-10000000"),
+])
+def test_plain_attributes_that_would_replace_what_sb3_builds_are_refused(tmp_path, key, value, want):
+    with pytest.raises(PolicyFileError, match=want):
+        saved_attributes(_with_plain(tmp_path, key, value, key), "sac")
+
+
+def test_metadata_wrappers_must_be_wrapper_classes_of_trusted_modules(tmp_path):
+    """The metadata beside a model names the env wrapper it was trained in; a chain of
+    other callables there would run anything (`str(env)` handed to `subprocess.run`)."""
+    sent = tmp_path / "w.zip"
+    shutil.copy(SHIPPED, sent)
+    meta = json.loads(SHIPPED.with_suffix(".json").read_text())
+    meta["env_wrapper"] = ["builtins.str", {"subprocess.run": {"executable": "/bin/sh", "input": "touch ran"}}]
+    sent.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"its env_wrapper names 'builtins.str', which is not a gymnasium.Wrapper"):
+        load_agent(sent)
+    meta["env_wrapper"] = ["agents.wrappers.MarkerVelocity", {"gymnasium.wrappers.TimeLimit": {"max_episode_steps": 5}}]
+    sent.with_suffix(".json").write_text(json.dumps(meta))
+    assert load_agent(sent).softfinger["env_wrapper"][0] == "agents.wrappers.MarkerVelocity"
+
+
+@pytest.mark.parametrize("bomb", ["deep key", "doubling key", "doubling value", "huge space", "many opcodes"])
+def test_tiny_files_cannot_exhaust_memory_or_time(tmp_path, bomb):
+    if bomb == "deep key":  # hash() of a tuple nested 10^5 deep recurses in C
+        blob = b"\x80\x02}" + b")" + b"\x85" * 100_000 + b"Ns."
+        want = r"a dict key or set item that is not a plain value"
+    elif bomb in ("doubling key", "doubling value"):  # DUP + TUPLE2 doubles a shared tuple 60 times
+        body = b"N" + b"\x32\x86" * 60
+        blob = (b"\x80\x02}" + body + b"Ns." if bomb == "doubling key"
+                else b"\x80\x02}" + _text("net_arch") + body + b"s.")
+        want = (r"a dict key or set item that is not a plain value" if bomb == "doubling key"
+                else r"expands to more than 100000 values")
+    elif bomb == "huge space":
+        from gymnasium import spaces
+
+        blob = pickle.dumps(spaces.Discrete(10**9))
+        want = r"holds a space of size 1000000000"
+    else:
+        blob = b"\x80\x02" + b"N0" * 150_000 + b"N."
+        want = r"more than 200000 pickle opcodes"
+    key = "observation_space" if bomb == "huge space" else "policy_kwargs"
+    with pytest.raises(PolicyFileError, match=want):
+        saved_attributes(_with_entry(tmp_path, key, blob), "sac")
+
+
+def test_malformed_pickles_and_odd_variables_are_policy_file_errors(tmp_path):
+    for blob in (b"\x80\x020.", b"\x80\x02(1.", b"\x80\x02b.", b"\x80\x02\x94."):  # pops, marks, builds, memoizes nothing
+        with pytest.raises(PolicyFileError):
+            saved_attributes(_with_entry(tmp_path, "policy_kwargs", blob), "sac")
+    buf = io.BytesIO()
+    torch.save(torch.zeros(()), buf)
+    with pytest.raises(PolicyFileError, match=r"pytorch_variables.pth holds Tensor, not SAC's own variables"):
+        saved_attributes(_with_entry(tmp_path, None, buf.getvalue(), name="v", member="pytorch_variables.pth"), "sac")

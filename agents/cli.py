@@ -390,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="closed-loop (default), open-loop, sac (the shipped sac-reach-perception), or an SB3 run "
                         "folder / .zip")
     p.add_argument("--weights", default=None,
-                   help="the perception model in the loop (default: the environments' loop-AP48k; for a trained policy, "
+                   help="the perception model in the loop (default: the environments' loop-AP72k; for a trained policy, "
                         "the model it was trained on)")
     p.add_argument("--segments", nargs="+", default=["star", "circle"],
                    help="Track trajectories, one episode each (default: star circle)")

@@ -38,7 +38,7 @@ class PerceptionExtractor(BaseFeaturesExtractor):
                  freeze: bool = True, include_features: bool = False, max_kpa: float | None = None) -> None:
         """`max_kpa`: the envs' maximum pressure (kPa), of which `obs["pressure"]` is a
         fraction (`env.unwrapped.max_kpa`). A model that reads the pressures (`loop-AP`,
-        `loop-AP48k`) needs it: the observation space does not say it, and a wrong value
+        `loop-AP72k`) needs it: the observation space does not say it, and a wrong value
         would scale every pressure the CNN reads without any error. `softfinger
         train-agent` passes the training envs' own value; frame-only models ignore it."""
         from perception.inference import BendingPerception

@@ -56,6 +56,9 @@ DATASETS: dict[str, dict[str, object]] = {
     # here, the two side by side): with data_loop, the 48,000 frames loop-AP48k is trained on.
     "data_loop_s1": {"mode": "loop", "n_samples": 12000, "seed": 1},
     "data_loop_s2": {"mode": "loop", "n_samples": 12000, "seed": 2},
+    # Two more on seeds 3 and 4 (13 min each here, side by side): the 72,000 frames of loop-AP72k.
+    "data_loop_s3": {"mode": "loop", "n_samples": 12000, "seed": 3},
+    "data_loop_s4": {"mode": "loop", "n_samples": 12000, "seed": 4},
     # The paper's bending processes with the light drawn around each level in turn, through
     # the realistic endoscope camera ("camera" picks the FingerConfig's sensor; the rest is
     # CollectConfig): the report's every-level training set at the paper's size.
@@ -90,10 +93,19 @@ RECIPES: dict[str, Recipe] = {
     # with dataset size: benchmarks/held_out_split.py, loop_dataset_size.py). Fine-tuned
     # from the shipped loop-AP, 10 epochs of the 43,056 training frames (37 min here, after
     # 8 min of preprocessing on one thread). Rollouts (eval-perception --rollouts, 2,440 frames): 0.83 mm nominal
-    # against loop-AP's 0.92, 0.89 mm randomised against 0.94. The environments' default.
+    # against loop-AP's 0.92, 0.89 mm randomised against 0.94. The default in 0.13.0-0.14.0.
     "loop-AP48k": Recipe(("data_loop", "data_loop_s1", "data_loop_s2"),
                          {"method": "A", "epochs": 10, "uncertainty": True, "augment": True,
                           "learning_rate": 0.001, "init_from": "loop-AP", "net": {"pressure_input": True}}),
+    # loop-AP48k on half as many frames again: data_loop and four more collections (its
+    # training loss fell on while the held-out loss flattened: more frames, not more
+    # epochs). Fine-tuned from the shipped loop-AP48k, 8 epochs of the 64,543 training
+    # frames (6 min an epoch here after 8 min of preprocessing; 62 min in all, the first
+    # epoch sharing the 2 cores). Rollouts, mirror-averaged: 0.56 / 0.59 mm nominal /
+    # randomised against loop-AP48k's 0.59 / 0.64. The environments' default since 0.15.0.
+    "loop-AP72k": Recipe(("data_loop", "data_loop_s1", "data_loop_s2", "data_loop_s3", "data_loop_s4"),
+                         {"method": "A", "epochs": 8, "uncertainty": True, "augment": True,
+                          "learning_rate": 0.001, "init_from": "loop-AP48k", "net": {"pressure_input": True}}),
     # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
     # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
     "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),

@@ -440,10 +440,21 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
         unrecorded = {k: v for k, v in old["env_kwargs"].items() if k not in recorded}
         was, now = (d or {} for d in diff.get("env_kwargs", ({}, {})))
         differing = {k for k in set(was) | set(now) if was.get(k) != now.get(k)}
-        only_new_defaults = bool(diff) and set(diff) == {"env_kwargs"} and differing <= set(unrecorded)
+        # Keys the run recorded whose value now differs only because today's default does
+        # (0.15.0's perception model): the run was made under the earlier default.
+        defaults_now = {"perception_model": DEFAULT_PERCEPTION_MODEL,
+                        "perception_mirror_average": resolve_mirror_average(DEFAULT_PERCEPTION_MODEL,
+                                                                            DEFAULT_PERCEPTION_MIRROR_AVERAGE)}
+        moved = {k for k in differing if k in recorded and k in defaults_now and now.get(k) == defaults_now[k]}
+        if "perception_model" in moved and "perception_mirror_average" in differing:
+            moved.add("perception_mirror_average")  # follows the model it was resolved for
+        earlier = {**unrecorded, **{k: recorded[k] for k in moved if k in recorded}}
+        only_new_defaults = bool(diff) and set(diff) == {"env_kwargs"} and differing <= set(earlier)
         if diff and not (finished and only_new_defaults):
-            hint = ("; it was made before these keys were recorded: to resume it, give its values ("
-                    + ", ".join(f"--env-kwarg {k}={json.dumps(unrecorded[k])}" for k in sorted(differing)) + ")"
+            why = ("it was made before these keys were recorded" if differing <= set(unrecorded)
+                   else "it was made under earlier defaults")
+            hint = (f"; {why}: to resume it, give its values ("
+                    + ", ".join(f"--env-kwarg {k}={json.dumps(earlier[k])}" for k in sorted(differing)) + ")"
                     if only_new_defaults else "; choose another --out")
             raise ValueError(f"{out} holds a different run (was vs now: {diff}){hint}")
     if finished:

@@ -1,6 +1,6 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-AP48k] [--steps 300] [--repeats 5] [--mirror-average]
+    python benchmarks/bench_perception_loop.py [--model loop-AP72k] [--steps 300] [--repeats 5] [--mirror-average]
 
 `--mirror-average` measures the perception reading every frame with its three mirror
 images (the envs' `perception_mirror_average=True`: four CNN readings a frame).
@@ -104,7 +104,7 @@ def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_averag
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="loop-AP48k")
+    ap.add_argument("--model", default="loop-AP72k")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)

@@ -1,7 +1,7 @@
 """Closed loop through the sensor: Reach success of scripted controllers on ground-truth
 and on perceived markers, nominal and with a softer finger.
 
-    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-AP48k and loop-A
+    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-AP72k and loop-A
     python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
     python benchmarks/closed_loop.py --models loop-AP48k --mirror-average --trust-mm 0   # also each frame with its mirror images
 
@@ -61,7 +61,7 @@ def run(env_kw: dict, ctrl, episodes: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=["loop-AP48k", "loop-A"], help="perception weights to put in the loop")
+    ap.add_argument("--models", nargs="+", default=["loop-AP72k", "loop-A"], help="perception weights to put in the loop")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--stiffness", type=float, nargs="+", default=[1.0, 0.8])
     ap.add_argument("--trust-mm", type=float, default=1.0,

@@ -2,7 +2,7 @@
 a model reading each frame as it is, with one of its mirror images, and with all three
 (the environments' `perception_mirror_average=True`), printed as JSON.
 
-    python benchmarks/mirror_views.py --model loop-AP48k --episodes 10   # about 3 min here
+    python benchmarks/mirror_views.py --model loop-AP72k --episodes 10   # about 3 min here
 
 The frames are `softfinger eval-perception --rollouts`'s (the same seed, nominal and
 randomised). Each reading is mapped back to the frame's own pose (markers' x negated
@@ -48,7 +48,7 @@ def summary(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="loop-AP48k")
+    ap.add_argument("--model", default="loop-AP72k")
     ap.add_argument("--episodes", type=int, default=10, help="episodes per rollout policy and condition")
     ap.add_argument("--seed", type=int, default=EVAL_SEED)
     args = ap.parse_args()

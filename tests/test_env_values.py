@@ -429,7 +429,7 @@ def test_a_default_env_behaves_as_its_documented_defaults():
         0.0, 2.0, 0.0, 1.0, 10.0)
     assert (u.obs_mode, u.render_mode, u.render_size, u.push, u.frame_skip, u.metadata["render_fps"]) == (
         "perception", None, (640, 480), None, 33, 30)
-    assert Path(u._perceiver.path).name == "loop-AP48k.pt" and u._perceiver.num_threads == 1
+    assert Path(u._perceiver.path).name == "loop-AP72k.pt" and u._perceiver.num_threads == 1
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.ones(4, np.float32))
     assert info["reward_ctrl"] == 0.0 and not info["physics_diverged"]
@@ -509,9 +509,9 @@ def test_the_perception_mode_runs_its_cnn_on_one_thread_by_default_and_restores_
             env.reset(seed=0)
         finally:
             del env._perceiver.model.net.features
-        # Two forwards, each on one thread: the frame, then its three mirror images (the
-        # default perception_mirror_average).
-        assert seen == [1, 1] and torch.get_num_threads() == before
+        # One forward on one thread: the frame and its three mirror images in one batch
+        # (the default perception_mirror_average).
+        assert seen == [1] and torch.get_num_threads() == before
         env.close()
         two = gym.make("SoftFingerReach-v0", obs_mode="perception", perception_threads=2).unwrapped
         assert two._perceiver.num_threads == 2

@@ -136,16 +136,16 @@ def test_both_backends_mirror_average_the_same_and_the_shipped_model_reads_close
 
 def test_the_environments_take_it_as_a_keyword_and_refuse_a_non_bool():
     """The perceived env reads what the Perceiver reads of the same rendered view (an
-    image-mode env on the same seed renders it): mirror-averaged for loop-AP48k by
-    default (its metadata), once with the keyword False."""
+    image-mode env on the same seed renders it): mirror-averaged for loop-AP72k, the
+    default, by default (its metadata), once with the keyword False."""
     action = np.array([0.5, -1.0, -1.0, 0.2], np.float32)
     seen = gym.make("SoftFingerReach-v0", obs_mode="image")
     seen.reset(seed=4)
     obs, _, _, _, truth = seen.step(action)
     seen.close()
     pressure = truth["pressure_kpa"][None]
-    mirrored = Perceiver("loop-AP48k", 1, "torch", mirror_average=True)(obs["image"][None], pressure)[0][0]
-    plain = Perceiver("loop-AP48k", 1, "torch", mirror_average=False)(obs["image"][None], pressure)[0][0]
+    mirrored = Perceiver("loop-AP72k", 1, "torch", mirror_average=True)(obs["image"][None], pressure)[0][0]
+    plain = Perceiver("loop-AP72k", 1, "torch", mirror_average=False)(obs["image"][None], pressure)[0][0]
     assert np.abs(mirrored - plain).max() > 0.01  # the two readings differ
     for kwargs, expected in (({}, mirrored), ({"perception_mirror_average": False}, plain),
                              ({"perception_mirror_average": True}, mirrored)):
@@ -162,16 +162,16 @@ def test_each_model_is_read_as_its_metadata_says_unless_told():
     from softfinger_env.envs.perceived import resolve_mirror_average
 
     assert BendingPerception.load("loop-AP48k").mirror_average_default is True
+    assert BendingPerception.load("loop-AP72k").mirror_average_default is True
     assert BendingPerception.load("loop-A").mirror_average_default is False
     assert (Perceiver("loop-AP48k").mirror_average, Perceiver("loop-A").mirror_average) == (True, False)
     assert Perceiver("loop-A", mirror_average=True).mirror_average is True
-    assert [resolve_mirror_average(m, None) for m in ("loop-AP48k", "loop-AP", "loop-A", "default-B")] == [True, False, False, False]
+    assert [resolve_mirror_average(m, None) for m in ("loop-AP72k", "loop-AP48k", "loop-AP", "loop-A", "default-B")] == [
+        True, True, False, False, False]
     assert resolve_mirror_average("loop-AP48k", False) is False
 
 
 def test_runs_record_it_and_runs_of_earlier_versions_read_each_frame_once(tmp_path):
-    import json
-
     from agents.training import resolve_agent, resolve_config, trained_env_kwargs, with_legacy_perception
 
     # A new run records the bool its perception resolves to.
@@ -187,18 +187,41 @@ def test_runs_record_it_and_runs_of_earlier_versions_read_each_frame_once(tmp_pa
     assert trained_env_kwargs({"env_kwargs": {"randomize": True}}) == {"perception_model": "loop-A", "perception_mirror_average": False}
     assert resolve_agent("sac-reach-perception")[1]["env_kwargs"]["perception_mirror_average"] is False
     # A finished run of an earlier version says it is finished; resuming one names the keyword to give.
-    from agents.training import train_agent
-
     cfg = resolve_config("sac", n_timesteps=10)
     cfg["env_kwargs"].pop("perception_mirror_average")  # as 0.13.0 wrote run.json
+    _an_earlier_run(tmp_path, cfg, r"made before these keys were recorded: to resume it, give its values "
+                                   r"\(--env-kwarg perception_mirror_average=false\)",
+                    {"n_timesteps": 20})  # a real difference is still refused
+
+
+def _an_earlier_run(tmp_path, cfg, resume_hint, other):
+    """A run folder of `cfg` as an earlier version wrote it: resuming it under today's
+    defaults names `resume_hint`; once finished, it says so; `other` keywords make
+    another run, refused."""
+    import json
+
+    from agents.training import train_agent
+
     (tmp_path / "run.json").write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match=r"made before these keys were recorded: to resume it, give its values "
-                                         r"\(--env-kwarg perception_mirror_average=false\)"):
+    with pytest.raises(ValueError, match=resume_hint):
         train_agent(tmp_path, "sac", n_timesteps=10, progress_bar=False, say=lambda line: None)
     (tmp_path / "model.zip").write_bytes(b"")
     (tmp_path / "model.json").write_text(json.dumps({"final_eval": {"success_rate": 0.5, "marker_error_median_mm": 1.0}}))
     said = []
     train_agent(tmp_path, "sac", n_timesteps=10, progress_bar=False, say=said.append)
     assert "already finished" in said[0]
-    with pytest.raises(ValueError, match="choose another --out"):  # a real difference is still refused
-        train_agent(tmp_path, "sac", n_timesteps=20, progress_bar=False, say=said.append)
+    with pytest.raises(ValueError, match="choose another --out"):
+        train_agent(tmp_path, "sac", **{"n_timesteps": 10, **other}, progress_bar=False, say=said.append)
+
+
+def test_a_run_made_under_the_earlier_default_model_is_finished_or_names_how_to_resume(tmp_path):
+    """0.14.0 recorded perception_model="loop-AP48k" (then the default); under 0.15.0's
+    default the same command finds a finished run finished and names the keyword that
+    resumes an unfinished one, instead of calling it another run."""
+    from agents.training import resolve_config
+
+    cfg = resolve_config("sac", n_timesteps=10, env_kwargs={"perception_model": "loop-AP48k"})
+    assert cfg["env_kwargs"]["perception_mirror_average"] is True
+    _an_earlier_run(tmp_path, cfg, r"made under earlier defaults: to resume it, give its values "
+                                   r"\(--env-kwarg perception_model=\"loop-AP48k\"\)",
+                    {"env_kwargs": {"perception_model": "loop-A"}})  # a model asked for by name is another run

@@ -131,7 +131,7 @@ def test_sb3_vec_env_matches_the_single_env_perceives_terminal_observations_and_
         assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     assert steps == 91 and trunc
     last = infos[0]["terminal_observation"]
-    assert set(last) == {"target", "pressure", "markers", "direction_probs", "uncertainty"}  # loop-AP48k, the default, has the uncertainty head
+    assert set(last) == {"target", "pressure", "markers", "direction_probs", "uncertainty"}  # loop-AP72k, the default, has the uncertainty head
     np.testing.assert_allclose(last["markers"], s_obs["markers"], atol=1e-5)
     assert infos[0]["perception_error_mm"] == pytest.approx(s_info["perception_error_mm"], abs=1e-3)
     venv.close()

@@ -89,11 +89,12 @@ def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(lev
 
 # Mean marker error bounds (mm) of the loop models on 244 frames of randomised environment
 # rollouts (2 episodes of each rollout policy, seed 30000, every 4th step). Measured:
-# loop-A 1.14 mm, loop-A2 1.04 mm, loop-AP 0.79 mm, loop-AP48k 0.72 mm; bounds about 25 %
-# above, as for the paper models, except where a model must stay better than the one it
-# replaced as the default: loop-AP's is below loop-A's measured 1.14, loop-AP48k's below
-# loop-AP's 0.79 (8 % above its own: the frames and the forward are deterministic).
-LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00, "loop-AP48k": 0.78}
+# loop-A 1.14 mm, loop-A2 1.04 mm, loop-AP 0.79 mm, loop-AP48k 0.72 mm, loop-AP72k 0.70 mm
+# (read once); bounds about 25 % above, as for the paper models, except where a model must
+# stay better than the one it replaced as the default: loop-AP's is below loop-A's
+# measured 1.14, loop-AP48k's below loop-AP's 0.79 (8 % above its own: the frames and the
+# forward are deterministic), loop-AP72k's below loop-AP48k's 0.72.
+LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00, "loop-AP48k": 0.78, "loop-AP72k": 0.715}
 
 
 @pytest.fixture(scope="module")

@@ -33,15 +33,15 @@ from perception.runtime import BACKENDS, check_num_threads
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
-# loop-AP (loop-A that also reads the measured chamber pressures) on 48,000 loop frames:
-# on the environments' rollouts 0.83 / 0.89 mm mean (nominal / randomised) against
-# loop-AP's 0.92 / 0.94 and loop-A's 1.19 / 1.20 (README).
-DEFAULT_PERCEPTION_MODEL = "loop-AP48k"
+# loop-AP (loop-A that also reads the measured chamber pressures) on 72,000 loop frames,
+# read with its three mirror images: on the environments' rollouts 0.56 / 0.59 mm mean
+# (nominal / randomised) against loop-AP48k's 0.59 / 0.64 read the same way and
+# loop-A's 1.19 / 1.20 read once (README).
+DEFAULT_PERCEPTION_MODEL = "loop-AP72k"
 # None: each model as its metadata says (`BendingPerception.mirror_average_default`).
-# loop-AP48k, the default model, is read with its three mirror images and the four
-# readings averaged (perception.inference.mirror_averaged): on its rollouts 0.59 / 0.64 mm
-# mean against 0.83 / 0.89 read once, and the closed loop at 100 % / 88 % (nominal / a
-# 20 % softer finger) against 94 % / 80 %, for four CNN readings a frame (README).
+# loop-AP72k and loop-AP48k are read with their three mirror images and the four
+# readings averaged (perception.inference.mirror_averaged): on loop-AP72k's rollouts
+# 0.56 / 0.59 mm mean against 0.77 / 0.82 read once, for four CNN readings a frame (README).
 DEFAULT_PERCEPTION_MIRROR_AVERAGE: bool | None = None
 
 
@@ -125,9 +125,9 @@ def check_perception_settings(num_threads: Any, backend: Any, mirror_average: An
 
 
 class Perceiver:
-    """The trained CNN as an observation: `model` is a shipped name ("loop-AP48k", the
-    default, which also reads the measured chamber pressures; "loop-AP", the same on half
-    its frames; "loop-A", "default-A",
+    """The trained CNN as an observation: `model` is a shipped name ("loop-AP72k", the
+    default, which also reads the measured chamber pressures; "loop-AP48k" and "loop-AP",
+    the same on two thirds and a third of its frames; "loop-A", "default-A",
     "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX
     Runtime, torch's own setting with torch); `backend`
@@ -135,9 +135,10 @@ class Perceiver:
     memory, a frame in about 0.7 of torch's time on one thread; `perception.runtime`) or
     on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
     and restored after it); `mirror_average` reads each frame and its three mirror images
-    and averages them (`perception.inference.mirror_averaged`: on loop-AP48k's rollouts
-    28-29 % less marker error, four CNN readings a frame); None: as the model's metadata
-    says (`BendingPerception.mirror_average_default`: loop-AP48k yes, the others no)."""
+    and averages them (`perception.inference.mirror_averaged`: on loop-AP72k's rollouts
+    27-28 % less marker error, four CNN readings a frame); None: as the model's metadata
+    says (`BendingPerception.mirror_average_default`: loop-AP72k and loop-AP48k yes, the
+    others no)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
                  backend: str = DEFAULT_PERCEPTION_BACKEND,

@@ -28,6 +28,7 @@ import io
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -346,10 +347,30 @@ def _encode_gif(path: Path, frames: list[np.ndarray], fps: int) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _under_earlier_default(prev: dict[str, Any], cfg: DemoConfig, asked: DemoConfig, out: Path) -> bool:
+    """Whether a finished demo differs from `cfg` only by the perception model an earlier
+    version used by default (and its mirror setting), neither named by the caller; if so,
+    says so. A scripted demo's: a trained policy's model is its own, recorded."""
+    from softfinger_env.envs.perceived import EARLIER_DEFAULT_PERCEPTION_MODELS, resolve_mirror_average
+
+    model = prev.get("weights")
+    if asked.weights is not None or model not in EARLIER_DEFAULT_PERCEPTION_MODELS or cfg.controller not in SCRIPTED:
+        return False
+    if asked.mirror_average is not None or prev.get("mirror_average") != resolve_mirror_average(str(model), None):
+        return False
+    if {**prev, "weights": cfg.weights, "mirror_average": cfg.mirror_average} != cfg.to_dict():
+        return False
+    print(f"{out}: finished demo made with {model}, an earlier version's default perception; today's default is "
+          f"{cfg.weights} (run with --out <another folder> for it, or --weights {model} to name this one)",
+          file=sys.stderr)
+    return True
+
+
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
     cfg = config or DemoConfig()
+    asked = cfg  # what the caller named, before today's defaults fill it in
     if cfg.weights is None or cfg.mirror_average is None:
         # The env's default model and its mirror setting, or those a trained policy was
         # trained on (its metadata, without loading the policy).
@@ -367,7 +388,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     done = out / "summary.json"
     if done.is_file():
         prev = json.loads(done.read_text())
-        if prev.get("config") != cfg.to_dict():
+        if prev.get("config") != cfg.to_dict() and not _under_earlier_default(prev.get("config") or {}, cfg, asked, out):
             raise ValueError(f"{out} holds a demo of another config ({prev.get('config')}); choose another --out")
         return DemoResult(out, prev, {k: out / v for k, v in prev.get("files", {}).items()})
     started = time.perf_counter()

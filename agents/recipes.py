@@ -68,7 +68,7 @@ DATASETS: dict[str, dict[str, object]] = {
 RECIPES: dict[str, Recipe] = {
     "default-A": Recipe("data_default", {"method": "A"}),  # 100 epochs (TrainConfig's default for A)
     "default-B": Recipe("data_default", {"method": "B"}),  # 200 epochs (TrainConfig's default for B)
-    # The environments' default perception: method A (the raw view keeps the shading that
+    # The environments' default perception before 0.12.0: method A (the raw view keeps the shading that
     # the boundary image drops, and it needs no preprocessing at the CNN view's size), with
     # the light varied per training frame and the uncertainty head. 40 epochs (~47 min on
     # 2 cores): the same 860k samples seen as 120 epochs of the 8,000-frame dataset.

@@ -42,7 +42,7 @@ import yaml
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL,
-                                          resolve_mirror_average)
+                                          EARLIER_DEFAULT_PERCEPTION_MODELS, resolve_mirror_average)
 
 from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
 
@@ -440,15 +440,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
         unrecorded = {k: v for k, v in old["env_kwargs"].items() if k not in recorded}
         was, now = (d or {} for d in diff.get("env_kwargs", ({}, {})))
         differing = {k for k in set(was) | set(now) if was.get(k) != now.get(k)}
-        # Keys the run recorded whose value now differs only because today's default does
-        # (0.15.0's perception model): the run was made under the earlier default.
-        defaults_now = {"perception_model": DEFAULT_PERCEPTION_MODEL,
-                        "perception_mirror_average": resolve_mirror_average(DEFAULT_PERCEPTION_MODEL,
-                                                                            DEFAULT_PERCEPTION_MIRROR_AVERAGE)}
-        moved = {k for k in differing if k in recorded and k in defaults_now and now.get(k) == defaults_now[k]}
-        if "perception_model" in moved and "perception_mirror_average" in differing:
-            moved.add("perception_mirror_average")  # follows the model it was resolved for
-        earlier = {**unrecorded, **{k: recorded[k] for k in moved if k in recorded}}
+        earlier = {**unrecorded, **_earlier_default_perception(recorded, cfg["env_kwargs"],
+                                                               _given_env_keys(algo, env_id, config))}
         only_new_defaults = bool(diff) and set(diff) == {"env_kwargs"} and differing <= set(earlier)
         if diff and not (finished and only_new_defaults):
             why = ("it was made before these keys were recorded" if differing <= set(unrecorded)
@@ -539,6 +532,30 @@ def _wall_at(steps: int, rows: list[dict[str, float]], fallback: float) -> float
 
 # The environments' perception model before 0.12.0, when a run's metadata did not record it.
 LEGACY_PERCEPTION_MODEL = "loop-A"
+
+
+def _given_env_keys(algo: str, env_id: str, config: Mapping[str, Any]) -> set[str]:
+    """The env keywords a train-agent call names itself (its YAML entry, overrides and
+    --env-kwarg), as opposed to those `resolve_config` fills in from today's defaults."""
+    hp = load_hyperparams(algo, env_id, config.get("conf_file"))
+    hp.update(dict(config.get("overrides") or {}))
+    return set(dict(hp.get("env_kwargs") or {})) | set(dict(config.get("env_kwargs") or {}))
+
+
+def _earlier_default_perception(recorded: Mapping[str, Any], now: Mapping[str, Any], given: set[str]) -> dict[str, Any]:
+    """The recorded perception keywords of a run made under an earlier version's default
+    model (`EARLIER_DEFAULT_PERCEPTION_MODELS`) that today's default replaces, when this
+    call names neither: its model and the mirror setting resolved for it then; {} otherwise."""
+    model = recorded.get("perception_model")
+    if ("perception_model" in given or model not in EARLIER_DEFAULT_PERCEPTION_MODELS
+            or now.get("perception_model") != DEFAULT_PERCEPTION_MODEL):
+        return {}
+    out = {"perception_model": model}
+    mirror = recorded.get("perception_mirror_average")
+    if ("perception_mirror_average" not in given and mirror is not None
+            and mirror == resolve_mirror_average(str(model), None)):
+        out["perception_mirror_average"] = mirror
+    return out
 
 
 def with_legacy_perception(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:

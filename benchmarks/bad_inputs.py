@@ -92,6 +92,38 @@ def _load_sent(tmp: Path, key: str, blob: bytes, name: str) -> Any:
     return "loads; nothing from the file ran"
 
 
+def _load_wrapper(tmp: Path, wrapper: Any) -> Any:
+    import json
+
+    from agents.training import POLICIES_DIR, load_agent
+
+    sent = tmp / "wrapped.zip"
+    shutil.copy(POLICIES_DIR / "sac_reach_perception.zip", sent)
+    meta = json.loads((POLICIES_DIR / "sac_reach_perception.json").read_text())
+    sent.with_suffix(".json").write_text(json.dumps({**meta, "env_wrapper": wrapper}))
+    load_agent(sent)
+    return "loads"
+
+
+def _load_plain(tmp: Path, key: str, value: Any) -> Any:
+    import json
+    import zipfile
+
+    from agents.training import POLICIES_DIR, load_agent
+
+    shipped = POLICIES_DIR / "sac_reach_perception.zip"
+    sent = tmp / "plain.zip"
+    with zipfile.ZipFile(shipped) as src, zipfile.ZipFile(sent, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "data":
+                data = json.dumps({**json.loads(data), key: value}).encode()
+            dst.writestr(item, data)
+    shutil.copy(shipped.with_suffix(".json"), sent.with_suffix(".json"))
+    load_agent(sent)
+    return "loads"
+
+
 def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
     from agents.features import PerceptionExtractor
     from perception.inference import BendingPerception
@@ -306,8 +338,12 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
         ("a policy .zip whose learning rate is a lambda (code)",
          lambda: _load_sent(tmp, "learning_rate", __import__("cloudpickle").dumps(lambda _: 3e-4), "lambda")),
         ("a policy .zip that rewrites `ActionNoise.__subclasshook__` as it is unpickled",
-         lambda: _load_sent(tmp, "action_noise", b"\x80\x02cstable_baselines3.common.noise\nActionNoise\nN}X\x10\x00\x00\x00"
+         lambda: _load_sent(tmp, "observation_space", b"\x80\x02cstable_baselines3.common.noise\nActionNoise\nN}X\x10\x00\x00\x00"
                             b"__subclasshook__cnumpy._core.numeric\n_frombuffer\ns\x86b.", "hook")),
+        ("a policy whose metadata's env_wrapper chains `str` into `subprocess.run`",
+         lambda: _load_wrapper(tmp, ["builtins.str", {"subprocess.run": {"executable": "/bin/sh", "input": "touch ran"}}])),
+        ("a policy .zip whose plain attributes set `env` (gym.make would import the module its id names)",
+         lambda: _load_plain(tmp, "env", "this:Nothing-v0")),
         ("a policy .zip that names `numpy.f2py.__main__` (importing it runs f2py)",
          lambda: _load_sent(tmp, "observation_space", b"\x80\x02cnumpy.f2py.__main__\nmain\n.", "import")),
         ("CLI: `softfinger train-perception --data missing`",

@@ -2,7 +2,8 @@
 
 The scripted closed loop (`agents.scripted.ClosedLoopController`: the calibrated map
 plus an integral on `obs["markers"]`) reaches held-out Reach targets once through the
-sensor (`obs_mode="perception"`, the loop-AP CNN by default) and once on ground truth
+sensor (`obs_mode="perception"`, the environments' default CNN unless `--weights` names
+another) and once on ground truth
 (`obs_mode="state"`), under each condition; the gap is what the sensor costs. Also the
 sensor's own error along the episodes. Writes `perception_in_the_loop.json` to `--out`.
 
@@ -19,6 +20,7 @@ from agents.benchmark import scripted_controller
 from agents.evaluation import CONDITIONS, held_out_seeds, run_episodes, summarize
 from agents.scripted import SteadyStateTable
 from perception.files import atomic_write_json
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
 
 
 def main() -> None:
@@ -27,7 +29,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50, help="held-out Reach episodes per cell")
     parser.add_argument("--conditions", nargs="+", default=["nominal", "payload_20g", "dark", "randomized"],
                         choices=list(CONDITIONS))
-    parser.add_argument("--weights", default="loop-AP", help="the perception model (default: %(default)s)")
+    parser.add_argument("--weights", default=DEFAULT_PERCEPTION_MODEL,
+                        help="the perception model (default: the environments' %(default)s, read as its metadata says)")
     args = parser.parse_args()
 
     out = Path(args.out)

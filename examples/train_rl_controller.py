@@ -1,11 +1,12 @@
 """Train an RL controller that sees the finger only through its embedded camera.
 
 SAC from Stable-Baselines3 on `SoftFingerReach-v0` with the perceived observation (the
-embedded camera through the loop-A CNN), the shipped rl-zoo3 hyperparameters, held-out
+embedded camera through the environments' default CNN, `loop-AP72k` read with its mirror
+images), the shipped rl-zoo3 hyperparameters, held-out
 evaluations, checkpoints and TensorBoard logs in `--out`; then the trained policy on
 held-out seeds under two conditions. Interrupted, the same command resumes.
 
-    python examples/train_rl_controller.py --out runs/example-sac --steps 60000   # ~25 min here: the shipped agent
+    python examples/train_rl_controller.py --out runs/example-sac --steps 60000   # the shipped agent's budget (23 min here on loop-A read once; four CNN readings a frame take longer)
     python examples/train_rl_controller.py --out runs/example-sac-tiny --steps 300 --episodes 2
 """
 

@@ -4,6 +4,7 @@ and the outside view draws its curves where the finger is."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -190,3 +191,27 @@ def test_without_weights_a_policy_runs_on_the_model_it_was_trained_on_and_a_scri
     # Run again, it is complete: the resolved weights are the config it compares with.
     assert run_demo(tmp_path / "s", DemoConfig(controller="sac-reach-perception", seconds=0.1, segments=("circle",),
                                                gif_seconds=0), progress=False).summary == sac.summary
+
+
+def test_a_finished_demo_under_an_earlier_default_model_is_reported_not_refused(demo, tmp_path, capsys):
+    """A demo folder made by 0.14.0 recorded its then-default model (loop-AP48k, read
+    mirror-averaged); the README's command run again after an upgrade says what it holds
+    instead of refusing it, while naming another model is still another config."""
+    import shutil
+
+    result, cfg = demo
+    old = tmp_path / "d014"
+    shutil.copytree(result.out, old)
+    summary = json.loads((old / "summary.json").read_text())
+    assert summary["config"]["weights"] == "loop-AP72k" and summary["config"]["mirror_average"] is True
+    summary["config"]["weights"] = "loop-AP48k"
+    (old / "summary.json").write_text(json.dumps(summary))
+    again = run_demo(old, cfg, progress=False)
+    assert again.summary["config"]["weights"] == "loop-AP48k"
+    assert "finished demo made with loop-AP48k, an earlier version's default perception" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="another config"):
+        run_demo(old, dataclasses.replace(cfg, weights="loop-AP72k"), progress=False)
+    summary["config"].update(weights="loop-A", mirror_average=False)  # never the default
+    (old / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match="another config"):
+        run_demo(old, cfg, progress=False)

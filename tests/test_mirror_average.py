@@ -225,3 +225,25 @@ def test_a_run_made_under_the_earlier_default_model_is_finished_or_names_how_to_
     _an_earlier_run(tmp_path, cfg, r"made under earlier defaults: to resume it, give its values "
                                    r"\(--env-kwarg perception_model=\"loop-AP48k\"\)",
                     {"env_kwargs": {"perception_model": "loop-A"}})  # a model asked for by name is another run
+
+
+@pytest.mark.parametrize("recorded, now", [
+    (("loop-AP48k", True), {"perception_model": "loop-AP72k"}),  # the new model asked for by name
+    (("loop-AP48k", True), {"perception_mirror_average": False}),  # another reading asked for
+    (("loop-A", False), {"perception_model": "loop-A", "perception_mirror_average": True}),
+    (("loop-AP48k", False), {"perception_model": "loop-AP48k"}),  # read once on purpose then
+    (("loop-A", False), {}),  # a model that was never the default
+])
+def test_a_finished_run_is_another_run_when_it_differs_by_more_than_the_default(tmp_path, recorded, now):
+    import json
+
+    from agents.training import resolve_config, train_agent
+
+    model, mirror = recorded
+    cfg = resolve_config("sac", n_timesteps=10, env_kwargs={"perception_model": model,
+                                                             "perception_mirror_average": mirror})
+    (tmp_path / "run.json").write_text(json.dumps(cfg))
+    (tmp_path / "model.zip").write_bytes(b"")
+    (tmp_path / "model.json").write_text(json.dumps({"final_eval": {"success_rate": 0.5, "marker_error_median_mm": 1.0}}))
+    with pytest.raises(ValueError, match="choose another --out"):
+        train_agent(tmp_path, "sac", n_timesteps=10, env_kwargs=now, progress_bar=False, say=lambda line: None)

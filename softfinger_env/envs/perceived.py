@@ -38,6 +38,9 @@ from perception.runtime import BACKENDS, check_num_threads
 # (nominal / randomised) against loop-AP48k's 0.59 / 0.64 read the same way and
 # loop-A's 1.19 / 1.20 read once (README).
 DEFAULT_PERCEPTION_MODEL = "loop-AP72k"
+# The defaults of earlier versions (0.12.0; 0.13.0-0.14.0): a run or demo recorded with one
+# of them, and not asked for another now, was made under that default, not another config.
+EARLIER_DEFAULT_PERCEPTION_MODELS = ("loop-AP", "loop-AP48k")
 # None: each model as its metadata says (`BendingPerception.mirror_average_default`).
 # loop-AP72k and loop-AP48k are read with their three mirror images and the four
 # readings averaged (perception.inference.mirror_averaged): on loop-AP72k's rollouts

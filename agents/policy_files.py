@@ -405,9 +405,13 @@ class _Decoder:
         if isinstance(node, Call) and node.func == Ref("stable_baselines3.common.type_aliases", "TrainFreq") \
                 and len(node.args) == 2 and isinstance(node.args[0], int):
             unit = node.args[1]
-            if isinstance(unit, Call) and unit.func == Ref("stable_baselines3.common.type_aliases", "TrainFrequencyUnit") \
-                    and len(unit.args) == 1 and unit.args[0] in ("step", "episode"):
+            cls = Ref("stable_baselines3.common.type_aliases", "TrainFrequencyUnit")
+            if isinstance(unit, Call) and unit.func == cls and len(unit.args) == 1 and unit.args[0] in ("step", "episode"):
                 return TrainFreq(node.args[0], TrainFrequencyUnit(unit.args[0]))
+            # Some Pythons (3.11.2) pickle an enum member as getattr(its class, its name).
+            if isinstance(unit, Call) and unit.func == Ref("builtins", "getattr") and len(unit.args) == 2 \
+                    and unit.args[0] == cls and unit.args[1] in ("STEP", "EPISODE"):
+                return TrainFreq(node.args[0], TrainFrequencyUnit[unit.args[1]])
         raise self.refuse("holds a train frequency of an unknown form")
 
     def noise(self, node: Any) -> Any:

@@ -240,3 +240,15 @@ def test_malformed_pickles_and_odd_variables_are_policy_file_errors(tmp_path):
     torch.save(torch.zeros(()), buf)
     with pytest.raises(PolicyFileError, match=r"pytorch_variables.pth holds Tensor, not SAC's own variables"):
         saved_attributes(_with_entry(tmp_path, None, buf.getvalue(), name="v", member="pytorch_variables.pth"), "sac")
+
+
+@pytest.mark.parametrize("unit", [
+    b"cstable_baselines3.common.type_aliases\nTrainFrequencyUnit\nX\x04\x00\x00\x00step\x85R",  # Python 3.11.7: cls(value)
+    b"cbuiltins\ngetattr\ncstable_baselines3.common.type_aliases\nTrainFrequencyUnit\nX\x04\x00\x00\x00STEP\x86R",  # 3.11.2
+])
+def test_the_train_frequency_reads_as_either_python_pickles_its_enum(tmp_path, unit):
+    from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+    blob = b"\x80\x02cstable_baselines3.common.type_aliases\nTrainFreq\nK\x01" + unit + b"\x86\x81."
+    remade = saved_attributes(_with_entry(tmp_path, "train_freq", blob), "sac")["train_freq"]
+    assert remade == TrainFreq(1, TrainFrequencyUnit.STEP)

@@ -54,6 +54,15 @@ def _chain(env: gym.Env, wrappers: list[Callable[[gym.Env], gym.Env]]) -> gym.En
     return env
 
 
+def _wrapper_entry(spec: Any, where: str = "") -> tuple[Any, Any]:
+    """One `env_wrapper` entry -> (its "module.Class" path, its keywords as given)."""
+    if isinstance(spec, str):
+        return spec, {}
+    if isinstance(spec, Mapping) and len(spec) == 1:
+        return next(iter(spec.items()))
+    raise ValueError(f"{where}env_wrapper must be 'module.Class' or {{'module.Class': {{kwargs}}}}, got {spec!r}")
+
+
 def wrapper_from_spec(spec: WrapperSpec) -> Callable[[gym.Env], gym.Env] | None:
     """rl-zoo3's `env_wrapper` entry (one, or a list applied in order) -> a picklable
     callable that wraps an env (None: none)."""
@@ -61,13 +70,8 @@ def wrapper_from_spec(spec: WrapperSpec) -> Callable[[gym.Env], gym.Env] | None:
         return None
     if isinstance(spec, list):
         return functools.partial(_chain, wrappers=[w for w in map(wrapper_from_spec, spec) if w is not None])
-    if isinstance(spec, str):
-        path, kwargs = spec, {}
-    elif isinstance(spec, Mapping) and len(spec) == 1:
-        path, kwargs = next(iter(spec.items()))
-        kwargs = dict(kwargs or {})
-    else:
-        raise ValueError(f"env_wrapper must be 'module.Class' or {{'module.Class': {{kwargs}}}}, got {spec!r}")
+    path, kwargs = _wrapper_entry(spec)
+    kwargs = dict(kwargs or {})
     module, _, name = str(path).rpartition(".")
     try:
         cls = getattr(importlib.import_module(module), name)
@@ -96,17 +100,12 @@ def check_wrapper_spec(spec: WrapperSpec, where: str) -> None:
 
     if spec is None:
         return
+    for m in TRUSTED_WRAPPER_MODULES:
+        importlib.import_module(m)
     for one in spec if isinstance(spec, list) else [spec]:
-        if isinstance(one, str):
-            path, kwargs = one, {}
-        elif isinstance(one, Mapping) and len(one) == 1:
-            path, kwargs = next(iter(one.items()))
-        else:
-            raise ValueError(f"{where}: env_wrapper must be 'module.Class' or {{'module.Class': {{kwargs}}}}, got {one!r}")
+        path, kwargs = _wrapper_entry(one, f"{where}: ")
         module, _, name = str(path).rpartition(".")
         ok_module = any(module == m or module.startswith(m + ".") for m in TRUSTED_WRAPPER_MODULES)
-        for m in TRUSTED_WRAPPER_MODULES:
-            importlib.import_module(m)
         cls = getattr(sys.modules.get(module), name, None) if ok_module else None
         home = getattr(cls, "__module__", "") or ""
         if not (isinstance(cls, type) and gym.Wrapper in cls.__mro__

@@ -353,7 +353,8 @@ class _Decoder:
                 dims = [int(v) for v in n]
             else:
                 dims = [int(v) for v in np.atleast_1d(self.array(n))]
-            self._size(int(np.prod(dims, dtype=np.int64)) if all(0 <= d <= MAX_SPACE_SIZE for d in dims) else -1)
+            big = [d for d in dims if not 0 <= d <= MAX_SPACE_SIZE]
+            self._size(big[0] if big else int(np.prod(dims, dtype=np.int64)))
             return spaces.MultiBinary(n if isinstance(n, int) else dims)
         if name == ("gymnasium.spaces.tuple", "Tuple"):
             return spaces.Tuple([self.space(v) for v in st["spaces"]])
@@ -413,35 +414,6 @@ class _Decoder:
                     and unit.args[0] == cls and unit.args[1] in ("STEP", "EPISODE"):
                 return TrainFreq(node.args[0], TrainFrequencyUnit[unit.args[1]])
         raise self.refuse("holds a train frequency of an unknown form")
-
-    def noise(self, node: Any) -> Any:
-        from stable_baselines3.common import noise
-
-        if node is None:
-            return None
-        ref = self._class_of(node)
-        st = node.state if isinstance(node, Call) else None
-        if ref is None or ref.module != "stable_baselines3.common.noise" or not isinstance(st, dict):
-            raise self.refuse("holds action noise of an unknown form")
-        dtype = self.float_type(st.get("_dtype", Ref("numpy", "float32")))
-        if ref.name == "NormalActionNoise":
-            return noise.NormalActionNoise(self.array(st["_mu"]), self.array(st["_sigma"]), dtype=dtype)
-        if ref.name == "OrnsteinUhlenbeckActionNoise":
-            init = st.get("initial_noise")
-            return noise.OrnsteinUhlenbeckActionNoise(
-                self.array(st["_mu"]), self.array(st["_sigma"]), theta=float(st["_theta"]), dt=float(st["_dt"]),
-                initial_noise=None if init is None else self.array(init), dtype=dtype)
-        if ref.name == "VectorizedActionNoise":
-            return noise.VectorizedActionNoise(self.noise(st["_base_noise"]), int(st["n_envs"]))
-        raise self.refuse(f"names {ref}")
-
-    def float_type(self, node: Any) -> Any:
-        import numpy as np
-
-        names = {"float16": np.float16, "float32": np.float32, "float64": np.float64}
-        if isinstance(node, Ref) and node.module == "numpy" and node.name in names:
-            return names[node.name]
-        raise self.refuse("holds a noise dtype that is not a float type")
 
     def policy_kwargs(self, node: Any) -> dict[str, Any]:
         if not isinstance(node, dict):
@@ -521,8 +493,6 @@ def _decode(key: str, node: Any, d: _Decoder) -> Any:
         return d.schedule(node)
     if key == "train_freq":
         return d.train_freq(node)
-    if key == "action_noise":
-        return d.noise(node)
     if key in ("policy_kwargs", "replay_buffer_kwargs", "rollout_buffer_kwargs"):
         return d.policy_kwargs(node)
     raise d.refuse("is a pickled attribute SB3's SAC, TD3, PPO, A2C and DQN do not save")
@@ -608,6 +578,8 @@ def _checked_zip(blob: bytes, algo: str, where: str, trust_code: bool) -> dict[s
                                   "replace what SB3's loader builds")
         if not serialized:
             _check_plain(key, item, algo_cls, where)
+            if key == "policy_kwargs":  # as saved: for load_agent's legacy-extractor check
+                custom[key] = item
             continue
         if key in _NOT_READ:
             custom[key] = _NOT_READ[key]
@@ -646,6 +618,31 @@ def _check_plain(key: str, value: Any, algo_cls: type | None, where: str) -> Non
         raise PolicyFileError(f"{where}: its saved {key} is {value!r}; this reader takes integers in 1-{limit}")
 
 
+def rewrite_model_file(src: Any, out: Any, attributes: dict[str, Any] | None = None,
+                       pickled: dict[str, bytes] | None = None, members: dict[str, bytes] | None = None) -> Any:
+    """A copy of the SB3 model file `src` at `out` (with its metadata JSON beside it, if
+    any) whose saved `attributes` (plain JSON values), `pickled` attributes (pickle
+    bytes, stored as SB3 stores them) and zip `members` are replaced: the crafted files
+    the tests and benchmarks/bad_inputs.py feed the readers."""
+    import shutil
+    from pathlib import Path
+
+    src, out = Path(src), Path(out)
+    entries_new = dict(attributes or {})
+    entries_new.update({k: {":type:": "<class 'object'>", ":serialized:": base64.b64encode(b).decode()}
+                        for k, b in (pickled or {}).items()})
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(out, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "data" and entries_new:
+                data = json.dumps({**json.loads(data), **entries_new}).encode()
+            data = (members or {}).get(item.filename, data)
+            zout.writestr(item, data)
+    if src.with_suffix(".json").is_file():
+        shutil.copy(src.with_suffix(".json"), out.with_suffix(".json"))
+    return out
+
+
 def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str, Any]:
     """`checked_zip` on the file at `path`."""
     from pathlib import Path
@@ -654,4 +651,4 @@ def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str
     return checked_zip(p.read_bytes(), algo, str(p), trust_code=trust_code)
 
 
-__all__ = ["Call", "PolicyFileError", "Ref", "checked_zip", "parse", "saved_attributes"]
+__all__ = ["Call", "PolicyFileError", "Ref", "checked_zip", "parse", "rewrite_model_file", "saved_attributes"]

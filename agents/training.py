@@ -625,8 +625,8 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
         check_wrapper_spec(meta.get("env_wrapper"), str(path))
     blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
     custom = checked_zip(blob, str(meta["algo"]), str(path), trust_code=trust_code)
-    saved_kw = custom["policy_kwargs"] if "policy_kwargs" in custom else _plain_attribute(blob, "policy_kwargs")
-    if saved_kw is None and trust_code:  # pickled: read it the safe way for the legacy check alone
+    saved_kw = custom.get("policy_kwargs")
+    if trust_code:  # SB3 reads the file itself: read the keywords the safe way for the legacy check alone
         try:
             saved_kw = checked_zip(blob, str(meta["algo"]), str(path)).get("policy_kwargs")
         except PolicyFileError:
@@ -640,15 +640,6 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
 # PerceptionExtractor's max_kpa before 0.14.0 defaulted to this (FingerConfig's P_max, kPa),
 # so a policy saved then without it was trained on that scale.
 LEGACY_EXTRACTOR_MAX_KPA = 100.0
-
-
-def _plain_attribute(blob: bytes, key: str) -> Any:
-    """An attribute a model file saved as plain JSON (None if absent or pickled)."""
-    import zipfile
-
-    with zipfile.ZipFile(io.BytesIO(blob)) as z:
-        item = json.loads(z.read("data")).get(key)
-    return None if isinstance(item, dict) and ":serialized:" in item else item
 
 
 def _legacy_policy_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dict[str, Any] | None:

@@ -59,24 +59,10 @@ class _Opens:
 
 def _sent_policy(tmp: Path, key: str, blob: bytes, name: str) -> Path:
     """A copy of the shipped SAC (and its metadata) whose saved `key` is the pickle `blob`."""
-    import base64
-    import json
-    import zipfile
-
+    from agents.policy_files import rewrite_model_file
     from agents.training import POLICIES_DIR
 
-    shipped = POLICIES_DIR / "sac_reach_perception.zip"
-    out = tmp / f"{name}.zip"
-    with zipfile.ZipFile(shipped) as src, zipfile.ZipFile(out, "w") as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "data":
-                entries = json.loads(data)
-                entries[key] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(blob).decode()}
-                data = json.dumps(entries).encode()
-            dst.writestr(item, data)
-    shutil.copy(shipped.with_suffix(".json"), out.with_suffix(".json"))
-    return out
+    return rewrite_model_file(POLICIES_DIR / "sac_reach_perception.zip", tmp / f"{name}.zip", pickled={key: blob})
 
 
 def _load_sent(tmp: Path, key: str, blob: bytes, name: str) -> Any:
@@ -106,21 +92,10 @@ def _load_wrapper(tmp: Path, wrapper: Any) -> Any:
 
 
 def _load_plain(tmp: Path, key: str, value: Any) -> Any:
-    import json
-    import zipfile
-
+    from agents.policy_files import rewrite_model_file
     from agents.training import POLICIES_DIR, load_agent
 
-    shipped = POLICIES_DIR / "sac_reach_perception.zip"
-    sent = tmp / "plain.zip"
-    with zipfile.ZipFile(shipped) as src, zipfile.ZipFile(sent, "w") as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "data":
-                data = json.dumps({**json.loads(data), key: value}).encode()
-            dst.writestr(item, data)
-    shutil.copy(shipped.with_suffix(".json"), sent.with_suffix(".json"))
-    load_agent(sent)
+    load_agent(rewrite_model_file(POLICIES_DIR / "sac_reach_perception.zip", tmp / "plain.zip", attributes={key: value}))
     return "loads"
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 import pickle
@@ -17,7 +16,7 @@ import torch
 from stable_baselines3 import SAC
 
 from agents.cli import main
-from agents.policy_files import PolicyFileError, parse, saved_attributes
+from agents.policy_files import PolicyFileError, parse, rewrite_model_file, saved_attributes
 from agents.training import POLICIES_DIR, algo_kwargs, load_agent
 
 SHIPPED = POLICIES_DIR / "sac_reach_perception.zip"
@@ -26,19 +25,8 @@ SHIPPED = POLICIES_DIR / "sac_reach_perception.zip"
 def _with_entry(tmp_path, key, blob, name="sent", member=None):
     """A copy of the shipped policy (and its metadata) whose saved `key` is the pickle
     `blob` (or, with `member`, whose zip member of that name is `blob`)."""
-    out = tmp_path / f"{name}.zip"
-    with zipfile.ZipFile(SHIPPED) as src, zipfile.ZipFile(out, "w") as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "data" and member is None:
-                entries = json.loads(data)
-                entries[key] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(blob).decode()}
-                data = json.dumps(entries).encode()
-            if item.filename == member:
-                data = blob
-            dst.writestr(item, data)
-    shutil.copy(SHIPPED.with_suffix(".json"), out.with_suffix(".json"))
-    return out
+    return rewrite_model_file(SHIPPED, tmp_path / f"{name}.zip", **(
+        {"members": {member: blob}} if member is not None else {"pickled": {key: blob}}))
 
 
 class _Opens:
@@ -169,17 +157,7 @@ def test_only_the_algorithms_own_attributes_files_and_variables_are_let_through(
 
 
 def _with_plain(tmp_path, key, value, name):
-    out = tmp_path / f"{name}.zip"
-    with zipfile.ZipFile(SHIPPED) as src, zipfile.ZipFile(out, "w") as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "data":
-                entries = json.loads(data)
-                entries[key] = value
-                data = json.dumps(entries).encode()
-            dst.writestr(item, data)
-    shutil.copy(SHIPPED.with_suffix(".json"), out.with_suffix(".json"))
-    return out
+    return rewrite_model_file(SHIPPED, tmp_path / f"{name}.zip", attributes={key: value})
 
 
 @pytest.mark.parametrize("key, value, want", [

@@ -195,14 +195,14 @@ def _train_agent(args: argparse.Namespace) -> int:
 
         recipe = dict(AGENT_RECIPES[args.recipe])
         train_agent(args.out, str(recipe.pop("algo")), str(recipe.pop("env_id")), progress_bar=not args.no_progress,
-                    **recipe)
+                    trust_code=args.trust_code, **recipe)
         return 0
     train_agent(args.out, args.algo, args.env, obs_mode=args.obs_mode, env_kwargs=_key_values(args.env_kwarg, "--env-kwarg"),
                 n_timesteps=args.n_timesteps, n_envs=args.n_envs, seed=args.seed,
                 overrides=_key_values(args.hyperparam, "--hyperparam"), conf_file=args.conf_file,
                 eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
                 max_wall_s=None if args.max_minutes is None else 60.0 * args.max_minutes,
-                progress_bar=not args.no_progress)
+                progress_bar=not args.no_progress, trust_code=args.trust_code)
     return 0
 
 
@@ -526,6 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-freq", type=int, default=10_000)
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time (wall-clock, evaluations excluded)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--trust-code", action="store_true",
+                   help="resume a checkpoint as SB3 does, unpickling it (and a replay buffer pickled before 0.16.0); "
+                        "only for a run folder that is your own (default: read without running anything)")
     p.set_defaults(func=_train_agent)
 
     p = _command(sub, "eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")

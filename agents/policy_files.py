@@ -23,6 +23,10 @@ What a loaded model does not need to act is not read: the last observations, the
 buffers and the learning-rate schedule SB3 remakes from the learning rate. A file that
 holds code (a lambda schedule, a class defined in a script) loads only with
 `load_agent(path, trust_code=True)`, which lets SB3 unpickle it as it normally does.
+
+A training checkpoint's replay buffer is kept as arrays (`save_replay_buffer`,
+`load_replay_buffer`), not as SB3's pickled buffer object, so that resuming a run folder
+runs nothing from it either.
 """
 
 from __future__ import annotations
@@ -652,3 +656,86 @@ def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str
 
 
 __all__ = ["Call", "PolicyFileError", "Ref", "checked_zip", "parse", "rewrite_model_file", "saved_attributes"]
+
+
+# ---------------------------------------------------------------------- replay buffers
+# SB3's `save_replay_buffer` pickles the whole buffer object, and `load_replay_buffer`
+# unpickles it: a run folder someone sent you would run code as it resumes. A
+# checkpoint's buffer is kept instead as its arrays alone in an .npz (read with
+# allow_pickle=False) and poured into the fresh buffer the resumed model builds from its
+# own spaces, which must match them entry for entry.
+
+_BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts")
+
+
+def _buffer_arrays(buffer: Any) -> dict[str, Any]:
+    """The arrays of an SB3 ReplayBuffer or DictReplayBuffer, by name (a Dict
+    observation's entries as `observations/<key>`); next_observations is absent where
+    `optimize_memory_usage` keeps none."""
+    arrays: dict[str, Any] = {}
+    for part in ("observations", "next_observations"):
+        value = getattr(buffer, part, None)
+        if isinstance(value, dict):
+            arrays.update({f"{part}/{k}": v for k, v in value.items()})
+        elif value is not None:
+            arrays[part] = value
+    arrays.update({k: getattr(buffer, k) for k in _BUFFER_ARRAYS})
+    return arrays
+
+
+def save_replay_buffer(buffer: Any, path: Any) -> Any:
+    """An SB3 replay buffer's filled rows and position, atomically, as an .npz of
+    arrays (nothing pickled); `load_replay_buffer` restores them."""
+    import numpy as np
+
+    from perception.files import atomic_write_bytes
+
+    kind = type(buffer).__name__
+    if kind not in ("ReplayBuffer", "DictReplayBuffer"):
+        raise ValueError(f"save_replay_buffer keeps SB3's ReplayBuffer and DictReplayBuffer, got a {kind}")
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    rows = {name: a[:n] for name, a in _buffer_arrays(buffer).items()}
+    out = io.BytesIO()
+    np.savez(out, **rows, pos=np.int64(buffer.pos), full=np.bool_(buffer.full),
+             buffer_size=np.int64(buffer.buffer_size), kind=np.str_(kind))
+    return atomic_write_bytes(path, out.getvalue())
+
+
+def load_replay_buffer(buffer: Any, path: Any) -> int:
+    """Fill the fresh SB3 replay `buffer` (built by the resumed model from its own
+    spaces) with what `save_replay_buffer` kept at `path`; returns the rows restored.
+    Every array must be the buffer's own entry, dtype and row shape: anything else is a
+    PolicyFileError naming the file and the entry."""
+    import numpy as np
+
+    def refuse(msg: str) -> PolicyFileError:
+        return PolicyFileError(f"{path}: {msg}")
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            saved = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise refuse(f"not a readable replay buffer ({exc.__class__.__name__}: {exc})") from exc
+    want = _buffer_arrays(buffer)
+    meta = {"pos", "full", "buffer_size", "kind"}
+    if set(saved) != set(want) | meta:
+        raise refuse(f"holds {sorted(set(saved) - meta)}, the resumed model's buffer {sorted(want)}")
+    if str(saved["kind"]) != type(buffer).__name__:
+        raise refuse(f"is a {saved['kind']}, the resumed model's buffer a {type(buffer).__name__}")
+    full, pos, size = bool(saved["full"]), int(saved["pos"]), int(saved["buffer_size"])
+    if size != buffer.buffer_size:
+        raise refuse(f"was a buffer of {size} rows, the resumed model's holds {buffer.buffer_size} "
+                     "(buffer_size and n_envs must be the run's own)")
+    n = size if full else pos
+    if not 0 <= pos < size + (0 if full else 1):
+        raise refuse(f"position {pos} is outside its {size} rows")
+    for name, target in want.items():
+        a = saved[name]
+        if a.dtype != target.dtype or a.shape != (n, *target.shape[1:]):
+            raise refuse(f"{name!r} is {a.dtype} {a.shape}, expected {target.dtype} {(n, *target.shape[1:])}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise refuse(f"{name!r} holds non-finite values")
+    for name, target in want.items():
+        target[:n] = saved[name]
+    buffer.pos, buffer.full = pos, full
+    return n * buffer.n_envs

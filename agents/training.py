@@ -347,19 +347,18 @@ def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, tup
 
 
 def save_checkpoint(model: Any, folder: Path) -> Path:
-    """Model and replay buffer at `model.num_timesteps`, atomically; older ones removed."""
+    """Model and replay buffer at `model.num_timesteps`, atomically; older ones removed.
+    The buffer is kept as its arrays (`agents.policy_files.save_replay_buffer`), not as
+    SB3's pickle, so that resuming a run folder runs nothing from it."""
     steps = int(model.num_timesteps)
     folder.mkdir(parents=True, exist_ok=True)
+    from .policy_files import save_replay_buffer
+
     if getattr(model, "replay_buffer", None) is not None:  # the buffer first: a zip is complete only with it
-        buf = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
-        tmp = buf.with_name(f".{buf.name}.tmp")
-        model.save_replay_buffer(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, buf)
+        save_replay_buffer(model.replay_buffer, folder / f"rl_model_replay_buffer_{steps}_steps.npz")
     path = _save_model(model, folder / f"rl_model_{steps}_steps.zip")
     for old in folder.glob("rl_model_*_steps.*"):
-        if not old.name.endswith(f"_{steps}_steps.zip") and not old.name.endswith(f"_{steps}_steps.pkl"):
+        if not old.name.endswith((f"_{steps}_steps.zip", f"_{steps}_steps.npz")):
             old.unlink(missing_ok=True)
     return path
 
@@ -373,7 +372,8 @@ def _save_model(model: Any, path: Path) -> Path:
 
 def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] = print) -> tuple[Path, Path | None, int] | None:
     """The newest checkpoint (zip, replay buffer or None, steps). An off-policy run's
-    checkpoint counts only with its buffer (save_checkpoint writes it first)."""
+    checkpoint counts only with its buffer (save_checkpoint writes it first): an .npz,
+    or the .pkl SB3 pickled before 0.16.0."""
     folder = out / "checkpoints"
     found = []
     for p in folder.glob("rl_model_*_steps.zip"):
@@ -381,9 +381,10 @@ def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] =
         if m:
             found.append((int(m.group(1)), p))
     for steps, p in sorted(found, reverse=True):
-        buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
-        if buffer.is_file() or not off_policy:
-            return p, (buffer if buffer.is_file() else None), steps
+        found_buffers = [b for b in (folder / f"rl_model_replay_buffer_{steps}_steps.{ext}" for ext in ("npz", "pkl"))
+                         if b.is_file()]
+        if found_buffers or not off_policy:
+            return p, (found_buffers[0] if found_buffers else None), steps
         say(f"{out}: skipping {p.name}: its replay buffer is missing")
     return None
 
@@ -420,12 +421,18 @@ def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
 
 def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
                 progress_bar: bool = True, threads: int = 1, say: Callable[[str], None] = print,
-                on_eval: Callable[[dict[str, float]], None] | None = None, **config: Any) -> Path:
+                on_eval: Callable[[dict[str, float]], None] | None = None, trust_code: bool = False,
+                **config: Any) -> Path:
     """Train (or resume, or find finished) the run in `out`; returns its model.zip.
     `config`: `resolve_config`'s keywords (obs_mode, env_kwargs, n_timesteps, n_envs,
     seed, overrides, conf_file, eval_freq, eval_episodes, checkpoint_freq, max_wall_s).
-    `on_eval` is called with each held-out evaluation's row of eval.csv (sweeps report it)."""
+    `on_eval` is called with each held-out evaluation's row of eval.csv (sweeps report it).
+    A resumed checkpoint is read as `load_agent` reads a policy, running nothing from
+    it; `trust_code=True` lets SB3 unpickle it (and a replay buffer pickled before
+    0.16.0), for a run folder that is your own."""
     import torch
+
+    from .policy_files import PolicyFileError, checked_zip, load_replay_buffer
 
     out = Path(out)
     cfg = resolve_config(algo, env_id, **config)
@@ -476,11 +483,21 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
         wall_before = 0.0
         if latest is not None:
             path, buffer, steps = latest
-            model = cls.load(path, env=env, device="cpu", tensorboard_log=tb,
-                             custom_objects={k: kw[k] for k in ("action_noise",) if k in kw})
+            if buffer is not None and buffer.suffix == ".pkl" and not trust_code:
+                raise PolicyFileError(
+                    f"{out}: the replay buffer of its checkpoint ({buffer.name}) is SB3's pickle, as softfinger wrote it "
+                    "before 0.16.0, and unpickling it would run whatever it names: resume with --trust-code "
+                    "(train_agent(..., trust_code=True)) if this run is your own, or start another --out")
+            blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
+            custom = checked_zip(blob, algo, str(path), trust_code=trust_code)
+            custom.update({k: kw[k] for k in ("action_noise",) if k in kw})
+            model = cls.load(io.BytesIO(blob), env=env, device="cpu", tensorboard_log=tb, custom_objects=custom)
             model.set_random_seed(cfg["seed"] + steps)
             if buffer is not None:
-                model.load_replay_buffer(buffer)
+                if buffer.suffix == ".npz":
+                    load_replay_buffer(model.replay_buffer, buffer)
+                else:
+                    model.load_replay_buffer(buffer)
                 say(f"{out}: replay buffer of {model.replay_buffer.size() * model.n_envs} transitions restored")
             best = out / "best_model.zip"
             if best.is_file() and best.stat().st_mtime > path.stat().st_mtime:

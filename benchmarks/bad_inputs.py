@@ -99,6 +99,38 @@ def _load_plain(tmp: Path, key: str, value: Any) -> Any:
     return "loads"
 
 
+def _resume_sent_run(tmp: Path, buffer: str) -> Any:
+    """A train-agent run folder someone sent you, interrupted after its checkpoint,
+    whose replay buffer is `buffer`: "pickle" (a .pkl that opens a file as it is
+    unpickled, as SB3's load_replay_buffer would) or "object" (an .npz holding an object
+    array); resumed with `train_agent`."""
+    from agents.training import train_agent
+
+    out = tmp / f"run-{buffer}"
+    run = {"obs_mode": "state", "n_timesteps": 100, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 50,
+           "overrides": {"learning_starts": 20, "batch_size": 8, "buffer_size": 500, "policy_kwargs": "dict(net_arch=[8])"}}
+    if not out.exists():
+        train_agent(out, "sac", progress_bar=False, say=lambda s: None, **run)
+        for name in ("model.json", "model.zip"):  # as if stopped before it finished
+            (out / name).unlink()
+        folder = out / "checkpoints"
+        (npz,) = folder.glob("*.npz")
+        if buffer == "pickle":
+            npz.with_suffix(".pkl").write_bytes(pickle.dumps(_Opens(tmp / "ran")))
+            npz.unlink()
+        else:
+            z = dict(np.load(npz))
+            np.savez(npz, **{**z, "rewards": np.array([_Opens(tmp / "ran")] * len(z["rewards"]), dtype=object)})
+    marker = tmp / "ran"
+    marker.unlink(missing_ok=True)
+    try:
+        train_agent(out, "sac", progress_bar=False, say=lambda s: None, **run)
+    finally:
+        if marker.exists():
+            raise RuntimeError("the file's code ran")
+    return "resumes"
+
+
 def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
     from agents.features import PerceptionExtractor
     from perception.inference import BendingPerception
@@ -321,6 +353,10 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: _load_plain(tmp, "env", "this:Nothing-v0")),
         ("a policy .zip that names `numpy.f2py.__main__` (importing it runs f2py)",
          lambda: _load_sent(tmp, "observation_space", b"\x80\x02cnumpy.f2py.__main__\nmain\n.", "import")),
+        ("a sent train-agent run resumed, its replay buffer a pickle that opens a file (SB3's buffer format)",
+         lambda: _resume_sent_run(tmp, "pickle")),
+        ("a sent train-agent run resumed, its replay buffer .npz holding an object array",
+         lambda: _resume_sent_run(tmp, "object")),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),
         ("CLI: `softfinger eval-agent --agent closed-loop --damping -1`",

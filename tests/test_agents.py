@@ -102,7 +102,7 @@ def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
     assert (out / "best_model.zip").is_file() and load_agent(out / "best_model.zip").softfinger["algo"] == "sac"
     # Only the newest checkpoint is kept, with its replay buffer.
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
-        "rl_model_300_steps.zip", "rl_model_replay_buffer_300_steps.pkl"]
+        "rl_model_300_steps.zip", "rl_model_replay_buffer_300_steps.npz"]
     # The saved model is the one evaluated: reloaded, it measures the same on the same seeds.
     model = load_agent(out)
     again = summarize(run_episodes(model, "SoftFingerReach-v0", model.softfinger["env_kwargs"],
@@ -140,7 +140,7 @@ def test_an_interrupted_run_resumes_from_its_checkpoint_with_its_replay_buffer(t
         train_agent(out, "sac", progress_bar=False, say=said.append, on_eval=_Interrupt(150), **RUN)
     assert not (out / "model.json").exists()
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
-        "rl_model_100_steps.zip", "rl_model_replay_buffer_100_steps.pkl"]
+        "rl_model_100_steps.zip", "rl_model_replay_buffer_100_steps.npz"]
     # Stopped again in the final evaluation (the second of step 300), after the last checkpoint.
     said.clear()
     with pytest.raises(KeyboardInterrupt):
@@ -158,6 +158,79 @@ def test_an_interrupted_run_resumes_from_its_checkpoint_with_its_replay_buffer(t
     assert [float(line.split(",")[0]) for line in lines] == [150.0, 300.0]
     wall = [float(line.split(",")[1]) for line in lines]
     assert wall[1] > wall[0] > 0  # the training clock carries over the resumes
+
+
+def test_a_replay_buffer_is_kept_as_arrays_and_restored_row_for_row(tmp_path):
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from agents.policy_files import PolicyFileError, load_replay_buffer, save_replay_buffer
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="state")
+    rng = np.random.default_rng(0)
+
+    def buffer(size=8):
+        return DictReplayBuffer(size, env.observation_space, env.action_space, device="cpu")
+
+    for steps in (5, 11):  # part-filled, then wrapped round (full, position 3)
+        buf = buffer()
+        obs = {k: np.asarray(v)[None] for k, v in env.observation_space.sample().items()}
+        for _ in range(steps):
+            nxt = {k: v + rng.normal(size=v.shape).astype(v.dtype) for k, v in obs.items()}
+            buf.add(obs, nxt, rng.uniform(-1, 1, (1, 4)).astype(np.float32), rng.normal(size=1), np.array([False]),
+                    [{"TimeLimit.truncated": False}])
+            obs = nxt
+        path = save_replay_buffer(buf, tmp_path / f"b{steps}.npz")
+        again = buffer()
+        assert load_replay_buffer(again, path) == min(steps, 8)
+        assert (again.pos, again.full) == (buf.pos, buf.full) == (steps % 8, steps >= 8)
+        for part in ("observations", "next_observations"):
+            for k in buf.observations:
+                np.testing.assert_array_equal(getattr(again, part)[k], getattr(buf, part)[k])
+        for k in ("actions", "rewards", "dones", "timeouts"):
+            np.testing.assert_array_equal(getattr(again, k), getattr(buf, k))
+    # Nothing pickled is read, and a buffer of other spaces or size is refused by name.
+    z = dict(np.load(path))
+    np.savez(tmp_path / "obj.npz", **{**z, "actions": np.array([object()] * 8, dtype=object)})
+    with pytest.raises(PolicyFileError, match="obj.npz.*not a readable replay buffer"):
+        load_replay_buffer(buffer(), tmp_path / "obj.npz")
+    np.savez(tmp_path / "shape.npz", **{**z, "actions": z["actions"][:, :, :2]})
+    with pytest.raises(PolicyFileError, match="'actions' is float32 \\(8, 1, 2\\), expected float32 \\(8, 1, 4\\)"):
+        load_replay_buffer(buffer(), tmp_path / "shape.npz")
+    with pytest.raises(PolicyFileError, match="buffer of 8 rows, the resumed model's holds 16"):
+        load_replay_buffer(buffer(16), path)
+    np.savez(tmp_path / "nan.npz", **{**z, "rewards": np.full_like(z["rewards"], np.nan)})
+    with pytest.raises(PolicyFileError, match="'rewards' holds non-finite"):
+        load_replay_buffer(buffer(), tmp_path / "nan.npz")
+    (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:100])
+    with pytest.raises(PolicyFileError, match="cut.npz: not a readable"):
+        load_replay_buffer(buffer(), tmp_path / "cut.npz")
+
+
+@pytest.mark.slow
+def test_a_checkpoint_with_a_pickled_buffer_resumes_only_when_trusted(tmp_path):
+    """A run interrupted under 0.15.0 (SB3's pickled buffer beside its checkpoint) is
+    not unpickled unless its owner says so; then it resumes from it."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from agents.policy_files import PolicyFileError, load_replay_buffer
+
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(out, "sac", progress_bar=False, say=lambda s: None, on_eval=_Interrupt(150), **RUN)
+    folder = out / "checkpoints"
+    # What 0.15.0 left: the same transitions, pickled by SB3.
+    model = SAC.load(folder / "rl_model_100_steps.zip")  # this test's own file
+    model.replay_buffer = DictReplayBuffer(model.buffer_size, model.observation_space, model.action_space, device="cpu")
+    load_replay_buffer(model.replay_buffer, folder / "rl_model_replay_buffer_100_steps.npz")
+    model.save_replay_buffer(folder / "rl_model_replay_buffer_100_steps.pkl")
+    (folder / "rl_model_replay_buffer_100_steps.npz").unlink()
+    with pytest.raises(PolicyFileError, match="rl_model_replay_buffer_100_steps.pkl.*pickle.*--trust-code"):
+        train_agent(out, "sac", progress_bar=False, say=lambda s: None, **RUN)
+    said: list[str] = []
+    train_agent(out, "sac", progress_bar=False, say=said.append, trust_code=True, **RUN)
+    assert any("replay buffer of 100 transitions restored" in s for s in said), said
+    assert json.loads((out / "model.json").read_text())["timesteps"] == 300
 
 
 def test_a_wall_clock_budget_stops_training(tmp_path):

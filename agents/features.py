@@ -12,7 +12,11 @@ as `obs["markers"]`) and direction probabilities (4), optionally the CNN's share
 features too (`include_features`), concatenated with the other entries flattened
 (`target`, `pressure`). `freeze=True` keeps the CNN as trained (the policy learns on
 its outputs; the same information as `obs_mode="perception"`), `freeze=False`
-fine-tunes it with the policy's loss.
+fine-tunes it with the policy's loss. `mirror_average` reads each image and its three
+mirror images and averages the outputs mapped back, as the perceived observation does
+(`perception.inference.mirror_averaged`; None: as the model's metadata says, which is
+what `obs_mode="perception"` does by default: on for `loop-AP48k` and `loop-AP72k`),
+for four times the CNN's work.
 
 SB3 hands the extractor images transposed to channels-first and divided by 255,
 which is exactly the paper's method-A input (x / 255, RGB) and the boundary image's
@@ -35,7 +39,8 @@ class PerceptionExtractor(BaseFeaturesExtractor):
     the other observation entries, flattened]."""
 
     def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = "loop-A",
-                 freeze: bool = True, include_features: bool = False, max_kpa: float | None = None) -> None:
+                 freeze: bool = True, include_features: bool = False, max_kpa: float | None = None,
+                 mirror_average: bool | None = None) -> None:
         """`max_kpa`: the envs' maximum pressure (kPa), of which `obs["pressure"]` is a
         fraction (`env.unwrapped.max_kpa`). A model that reads the pressures (`loop-AP`,
         `loop-AP72k`) needs it: the observation space does not say it, and a wrong value
@@ -77,6 +82,9 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim=9 + 4 + hidden + other_dim)
         self.key, self.others = key, others
         self.freeze, self.include_features = bool(freeze), bool(include_features)
+        if mirror_average is not None and not isinstance(mirror_average, (bool, np.bool_)):
+            raise ValueError(f"mirror_average must be True, False or None (the model's own), got {mirror_average!r}")
+        self.mirror_average = model.mirror_average_default if mirror_average is None else bool(mirror_average)
         self.net = copy.deepcopy(model.net).train(not freeze)
         if freeze:
             self.net.requires_grad_(False)
@@ -91,13 +99,45 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         x = observations[self.key].float()
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze):
             p = None if self.pressure_gain is None else observations["pressure"].float() * self.pressure_gain
-            h = self.net.features(x, p)
-            logits, markers, _ = self.net.heads(h)
-        parts = [markers.flatten(1), torch.softmax(logits, dim=1)]
+            if self.mirror_average:
+                h, probs, markers = self._mirror_averaged(x, p)
+            else:
+                h = self.net.features(x, p)
+                logits, markers, _ = self.net.heads(h)
+                probs = torch.softmax(logits, dim=1)
+        parts = [markers.flatten(1), probs]
         if self.include_features:
             parts.append(h)
         parts += [observations[k].flatten(1).float() for k in self.others]
         return torch.cat(parts, dim=1)
+
+    def _mirror_averaged(self, x: torch.Tensor, p: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`perception.inference.mirror_averaged` in torch (differentiable, one CNN call
+        of 4N): the features of the image itself, and the direction probabilities and
+        markers (units of l) averaged over the four views mapped back."""
+        from perception.directions import MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN
+        from perception.inference import MIRRORS
+
+        n = x.shape[0]
+        views = [x if not (hf or vf) else torch.flip(x, [d for d, f in ((3, hf), (2, vf)) if f]) for hf, vf in MIRRORS]
+        perms = []
+        for hf, vf in MIRRORS:
+            perm = np.arange(4)
+            if hf:
+                perm = perm[MIRROR_LEFT_RIGHT[:4]]
+            if vf:
+                perm = perm[MIRROR_UP_DOWN[:4]]
+            perms.append(torch.as_tensor(perm))
+        pv = None if p is None else torch.cat([p[:, perm] for perm in perms])
+        h = self.net.features(torch.cat(views), pv)
+        logits, markers, _ = self.net.heads(h)
+        probs_all, markers_all = torch.softmax(logits, dim=1), markers.reshape(len(markers), 3, 3)
+        probs, points = [], []
+        for k, ((hf, vf), perm) in enumerate(zip(MIRRORS, perms)):
+            sign = torch.tensor([-1.0 if hf else 1.0, -1.0 if vf else 1.0, 1.0])
+            points.append(markers_all[k * n:(k + 1) * n] * sign)
+            probs.append(probs_all[k * n:(k + 1) * n][:, perm])
+        return h[:n], torch.stack(probs).mean(0), torch.stack(points).mean(0).reshape(markers.shape[0] // 4, -1)
 
 
 class MarkerErrorExtractor(BaseFeaturesExtractor):

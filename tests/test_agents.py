@@ -272,6 +272,35 @@ def test_the_perception_backbone_gives_the_policy_what_the_sensor_reads():
     env.close()
 
 
+def test_the_backbone_reads_the_default_model_mirror_averaged_as_the_perceived_observation_does():
+    from agents.features import PerceptionExtractor
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    obs, _ = env.reset(seed=5)
+    for _ in range(12):  # a bend up-right, off the mirror planes, so that each view differs
+        obs, *_ = env.step(np.array([0.6, -1.0, -1.0, 0.2], np.float32))
+    kpa = env.unwrapped.max_kpa
+    batch = {k: torch.as_tensor(np.asarray(v)[None]) for k, v in obs.items()}
+    batch["image"] = batch["image"].permute(0, 3, 1, 2).float() / 255.0  # what SB3 hands an extractor
+    space = gym.spaces.Dict({**env.observation_space.spaces, "image": gym.spaces.Box(0, 255, (3, 115, 224), np.uint8)})
+    read = {}
+    for mirror in (None, True, False):
+        ext = PerceptionExtractor(space, perception_model=DEFAULT_PERCEPTION_MODEL, max_kpa=kpa, mirror_average=mirror)
+        assert ext.mirror_average == (mirror is not False)  # the default model's own setting: on
+        with torch.no_grad():
+            read[mirror] = f = ext(batch).numpy()[0]
+        perceiver = Perceiver(DEFAULT_PERCEPTION_MODEL, mirror_average=mirror is not False)
+        perceiver.set_max_kpa(kpa, "test")
+        markers, probs, _, _ = perceiver(obs["image"][None], np.asarray(obs["pressure"])[None] * kpa)
+        np.testing.assert_allclose(f[:9], markers.reshape(-1) / 100.0, atol=2e-5)
+        np.testing.assert_allclose(f[9:13], probs[0], atol=2e-6)
+    assert np.abs(read[True][:9] - read[False][:9]).max() > 1e-4  # the views differ: averaging them is a change
+    with pytest.raises(ValueError, match="mirror_average must be True, False or None"):
+        PerceptionExtractor(space, perception_model=DEFAULT_PERCEPTION_MODEL, max_kpa=kpa, mirror_average="yes")
+    env.close()
+
+
 @pytest.mark.slow
 def test_the_ray_sweep_runs_two_trials_locally_and_skips_them_when_done(tmp_path):
     pytest.importorskip("ray")

@@ -29,7 +29,7 @@ from gymnasium import spaces
 
 from perception.labels import MARKER_SCALE_MM
 
-from .checks import positive
+from .checks import non_negative, positive
 
 
 class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -159,6 +159,13 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
       `target_mm` * a (mm, each marker coordinate), and the integral then drives the
       observed markers there. Where the perceived markers are biased, this is the
       correction the reward (the true marker error) asks for: aim off by the bias.
+    - `"gains"`: the action (2,) schedules the controller's own gains at each step:
+      gain * 2^a0 (half to twice `gain`, at most 1) on the integral and
+      damping * (1 + a1) (0 to twice `damping`) on the derivative, so a = 0 is the
+      controller as given. No fixed damping suits every finger (the benchmark: damping
+      1.25 stills a payload's swing but differentiates the CNN's frame-to-frame error on
+      the nominal finger and destabilises a 30 % softer one); a policy that reads the
+      finger's response can choose it. `info` gains `gain` and `damping`.
 
     The controller is what already works (the map is exact on the nominal finger, the
     integral removes a payload's or a softer finger's error, the damping stills a
@@ -174,21 +181,27 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     of it, which vector-env workers
     share (None: built in each process, about 10 s). `uncertainty_floor_mm`: the
     controller's per-marker weighting (`ClosedLoopController`; None: equal weights, the
-    controller of 0.8.0's residual runs)."""
+    controller of 0.8.0's residual runs). `action_cost` (reward per unit of mean squared
+    correction, default 0: the environment's reward unchanged): adds
+    `reward_residual = -action_cost * mean(a^2)` to the reward (and to `info`), so that a
+    correction must earn its place; without it SAC's first updates move the policy off
+    a = 0 before its critic has learnt what a correction is worth (measured in 0.8.0's
+    and 0.11.0's runs, README "Agents")."""
 
-    MODES = ("command", "target")
+    MODES = ("command", "target", "gains")
 
     def __init__(self, env: gym.Env, mode: str = "command", scale: float = 0.2, target_mm: float = 5.0,
                  damping: float = 1.25, gain: float = 0.4, table: Any = None,
-                 uncertainty_floor_mm: float | None = 0.25) -> None:
+                 uncertainty_floor_mm: float | None = 0.25, action_cost: float = 0.0) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, mode=mode, scale=scale, target_mm=target_mm, damping=damping,
                                                  gain=gain, table=_spec_table(table),
-                                                 uncertainty_floor_mm=uncertainty_floor_mm)
+                                                 uncertainty_floor_mm=uncertainty_floor_mm, action_cost=action_cost)
         gym.Wrapper.__init__(self, env)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {list(self.MODES)}, got {mode!r}")
         self.scale = positive("scale", scale, 2.0, "action units")
         self.target_mm = positive("target_mm", target_mm, 100.0, "mm")
+        self.action_cost = non_negative("action_cost", action_cost, "reward per unit of mean a^2")
         space = env.observation_space
         if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
             raise ValueError(f"ResidualControl needs a Dict observation with 'markers' and 'target', got {space!r}")
@@ -206,13 +219,14 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.observation_space = spaces.Dict({**space.spaces,
                                                   "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
         else:
-            self.action_space = spaces.Box(-1.0, 1.0, shape=(9,), dtype=np.float32)
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(9 if mode == "target" else 2,), dtype=np.float32)
+        self._gain, self._damping = self.controller.gain, self.controller.damping
         self._base = -np.ones(4)
         self._obs_in: dict[str, np.ndarray] | None = None  # the last observation; None until reset
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._obs_in = obs
-        if self.mode == "target":
+        if self.mode != "command":
             return obs
         self._base = np.asarray(self.controller.act(obs), np.float64)
         return {**obs, "base_action": self._base.astype(np.float32)}
@@ -233,10 +247,17 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.mode == "command":
             base = self._base
             command = np.clip(base + self.scale * a, -1.0, 1.0)
-        else:
+        elif self.mode == "target":
             target = np.asarray(self._obs_in["target"], np.float64) + a * self.target_mm / MARKER_SCALE_MM
             aim = {**self._obs_in, "target": target}
             base = command = np.asarray(self.controller.act(aim), np.float64)
+        else:
+            self.controller.gain = min(self._gain * 2.0 ** a[0], 1.0)
+            self.controller.damping = self._damping * (1.0 + a[1])
+            base = command = np.asarray(self.controller.act(self._obs_in), np.float64)
         obs, reward, terminated, truncated, info = self.env.step(command.astype(np.float32))
         info["base_action"] = base.copy()
-        return self._obs(obs), reward, terminated, truncated, info
+        if self.mode == "gains":
+            info["gain"], info["damping"] = self.controller.gain, self.controller.damping
+        info["reward_residual"] = -self.action_cost * float(np.mean(a ** 2))
+        return self._obs(obs), float(reward) + info["reward_residual"], terminated, truncated, info

@@ -195,3 +195,56 @@ def test_residual_control_on_the_target_moves_where_the_loop_settles(tmp_path):
 
     (rec,) = run_episodes(Zero(), "SoftFingerReach-v0", {"obs_mode": "state"}, seeds=[0], env_wrapper=spec)
     assert rec["marker_error_mm"] < 0.5  # the controller alone reaches a nominal target
+
+
+def test_residual_control_charges_its_correction_only_where_asked():
+    from agents.scripted import SteadyStateTable
+    from agents.wrappers import ResidualControl
+
+    table = SteadyStateTable.build(n=7)
+    free = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), mode="target", table=table)
+    charged = ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), mode="target", table=table,
+                              action_cost=0.3)
+    assert free.action_cost == 0.0 and charged._saved_kwargs["action_cost"] == 0.3
+    free.reset(seed=2)
+    charged.reset(seed=2)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        a = rng.uniform(-1.2, 1.2, 9).astype(np.float32)  # beyond the range: clipped, and charged as clipped
+        _, r_free, _, _, i_free = free.step(a)
+        _, r_charged, _, _, i_charged = charged.step(a)
+        cost = -0.3 * float(np.mean(np.clip(a.astype(np.float64), -1, 1) ** 2))
+        assert i_free["reward_residual"] == 0.0 and i_charged["reward_residual"] == pytest.approx(cost, rel=1e-12)
+        # The same command and motion: the rewards differ by the charge alone.
+        assert r_charged == pytest.approx(r_free + cost, abs=1e-12)
+        assert i_charged["marker_error_mm"] == i_free["marker_error_mm"]
+    for bad in (-0.1, float("nan"), "1"):
+        with pytest.raises(ValueError, match="action_cost"):
+            ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), table=table, action_cost=bad)
+
+
+@pytest.mark.parametrize("a, gain, damping", [((0.0, 0.0), 0.4, 1.25), ((1.0, -1.0), 0.8, 0.0), ((-1.0, 0.5), 0.2, 1.875)])
+def test_residual_control_on_the_gains_is_the_controller_with_those_gains(a, gain, damping):
+    from agents.scripted import ClosedLoopController, SteadyStateTable
+    from agents.wrappers import ResidualControl
+
+    table = SteadyStateTable.build(n=7)
+    kw = {"obs_mode": "state", "tip_payload_g": 20.0}  # a swinging finger, where the damping matters
+    env = ResidualControl(gym.make("SoftFingerReach-v0", **kw), mode="gains", table=table)
+    assert env.action_space.shape == (2,) and "base_action" not in env.observation_space.spaces
+    ref = gym.make("SoftFingerReach-v0", **kw)
+    ctrl = ClosedLoopController(table, gain=gain, damping=damping)
+    obs, _ = env.reset(seed=3)
+    ref_obs, _ = ref.reset(seed=3)
+    ctrl.reset(ref_obs)
+    for _ in range(40):
+        obs, _, _, _, info = env.step(np.array(a, np.float32))
+        ref_obs, *_ = ref.step(ctrl.act(ref_obs))
+        np.testing.assert_allclose(obs["markers"], ref_obs["markers"], atol=1e-9)
+    assert (info["gain"], info["damping"]) == pytest.approx((gain, damping))
+    # The gain stays within the controller's (0, 1]: twice 0.7 is 1.
+    fast = ResidualControl(gym.make("SoftFingerReach-v0", **kw), mode="gains", table=table, gain=0.7)
+    fast.reset(seed=0)
+    assert fast.step(np.array([1.0, 0.0], np.float32))[4]["gain"] == 1.0
+    with pytest.raises(ValueError, match="2 finite"):
+        env.step(np.zeros(9, np.float32))

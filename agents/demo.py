@@ -320,6 +320,7 @@ class _VideoWriter:
 
         self.path = path
         self.tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.mp4")
+        self.tmp.unlink(missing_ok=True)  # a link left under this name would have ffmpeg write through it
         self._w = imageio.get_writer(self.tmp, fps=fps, codec="libx264", quality=7, pixelformat="yuv420p",
                                      macro_block_size=16, ffmpeg_log_level="error")
         self.frames = 0

@@ -318,3 +318,36 @@ def test_preprocessing_in_threads_gives_each_image_in_its_place(small_dataset, m
     one_by_one = np.stack([method.compact(ds.load_image(i)) for i in range(len(ds))])
     for workers in (1, 3):
         np.testing.assert_array_equal(preprocess_all(ds, method, workers=workers), one_by_one)
+
+
+def test_an_atomic_write_never_follows_a_link_planted_under_a_temporary_name(tmp_path):
+    """A folder someone sent you may hold `.<name>.tmp` as a link to a file elsewhere:
+    the write replaces the target's name in the folder and leaves the linked file alone,
+    and a write that fails leaves neither a temporary file nor a changed target."""
+    import os
+
+    from perception.files import atomic_file, atomic_write_bytes
+
+    elsewhere = tmp_path / "elsewhere.txt"
+    elsewhere.write_text("keep me")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".run.json.tmp").symlink_to(elsewhere)  # the name the writer used up to 0.15.0
+    atomic_write_bytes(run / "run.json", b"{}")
+    assert elsewhere.read_text() == "keep me" and (run / "run.json").read_bytes() == b"{}"
+    assert not (run / "run.json").is_symlink()
+    assert (os.stat(run / "run.json").st_mode & 0o777) == 0o666 & ~_umask()
+    with pytest.raises(RuntimeError):
+        with atomic_file(run / "run.json") as f:
+            f.write(b"half")
+            raise RuntimeError("interrupted")
+    assert (run / "run.json").read_bytes() == b"{}"
+    assert sorted(p.name for p in run.iterdir()) == [".run.json.tmp", "run.json"]  # only the planted link
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

@@ -274,7 +274,7 @@ def _sweep(args: argparse.Namespace) -> int:
     grid = _key_values(args.grid, "--grid")
     results = sweep(args.out, args.algo, args.env, grid=grid, seeds=args.seeds,  # type: ignore[arg-type]
                     base={k: v for k, v in base.items() if v is not None}, max_concurrent=args.max_concurrent,
-                    address=args.address)
+                    address=args.address, trust_code=args.trust_code)
     png = plot_sweep(results, Path(args.out) / "success_vs_time.png", f"{args.algo.upper()} on {args.env}")
     for r in results:
         f = r["final_eval"]
@@ -568,6 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--max-concurrent", type=int, default=None, help="default: one trial per core")
     p.add_argument("--address", default=None, help="a Ray cluster (default: start one on this machine)")
+    p.add_argument("--trust-code", action="store_true",
+                   help="resume trials as train-agent --trust-code does (a sweep of your own from before 0.16.0)")
     p.set_defaults(func=_sweep)
 
     from agents.evaluation import CONDITIONS

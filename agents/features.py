@@ -34,11 +34,15 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 
+# The backbone's model unless told: loop-A reads the frame alone (no pressures to pass).
+DEFAULT_BACKBONE = "loop-A"
+
+
 class PerceptionExtractor(BaseFeaturesExtractor):
     """Features = [CNN markers (9), CNN direction probabilities (4), (CNN features),
     the other observation entries, flattened]."""
 
-    def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = "loop-A",
+    def __init__(self, observation_space: gym.spaces.Dict, perception_model: str | os.PathLike[str] = DEFAULT_BACKBONE,
                  freeze: bool = True, include_features: bool = False, max_kpa: float | None = None,
                  mirror_average: bool | None = None) -> None:
         """`max_kpa`: the envs' maximum pressure (kPa), of which `obs["pressure"]` is a
@@ -127,14 +131,14 @@ class PerceptionExtractor(BaseFeaturesExtractor):
                 perm = perm[MIRROR_LEFT_RIGHT[:4]]
             if vf:
                 perm = perm[MIRROR_UP_DOWN[:4]]
-            perms.append(torch.as_tensor(perm))
+            perms.append(torch.as_tensor(perm, device=x.device))
         pv = None if p is None else torch.cat([p[:, perm] for perm in perms])
         h = self.net.features(torch.cat(views), pv)
         logits, markers, _ = self.net.heads(h)
         probs_all, markers_all = torch.softmax(logits, dim=1), markers.reshape(len(markers), 3, 3)
         probs, points = [], []
         for k, ((hf, vf), perm) in enumerate(zip(MIRRORS, perms)):
-            sign = torch.tensor([-1.0 if hf else 1.0, -1.0 if vf else 1.0, 1.0])
+            sign = torch.tensor([-1.0 if hf else 1.0, -1.0 if vf else 1.0, 1.0], device=x.device, dtype=markers.dtype)
             points.append(markers_all[k * n:(k + 1) * n] * sign)
             probs.append(probs_all[k * n:(k + 1) * n][:, perm])
         return h[:n], torch.stack(probs).mean(0), torch.stack(points).mean(0).reshape(markers.shape[0] // 4, -1)

@@ -655,7 +655,8 @@ def saved_attributes(path: Any, algo: str, trust_code: bool = False) -> dict[str
     return checked_zip(p.read_bytes(), algo, str(p), trust_code=trust_code)
 
 
-__all__ = ["Call", "PolicyFileError", "Ref", "checked_zip", "parse", "rewrite_model_file", "saved_attributes"]
+__all__ = ["Call", "PolicyFileError", "Ref", "check_buffer_kind", "checked_zip", "load_replay_buffer", "parse",
+           "rewrite_model_file", "save_replay_buffer", "saved_attributes"]
 
 
 # ---------------------------------------------------------------------- replay buffers
@@ -683,59 +684,111 @@ def _buffer_arrays(buffer: Any) -> dict[str, Any]:
     return arrays
 
 
+_BUFFER_KINDS = ("ReplayBuffer", "DictReplayBuffer")
+_BUFFER_META = {"pos": "i", "full": "b", "buffer_size": "i", "kind": "U", "optimize_memory_usage": "b"}
+
+
+def check_buffer_kind(buffer: Any, where: str) -> None:
+    """Refuse a replay buffer `save_replay_buffer` cannot keep (HER's, a custom class),
+    before training time is spent on a run that could not be checkpointed."""
+    kind = type(buffer).__name__
+    if kind not in _BUFFER_KINDS:
+        raise ValueError(f"{where}: checkpoints keep SB3's {' and '.join(_BUFFER_KINDS)} as arrays, not a {kind} "
+                         "(replay_buffer_class)")
+
+
+def _rows(name: str, pos: int, full: bool, size: int, optimize: bool) -> int:
+    """Filled rows of buffer entry `name`: all when full, else up to `pos`, and one more
+    for `observations` where `optimize_memory_usage` keeps the last transition's next
+    observation there (SB3's ReplayBuffer.add writes it to row pos + 1)."""
+    if full:
+        return size
+    return min(pos + 1, size) if optimize and name == "observations" else pos
+
+
 def save_replay_buffer(buffer: Any, path: Any) -> Any:
     """An SB3 replay buffer's filled rows and position, atomically, as an .npz of
-    arrays (nothing pickled); `load_replay_buffer` restores them."""
+    arrays (nothing pickled), written straight to its temporary file;
+    `load_replay_buffer` restores them."""
     import numpy as np
 
-    from perception.files import atomic_write_bytes
+    from perception.files import atomic_file
 
-    kind = type(buffer).__name__
-    if kind not in ("ReplayBuffer", "DictReplayBuffer"):
-        raise ValueError(f"save_replay_buffer keeps SB3's ReplayBuffer and DictReplayBuffer, got a {kind}")
-    n = buffer.buffer_size if buffer.full else buffer.pos
-    rows = {name: a[:n] for name, a in _buffer_arrays(buffer).items()}
-    out = io.BytesIO()
-    np.savez(out, **rows, pos=np.int64(buffer.pos), full=np.bool_(buffer.full),
-             buffer_size=np.int64(buffer.buffer_size), kind=np.str_(kind))
-    return atomic_write_bytes(path, out.getvalue())
+    check_buffer_kind(buffer, str(path))
+    optimize = bool(getattr(buffer, "optimize_memory_usage", False))
+    rows = {name: a[:_rows(name, buffer.pos, buffer.full, buffer.buffer_size, optimize)]
+            for name, a in _buffer_arrays(buffer).items()}
+    with atomic_file(path) as f:
+        np.savez(f, **rows, pos=np.int64(buffer.pos), full=np.bool_(buffer.full),
+                 buffer_size=np.int64(buffer.buffer_size), kind=np.str_(type(buffer).__name__),
+                 optimize_memory_usage=np.bool_(optimize))
+    return path
 
 
 def load_replay_buffer(buffer: Any, path: Any) -> int:
     """Fill the fresh SB3 replay `buffer` (built by the resumed model from its own
-    spaces) with what `save_replay_buffer` kept at `path`; returns the rows restored.
-    Every array must be the buffer's own entry, dtype and row shape: anything else is a
-    PolicyFileError naming the file and the entry."""
+    spaces) with what `save_replay_buffer` kept at `path`; returns the transitions
+    restored. Every member must be the buffer's own entry, dtype and row shape, sized
+    as no more than the buffer holds (checked on the zip's directory and each array's
+    header, before any array is read): anything else is a PolicyFileError naming the
+    file and the entry."""
     import numpy as np
 
     def refuse(msg: str) -> PolicyFileError:
         return PolicyFileError(f"{path}: {msg}")
 
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            saved = {k: z[k] for k in z.files}
-    except Exception as exc:
-        raise refuse(f"not a readable replay buffer ({exc.__class__.__name__}: {exc})") from exc
     want = _buffer_arrays(buffer)
-    meta = {"pos", "full", "buffer_size", "kind"}
-    if set(saved) != set(want) | meta:
-        raise refuse(f"holds {sorted(set(saved) - meta)}, the resumed model's buffer {sorted(want)}")
-    if str(saved["kind"]) != type(buffer).__name__:
-        raise refuse(f"is a {saved['kind']}, the resumed model's buffer a {type(buffer).__name__}")
-    full, pos, size = bool(saved["full"]), int(saved["pos"]), int(saved["buffer_size"])
-    if size != buffer.buffer_size:
-        raise refuse(f"was a buffer of {size} rows, the resumed model's holds {buffer.buffer_size} "
-                     "(buffer_size and n_envs must be the run's own)")
-    n = size if full else pos
-    if not 0 <= pos < size + (0 if full else 1):
-        raise refuse(f"position {pos} is outside its {size} rows")
-    for name, target in want.items():
-        a = saved[name]
-        if a.dtype != target.dtype or a.shape != (n, *target.shape[1:]):
-            raise refuse(f"{name!r} is {a.dtype} {a.shape}, expected {target.dtype} {(n, *target.shape[1:])}")
-        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            raise refuse(f"{name!r} holds non-finite values")
-    for name, target in want.items():
-        target[:n] = saved[name]
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = {n[:-4] if n.endswith(".npy") else n: z.getinfo(n) for n in z.namelist()}
+            missing = sorted((set(want) | set(_BUFFER_META)) - set(members))
+            extra = sorted(set(members) - set(want) - set(_BUFFER_META))
+            if missing or extra:
+                raise refuse(f"is not this model's replay buffer: missing {missing}, unexpected {extra}")
+            for name, info in members.items():
+                limit = (want[name].nbytes if name in want else 64) + 4096  # the .npy header's few hundred bytes
+                if info.file_size > limit:
+                    raise refuse(f"{name!r} takes {info.file_size} bytes, more than the {limit} this buffer holds")
+            meta = {}
+            for name, kind in _BUFFER_META.items():
+                with z.open(members[name]) as f:
+                    value = np.lib.format.read_array(f, allow_pickle=False)
+                if value.shape != () or value.dtype.kind != kind:
+                    raise refuse(f"{name!r} must be a single {dict(i='integer', b='bool', U='string')[kind]}, "
+                                 f"got {value.dtype} {value.shape}")
+                meta[name] = value.item()
+            if meta["kind"] != type(buffer).__name__:
+                raise refuse(f"is a {meta['kind']}, the resumed model's buffer a {type(buffer).__name__}")
+            size, pos, full = int(meta["buffer_size"]), int(meta["pos"]), bool(meta["full"])
+            optimize = bool(meta["optimize_memory_usage"])
+            if size != buffer.buffer_size or optimize != bool(getattr(buffer, "optimize_memory_usage", False)):
+                raise refuse(f"was a buffer of {size} rows (optimize_memory_usage={optimize}), the resumed model's "
+                             f"holds {buffer.buffer_size} ({getattr(buffer, 'optimize_memory_usage', False)}): "
+                             "buffer_size, n_envs and optimize_memory_usage must be the run's own")
+            if not 0 <= pos < size:
+                raise refuse(f"position {pos} is outside its {size} rows")
+            saved = {}
+            for name, target in want.items():
+                with z.open(members[name]) as f:
+                    version = np.lib.format.read_magic(f)
+                    header = {(1, 0): np.lib.format.read_array_header_1_0,
+                              (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if header is None:
+                        raise refuse(f"{name!r} is an .npy of version {version}, not the 1.0 or 2.0 numpy writes")
+                    shape, _, dtype = header(f)
+                    rows = _rows(name, pos, full, size, optimize)
+                    if dtype != target.dtype or shape != (rows, *target.shape[1:]):
+                        raise refuse(f"{name!r} is {dtype} {shape}, expected {target.dtype} {(rows, *target.shape[1:])}")
+                with z.open(members[name]) as f:
+                    a = np.lib.format.read_array(f, allow_pickle=False)
+                if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+                    raise refuse(f"{name!r} holds non-finite values")
+                saved[name] = a
+    except PolicyFileError:
+        raise
+    except Exception as exc:  # not a zip, a damaged member, an object array (allow_pickle=False)
+        raise refuse(f"not a readable replay buffer ({exc.__class__.__name__}: {exc})") from exc
+    for name, a in saved.items():
+        want[name][:len(a)] = a
     buffer.pos, buffer.full = pos, full
-    return n * buffer.n_envs
+    return (size if full else pos) * buffer.n_envs

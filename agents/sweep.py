@@ -190,7 +190,8 @@ def _run_trial(config: dict[str, Any], report: Callable[[dict[str, float]], None
     from .training import train_agent
 
     train_agent(config["out"], config["algo"], config["env_id"], progress_bar=False, threads=1,
-                say=lambda s: print(f"[{config['name']}] {s}", flush=True), on_eval=report, **config["kwargs"])
+                say=lambda s: print(f"[{config['name']}] {s}", flush=True), on_eval=report,
+                trust_code=bool(config.get("trust_code", False)), **config["kwargs"])
     rows = _read_eval_csv(Path(config["out"]) / "eval.csv")
     if rows:
         report({**rows[-1], "done": 1.0})
@@ -198,15 +199,17 @@ def _run_trial(config: dict[str, Any], report: Callable[[dict[str, float]], None
 
 def sweep(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "SoftFingerReach-v0", *,
           grid: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]], seeds: Sequence[int] = (0,), base: Mapping[str, Any] | None = None,
-          max_concurrent: int | None = None, address: str | None = None) -> list[dict[str, Any]]:
+          max_concurrent: int | None = None, address: str | None = None, trust_code: bool = False) -> list[dict[str, Any]]:
     """Run every trial (skipping finished ones, resuming interrupted ones); returns per
     trial its name, grid point, seed, eval rows and final evaluation, also written to
-    `<out>/sweep.json`."""
+    `<out>/sweep.json`. `trust_code`: resume trials as `train_agent(..., trust_code=True)`
+    does (a sweep of your own interrupted under 0.15.0, whose buffers SB3 pickled)."""
     if not _ray_available():  # the optional extra
         raise RuntimeError("sweeps need Ray Tune: pip install 'softfinger[cluster]'")
     root = Path(out).resolve()
     todo = trials(grid, seeds, base, algo, env_id)
-    configs = [{"out": str(root / "runs" / t["name"]), "algo": algo, "env_id": env_id, **t} for t in todo]
+    configs = [{"out": str(root / "runs" / t["name"]), "algo": algo, "env_id": env_id, "trust_code": bool(trust_code), **t}
+               for t in todo]
     for c in configs:  # a finished trial counts only if it is this sweep's trial
         run_json = Path(c["out"]) / "run.json"
         if run_json.is_file():

@@ -228,8 +228,16 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
 def _read_eval_csv(path: Path) -> list[dict[str, float]]:
     if not path.is_file():
         return []
-    with path.open() as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    try:
+        with path.open() as f:
+            rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        for r in rows:
+            if set(r) != set(EVAL_CSV_FIELDS) or not all(np.isfinite(r[k]) for k in ("timesteps", "wall_s")):
+                raise ValueError(f"a row {r}")
+    except (ValueError, TypeError, OSError) as exc:
+        raise ValueError(f"{path} must be train-agent's evaluation log, the columns {list(EVAL_CSV_FIELDS)} "
+                         f"with finite steps and seconds ({exc.__class__.__name__}: {exc})") from exc
+    return rows
 
 
 def _write_eval_csv(path: Path, rows: list[dict[str, float]]) -> None:
@@ -383,8 +391,10 @@ def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] =
     for steps, p in sorted(found, reverse=True):
         found_buffers = [b for b in (folder / f"rl_model_replay_buffer_{steps}_steps.{ext}" for ext in ("npz", "pkl"))
                          if b.is_file()]
-        if found_buffers or not off_policy:
-            return p, (found_buffers[0] if found_buffers else None), steps
+        if not off_policy:  # an on-policy algorithm keeps no buffer: a file named like one is not read
+            return p, None, steps
+        if found_buffers:
+            return p, found_buffers[0], steps
         say(f"{out}: skipping {p.name}: its replay buffer is missing")
     return None
 
@@ -403,7 +413,9 @@ def _perception_extractor_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dic
 def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
     """A `PerceptionExtractor` reads obs["pressure"] as a fraction of the training envs'
     maximum pressure: give it theirs, or refuse a `max_kpa` the hyperparameters set
-    that differs from it (the extractor would scale every pressure wrongly)."""
+    that differs from it (the extractor would scale every pressure wrongly). Its
+    `mirror_average` is resolved too (None: the model's own), so the saved policy
+    records how it read its images."""
     policy_kwargs = kw.get("policy_kwargs") or {}
     extractor_kwargs = _perception_extractor_kwargs(policy_kwargs)
     if extractor_kwargs is None:
@@ -416,6 +428,13 @@ def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
         raise ValueError(f"features_extractor_kwargs max_kpa is {given!r} kPa, but the training envs' maximum "
                          f"pressure is {envs_kpa:g} kPa: remove it (train-agent passes the envs' own) or make them agree")
     extractor_kwargs["max_kpa"] = envs_kpa
+    if extractor_kwargs.get("mirror_average") is None:  # recorded, so that the saved policy reads as it trained
+        from perception.inference import BendingPerception
+
+        from .features import DEFAULT_BACKBONE
+
+        model = extractor_kwargs.get("perception_model", DEFAULT_BACKBONE)
+        extractor_kwargs["mirror_average"] = BendingPerception.load(model).mirror_average_default
     kw["policy_kwargs"] = {**policy_kwargs, "features_extractor_kwargs": extractor_kwargs}
 
 
@@ -432,7 +451,7 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     0.16.0), for a run folder that is your own."""
     import torch
 
-    from .policy_files import PolicyFileError, checked_zip, load_replay_buffer
+    from .policy_files import PolicyFileError, check_buffer_kind, checked_zip, load_replay_buffer
 
     out = Path(out)
     cfg = resolve_config(algo, env_id, **config)
@@ -490,6 +509,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
                     "(train_agent(..., trust_code=True)) if this run is your own, or start another --out")
             blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
             custom = checked_zip(blob, algo, str(path), trust_code=trust_code)
+            saved_kw = custom.get("policy_kwargs") if not trust_code else _saved_policy_kwargs(blob, algo, path)
+            custom.update(_legacy_policy_kwargs(saved_kw) or {})
             custom.update({k: kw[k] for k in ("action_noise",) if k in kw})
             model = cls.load(io.BytesIO(blob), env=env, device="cpu", tensorboard_log=tb, custom_objects=custom)
             model.set_random_seed(cfg["seed"] + steps)
@@ -503,8 +524,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
             if best.is_file() and best.stat().st_mtime > path.stat().st_mtime:
                 best.unlink()  # from an evaluation after the checkpoint, which is redone
             if (out / "progress.json").is_file():
-                progress = json.loads((out / "progress.json").read_text())
-                wall_before = float(progress["wall_s"]) * steps / max(int(progress["timesteps"]), 1)
+                wall_s, done = _read_progress(out / "progress.json")
+                wall_before = wall_s * steps / max(done, 1)
             # Evaluations after the checkpoint are redone by the resumed run.
             rows = [r for r in _read_eval_csv(out / "eval.csv") if r["timesteps"] <= steps]
             _write_eval_csv(out / "eval.csv", rows) if rows else (out / "eval.csv").unlink(missing_ok=True)
@@ -512,6 +533,8 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
             say(f"{out}: resuming from {path.name} ({steps} of {cfg['n_timesteps']} steps)")
         else:
             model = cls(policy, env, seed=cfg["seed"], device="cpu", tensorboard_log=tb, verbose=0, **kw)
+        if getattr(model, "replay_buffer", None) is not None:
+            check_buffer_kind(model.replay_buffer, str(out))
         atomic_write_json(run_json, cfg)  # the run exists once its model does
         callbacks = _callbacks(cfg, out, wall_before, say, on_eval)
         remaining = cfg["n_timesteps"] - steps
@@ -534,6 +557,35 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
         if callbacks:
             callbacks[1].close()
     return out / "model.zip"
+
+
+def _read_progress(path: Path) -> tuple[float, int]:
+    """(training wall-clock seconds, steps) from a run's progress.json, or a ValueError
+    naming the file: a resumed run's clock continues from it."""
+    try:
+        progress = json.loads(path.read_text())
+        wall_s, steps = progress["wall_s"], progress["timesteps"]
+        if isinstance(wall_s, bool) or isinstance(steps, bool) or not isinstance(steps, int):
+            raise TypeError
+        wall_s = float(wall_s)
+    except (ValueError, TypeError, KeyError, OSError) as exc:
+        raise ValueError(f"{path} must hold {{'wall_s': seconds, 'timesteps': steps}} as train-agent writes it "
+                         f"({exc.__class__.__name__}: {exc})") from exc
+    if not (np.isfinite(wall_s) and wall_s >= 0 and steps >= 0):
+        raise ValueError(f"{path}: wall_s must be finite seconds >= 0 and timesteps >= 0, got {wall_s!r} and {steps!r}")
+    return wall_s, steps
+
+
+def _saved_policy_kwargs(blob: bytes, algo: str, path: Path) -> Any:
+    """A model file's saved policy keywords read without running anything, for the
+    legacy-extractor check where SB3 itself unpickles the file (trust_code); None if
+    they cannot be read that way."""
+    from .policy_files import PolicyFileError, checked_zip
+
+    try:
+        return checked_zip(blob, algo, str(path)).get("policy_kwargs")
+    except PolicyFileError:
+        return None
 
 
 def _wall_at(steps: int, rows: list[dict[str, float]], fallback: float) -> float:
@@ -633,21 +685,16 @@ def load_agent(name_or_path: str | os.PathLike[str], trust_code: bool = False) -
     attributes are parsed, not run, and remade from the shapes SB3 writes; a file with
     anything else is refused); `trust_code=True` lets SB3 unpickle it as it normally does,
     for a file you trust that holds code (a lambda schedule)."""
-    from .policy_files import PolicyFileError, checked_zip
-
     from .evaluation import check_wrapper_spec
+    from .policy_files import checked_zip
 
     path, meta = resolve_agent(name_or_path)
     if not trust_code:
         check_wrapper_spec(meta.get("env_wrapper"), str(path))
     blob = path.read_bytes()  # read once: SB3 loads the very bytes that were checked
     custom = checked_zip(blob, str(meta["algo"]), str(path), trust_code=trust_code)
-    saved_kw = custom.get("policy_kwargs")
-    if trust_code:  # SB3 reads the file itself: read the keywords the safe way for the legacy check alone
-        try:
-            saved_kw = checked_zip(blob, str(meta["algo"]), str(path)).get("policy_kwargs")
-        except PolicyFileError:
-            pass
+    # Where SB3 reads the file itself (trust_code), the keywords are read the safe way for the legacy check alone.
+    saved_kw = custom.get("policy_kwargs") if not trust_code else _saved_policy_kwargs(blob, str(meta["algo"]), path)
     custom.update(_legacy_policy_kwargs(saved_kw) or {})
     model = _algo_class(meta["algo"]).load(io.BytesIO(blob), device="cpu", custom_objects=custom)
     model.softfinger = meta
@@ -660,14 +707,20 @@ LEGACY_EXTRACTOR_MAX_KPA = 100.0
 
 
 def _legacy_policy_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    """SB3 `custom_objects` for a policy saved before PerceptionExtractor required
-    `max_kpa` (0.14.0), from its saved policy keywords: its saved extractor keywords plus
-    the scale it then assumed; None for every other policy (and for keywords not read)."""
+    """SB3 `custom_objects` for a policy whose `PerceptionExtractor` was saved before it
+    took a keyword it now has, from its saved policy keywords: without `max_kpa` (before
+    0.14.0) the scale it then assumed, without `mirror_average` (before 0.16.0) False,
+    since it read each image once (today's None would switch a `loop-AP48k` or
+    `loop-AP72k` backbone to mirror averaging it was never trained on); None for every
+    other policy (and for keywords not read)."""
     if not isinstance(policy_kwargs, Mapping):
         return None
     policy_kwargs = dict(policy_kwargs)
     extractor = _perception_extractor_kwargs(policy_kwargs)
-    if extractor is None or extractor.get("max_kpa") is not None:
+    if extractor is None or ("max_kpa" in extractor and extractor["max_kpa"] is not None
+                             and "mirror_average" in extractor):
         return None
-    extractor["max_kpa"] = LEGACY_EXTRACTOR_MAX_KPA
+    if extractor.get("max_kpa") is None:
+        extractor["max_kpa"] = LEGACY_EXTRACTOR_MAX_KPA
+    extractor.setdefault("mirror_average", False)
     return {"policy_kwargs": {**policy_kwargs, "features_extractor_kwargs": extractor}}

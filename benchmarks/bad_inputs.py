@@ -103,7 +103,9 @@ def _resume_sent_run(tmp: Path, buffer: str) -> Any:
     """A train-agent run folder someone sent you, interrupted after its checkpoint,
     whose replay buffer is `buffer`: "pickle" (a .pkl that opens a file as it is
     unpickled, as SB3's load_replay_buffer would) or "object" (an .npz holding an object
-    array); resumed with `train_agent`."""
+    array), or whose checkpoint's observation space opens a file ("checkpoint"), or
+    which holds `.run.json.tmp` linked to a file elsewhere ("link"); resumed with
+    `train_agent`."""
     from agents.training import train_agent
 
     out = tmp / f"run-{buffer}"
@@ -118,6 +120,15 @@ def _resume_sent_run(tmp: Path, buffer: str) -> Any:
         if buffer == "pickle":
             npz.with_suffix(".pkl").write_bytes(pickle.dumps(_Opens(tmp / "ran")))
             npz.unlink()
+        elif buffer == "checkpoint":
+            from agents.policy_files import rewrite_model_file
+
+            (ckpt,) = folder.glob("rl_model_*_steps.zip")
+            shutil.copy(ckpt, tmp / "ckpt.zip")
+            rewrite_model_file(tmp / "ckpt.zip", ckpt, pickled={"observation_space": pickle.dumps(_Opens(tmp / "ran"))})
+        elif buffer == "link":
+            (tmp / "elsewhere.txt").write_text("keep me")
+            (out / ".run.json.tmp").symlink_to(tmp / "elsewhere.txt")
         else:
             z = dict(np.load(npz))
             np.savez(npz, **{**z, "rewards": np.array([_Opens(tmp / "ran")] * len(z["rewards"]), dtype=object)})
@@ -128,6 +139,8 @@ def _resume_sent_run(tmp: Path, buffer: str) -> Any:
     finally:
         if marker.exists():
             raise RuntimeError("the file's code ran")
+    if buffer == "link":
+        return f"resumes; the linked file {'unchanged' if (tmp / 'elsewhere.txt').read_text() == 'keep me' else 'OVERWRITTEN'}"
     return "resumes"
 
 
@@ -357,6 +370,10 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: _resume_sent_run(tmp, "pickle")),
         ("a sent train-agent run resumed, its replay buffer .npz holding an object array",
          lambda: _resume_sent_run(tmp, "object")),
+        ("a sent train-agent run resumed, its checkpoint's saved observation space opens a file",
+         lambda: _resume_sent_run(tmp, "checkpoint")),
+        ("a sent train-agent run resumed, its `.run.json.tmp` a link to a file elsewhere",
+         lambda: _resume_sent_run(tmp, "link")),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),
         ("CLI: `softfinger eval-agent --agent closed-loop --damping -1`",

@@ -118,6 +118,16 @@ def test_a_run_saves_evaluates_resumes_and_says_when_it_is_finished(tmp_path):
         train_agent(out, "sac", progress_bar=False, say=said.append, **{**RUN, "n_timesteps": 400})
 
 
+class _Opens:
+    """A pickle that creates a file as it is read: a stand-in for any call."""
+
+    def __init__(self, path) -> None:
+        self.path = str(path)
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
 class _Interrupt:
     """on_eval that stops the process (as Ctrl-C would) at the `nth` evaluation of step `at`."""
 
@@ -191,12 +201,12 @@ def test_a_replay_buffer_is_kept_as_arrays_and_restored_row_for_row(tmp_path):
     # Nothing pickled is read, and a buffer of other spaces or size is refused by name.
     z = dict(np.load(path))
     np.savez(tmp_path / "obj.npz", **{**z, "actions": np.array([object()] * 8, dtype=object)})
-    with pytest.raises(PolicyFileError, match="obj.npz.*not a readable replay buffer"):
+    with pytest.raises(PolicyFileError, match="obj.npz: 'actions' is object"):  # refused on its header, never read
         load_replay_buffer(buffer(), tmp_path / "obj.npz")
     np.savez(tmp_path / "shape.npz", **{**z, "actions": z["actions"][:, :, :2]})
     with pytest.raises(PolicyFileError, match="'actions' is float32 \\(8, 1, 2\\), expected float32 \\(8, 1, 4\\)"):
         load_replay_buffer(buffer(), tmp_path / "shape.npz")
-    with pytest.raises(PolicyFileError, match="buffer of 8 rows, the resumed model's holds 16"):
+    with pytest.raises(PolicyFileError, match="buffer of 8 rows \\(optimize_memory_usage=False\\), the resumed model's holds 16"):
         load_replay_buffer(buffer(16), path)
     np.savez(tmp_path / "nan.npz", **{**z, "rewards": np.full_like(z["rewards"], np.nan)})
     with pytest.raises(PolicyFileError, match="'rewards' holds non-finite"):
@@ -204,6 +214,50 @@ def test_a_replay_buffer_is_kept_as_arrays_and_restored_row_for_row(tmp_path):
     (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:100])
     with pytest.raises(PolicyFileError, match="cut.npz: not a readable"):
         load_replay_buffer(buffer(), tmp_path / "cut.npz")
+    # Members are checked on the zip's directory and their headers before any is read.
+    np.savez(tmp_path / "names.npz", **{k: v for k, v in z.items() if k != "dones"}, junk=np.zeros(3))
+    with pytest.raises(PolicyFileError, match="missing \\['dones'\\], unexpected \\['junk'\\]"):
+        load_replay_buffer(buffer(), tmp_path / "names.npz")
+    np.savez(tmp_path / "big.npz", **{**z, "actions": np.zeros((1000, 1, 4), np.float32)})
+    with pytest.raises(PolicyFileError, match="'actions' takes 16128 bytes, more than the 4224"):
+        load_replay_buffer(buffer(), tmp_path / "big.npz")
+    full_at_end = {**z, "full": np.bool_(False), "pos": np.int64(8)}
+    np.savez(tmp_path / "pos.npz", **full_at_end)
+    with pytest.raises(PolicyFileError, match="position 8 is outside its 8 rows"):
+        load_replay_buffer(buffer(), tmp_path / "pos.npz")
+    for bad in ({"pos": np.array([3, 4])}, {"full": np.str_("yes")}, {"pos": np.float64(3.7)}):
+        np.savez(tmp_path / "meta.npz", **{**z, **bad})
+        with pytest.raises(PolicyFileError, match=f"'{next(iter(bad))}' must be a single"):
+            load_replay_buffer(buffer(), tmp_path / "meta.npz")
+
+
+def test_a_memory_saving_replay_buffer_keeps_the_last_next_observation():
+    """SB3's ReplayBuffer with optimize_memory_usage keeps each transition's next
+    observation in the following row of `observations`: the row after the last one
+    written is kept too, so the newest transition samples as it was stored."""
+    import tempfile
+    from pathlib import Path
+
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from agents.policy_files import load_replay_buffer, save_replay_buffer
+
+    space, act = gym.spaces.Box(-10, 10, (3,), np.float32), gym.spaces.Box(-1, 1, (2,), np.float32)
+
+    def buffer():
+        return ReplayBuffer(6, space, act, device="cpu", optimize_memory_usage=True, handle_timeout_termination=False)
+
+    for steps in (4, 9):
+        buf = buffer()
+        for t in range(steps):
+            buf.add(np.full((1, 3), t, np.float32), np.full((1, 3), t + 1, np.float32), np.zeros((1, 2), np.float32),
+                    np.array([float(t)]), np.array([False]), [{}])
+        with tempfile.TemporaryDirectory() as d:
+            again = buffer()
+            load_replay_buffer(again, save_replay_buffer(buf, Path(d) / "b.npz"))
+        np.testing.assert_array_equal(again.observations, buf.observations)
+        newest = (buf.pos - 1) % 6
+        assert again.observations[(newest + 1) % 6, 0, 0] == steps  # the newest transition's next observation
 
 
 @pytest.mark.slow
@@ -219,6 +273,20 @@ def test_a_checkpoint_with_a_pickled_buffer_resumes_only_when_trusted(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         train_agent(out, "sac", progress_bar=False, say=lambda s: None, on_eval=_Interrupt(150), **RUN)
     folder = out / "checkpoints"
+    # A checkpoint whose saved observation space opens a file as it is unpickled is
+    # refused as load_agent refuses it, and nothing from it runs.
+    import pickle
+    import shutil
+
+    from agents.policy_files import rewrite_model_file
+
+    ckpt = folder / "rl_model_100_steps.zip"
+    shutil.copy(ckpt, tmp_path / "kept.zip")
+    rewrite_model_file(tmp_path / "kept.zip", ckpt, pickled={"observation_space": pickle.dumps(_Opens(tmp_path / "ran"))})
+    with pytest.raises(PolicyFileError, match="rl_model_100_steps.zip.*observation_space"):
+        train_agent(out, "sac", progress_bar=False, say=lambda s: None, **RUN)
+    assert not (tmp_path / "ran").exists()
+    shutil.copy(tmp_path / "kept.zip", ckpt)
     # What 0.15.0 left: the same transitions, pickled by SB3.
     model = SAC.load(folder / "rl_model_100_steps.zip")  # this test's own file
     model.replay_buffer = DictReplayBuffer(model.buffer_size, model.observation_space, model.action_space, device="cpu")
@@ -340,3 +408,27 @@ def test_perceived_vector_envs_train_through_one_batched_cnn(tmp_path):
         overrides={**TINY, "learning_starts": 20})
     meta = json.loads((tmp_path / "r" / "model.json").read_text())
     assert meta["timesteps"] == 80 and "perception_error_mean_mm" in meta["final_eval"]
+
+
+def test_a_run_folders_logs_are_read_or_refused_by_name(tmp_path):
+    from agents.training import EVAL_CSV_FIELDS, _read_eval_csv, _read_progress
+
+    p = tmp_path / "progress.json"
+    p.write_text(json.dumps({"wall_s": 12.5, "timesteps": 300}))
+    assert _read_progress(p) == (12.5, 300)
+    for bad in ({"wall_s": float("inf"), "timesteps": 3}, {"wall_s": 1.0}, {"wall_s": "x", "timesteps": 3},
+                {"wall_s": 1.0, "timesteps": 2.5}, {"wall_s": -1.0, "timesteps": 3}):
+        p.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="progress.json"):
+            _read_progress(p)
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="progress.json must hold"):
+        _read_progress(p)
+    c = tmp_path / "eval.csv"
+    header = ",".join(EVAL_CSV_FIELDS)
+    c.write_text(header + "\n" + ",".join(["100", "2.5"] + ["0.5"] * (len(EVAL_CSV_FIELDS) - 2)) + "\n")
+    assert _read_eval_csv(c)[0]["timesteps"] == 100.0 and _read_eval_csv(c)[0]["wall_s"] == 2.5
+    for row in (["100", "inf"] + ["0.5"] * (len(EVAL_CSV_FIELDS) - 2), ["100", "x"], ["100"]):
+        c.write_text(header + "\n" + ",".join(row) + "\n")
+        with pytest.raises(ValueError, match="eval.csv must be train-agent's evaluation log"):
+            _read_eval_csv(c)

@@ -224,10 +224,17 @@ def test_train_agent_gives_the_backbone_extractor_the_training_envs_pressure_sca
         kw = {"policy_kwargs": {"features_extractor_class": PerceptionExtractor,
                                 "features_extractor_kwargs": {"perception_model": str(pressure_model)}}}
         _bind_extractor_max_kpa(kw, env)
-        assert kw["policy_kwargs"]["features_extractor_kwargs"] == {"perception_model": str(pressure_model), "max_kpa": 80.0}
+        # The mirror setting is recorded as resolved (this test model's metadata: read once), so
+        # the saved policy reads its images as it trained whatever a later default says.
+        assert kw["policy_kwargs"]["features_extractor_kwargs"] == {"perception_model": str(pressure_model),
+                                                                    "max_kpa": 80.0, "mirror_average": False}
         kw["policy_kwargs"]["features_extractor_kwargs"]["max_kpa"] = 100.0
         with pytest.raises(ValueError, match=r"max_kpa is 100.0 kPa, but the training envs' maximum pressure is 80 kPa"):
             _bind_extractor_max_kpa(kw, env)
+        shipped = {"policy_kwargs": {"features_extractor_class": PerceptionExtractor,
+                                     "features_extractor_kwargs": {"perception_model": "loop-AP72k", "max_kpa": 80.0}}}
+        _bind_extractor_max_kpa(shipped, env)
+        assert shipped["policy_kwargs"]["features_extractor_kwargs"]["mirror_average"] is True  # its metadata's
         other = {"policy_kwargs": {"net_arch": [8]}}
         _bind_extractor_max_kpa(other, env)  # another extractor: untouched
         assert other == {"policy_kwargs": {"net_arch": [8]}}
@@ -313,3 +320,22 @@ def test_a_policy_saved_before_the_extractor_needed_max_kpa_loads_with_the_scale
     model.save(tmp_path / "own" / "model.zip")
     (tmp_path / "own" / "model.json").write_text((tmp_path / "model.json").read_text())
     assert load_agent(tmp_path / "own").actor.features_extractor.pressure_gain == pytest.approx(80.0 / PRESSURE_SCALE_KPA)
+
+
+def test_a_backbone_policy_saved_before_the_mirror_option_keeps_reading_each_image_once():
+    from agents.features import PerceptionExtractor
+    from agents.training import LEGACY_EXTRACTOR_MAX_KPA, _legacy_policy_kwargs
+
+    def saved(**extractor):
+        return {"net_arch": [8], "features_extractor_class": PerceptionExtractor, "features_extractor_kwargs": extractor}
+
+    # 0.14.0-0.15.0: max_kpa recorded, mirror_average not: read once, as it trained.
+    got = _legacy_policy_kwargs(saved(perception_model="loop-AP72k", max_kpa=90.0))
+    assert got == {"policy_kwargs": saved(perception_model="loop-AP72k", max_kpa=90.0, mirror_average=False)}
+    # Before 0.14.0 neither: the scale it assumed, and read once.
+    got = _legacy_policy_kwargs(saved(perception_model="loop-A"))
+    assert got["policy_kwargs"]["features_extractor_kwargs"] == {"perception_model": "loop-A", "max_kpa":
+                                                                 LEGACY_EXTRACTOR_MAX_KPA, "mirror_average": False}
+    # Saved by 0.16.0 with both: as saved.
+    assert _legacy_policy_kwargs(saved(perception_model="loop-AP72k", max_kpa=90.0, mirror_average=True)) is None
+    assert _legacy_policy_kwargs({"net_arch": [8]}) is None and _legacy_policy_kwargs(None) is None

@@ -147,7 +147,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Residual policy learning on `agents.scripted.ClosedLoopController` (the calibrated
     map, the integral on the observed markers and the derivative `damping`): the action
     corrects what the controller does instead of replacing it, and a = 0 is the
-    controller exactly. Two ways to correct it (`mode`):
+    controller exactly. Three ways to correct it (`mode`):
 
     - `"command"`: the environment receives clip(base + `scale` * a, -1, 1), `base` the
       controller's command (4,) for this step, which the observation gains as

@@ -304,7 +304,7 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: f"{_outcome(dead_worker)}; close() took {closed[0]:.1f} s"),
         ("a 1280x720 frame to `predict`", lambda: predict(rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8))),
         ("a 1280x960 frame with `resize=True`", lambda: predict(np.repeat(np.repeat(frame, 2, 0), 2, 1), resize=True)),
-        ("an RGB frame (the reference; loop-A, the environments' model, reads every frame below)", lambda: predict(frame)),
+        ("an RGB frame (the reference; loop-A, which reads the frame alone, reads every frame below; the environments' loop-AP72k also needs the chamber pressures)", lambda: predict(frame)),
         ("the same frame as BGR", lambda: predict(frame[..., ::-1].copy())),
         ("a black frame (a dead camera)", lambda: predict(np.zeros_like(frame))),
         ("uniform noise, 640x480", lambda: predict(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8))),

@@ -109,6 +109,49 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(obs), reward, terminated, truncated, info
 
 
+class ErrorIntegral(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """The observation gains `error_integral` (9,): the running sum of the observed
+    marker error (target - markers, each coordinate clipped to +-`clip_mm`) times
+    `gain` per step, clipped to [-1, 1] (0 at reset). A memoryless policy cannot hold the
+    integral a softer finger or a payload needs (the scripted loop's d +=
+    gain * J^+ (target - markers)); handed it, it can act as a PI controller:
+    feedforward from the target plus this integral. The clip keeps the large errors of
+    the first steps, when the finger is still on its way, from winding it up: with the
+    defaults a 1 mm error fills it in 50 steps (1.7 s at 30 Hz), 2 mm or more in 25.
+
+        env = ErrorIntegral(gym.make("SoftFingerReach-v0", randomize=True))
+
+    rl-zoo3's `env_wrapper: agents.wrappers.ErrorIntegral`, alone or with the others."""
+
+    def __init__(self, env: gym.Env, gain: float = 2.0, clip_mm: float = 2.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, gain=gain, clip_mm=clip_mm)
+        gym.Wrapper.__init__(self, env)
+        self.gain = positive("gain", gain, 100.0, "per step, of the error in units of l = 100 mm")
+        self.clip = positive("clip_mm", clip_mm, 100.0, "mm") / MARKER_SCALE_MM
+        space = env.observation_space
+        if not (isinstance(space, spaces.Dict) and {"markers", "target"} <= set(space.spaces)):
+            raise ValueError(f"ErrorIntegral needs a Dict observation with 'markers' and 'target', got {space!r}")
+        shape = space.spaces["markers"].shape
+        self.observation_space = spaces.Dict({**space.spaces, "error_integral": spaces.Box(-1.0, 1.0, shape=shape,
+                                                                                            dtype=np.float32)})
+        self._sum = np.zeros(shape)
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        error = np.asarray(obs["target"], np.float64) - np.asarray(obs["markers"], np.float64)
+        if np.all(np.isfinite(error)):  # a frame the sensor cannot read adds nothing
+            self._sum = np.clip(self._sum + self.gain * np.clip(error, -self.clip, self.clip), -1.0, 1.0)
+        return {**obs, "error_integral": self._sum.astype(np.float32)}
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._sum = np.zeros_like(self._sum)
+        return self._obs(obs), info
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._obs(obs), reward, terminated, truncated, info
+
+
 _TABLES: dict[str, Any] = {}
 
 

@@ -248,3 +248,23 @@ def test_residual_control_on_the_gains_is_the_controller_with_those_gains(a, gai
     assert fast.step(np.array([1.0, 0.0], np.float32))[4]["gain"] == 1.0
     with pytest.raises(ValueError, match="2 finite"):
         env.step(np.zeros(9, np.float32))
+
+
+def test_the_error_integral_sums_the_clipped_marker_error_and_starts_afresh_each_episode():
+    from agents.wrappers import ErrorIntegral
+
+    env = ErrorIntegral(gym.make("SoftFingerReach-v0", obs_mode="state"), gain=0.5, clip_mm=3.0)
+    assert env.observation_space["error_integral"].shape == (9,)
+    for seed in (1, 2):
+        obs, _ = env.reset(seed=seed)
+        want = np.zeros(9)
+        for t in range(25):
+            error = (obs["target"].astype(np.float64) - obs["markers"]) * 100.0  # mm
+            want = np.clip(want + 0.5 * np.clip(error, -3.0, 3.0) / 100.0, -1.0, 1.0)
+            np.testing.assert_allclose(obs["error_integral"], want, atol=1e-6)
+            assert env.observation_space.contains(obs)
+            obs, *_ = env.step(np.array([0.3, -1.0, -1.0, -1.0], np.float32) if t < 12 else np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match="gain"):
+        ErrorIntegral(gym.make("SoftFingerReach-v0", obs_mode="state"), gain=0.0)
+    with pytest.raises(ValueError, match="'markers' and 'target'"):
+        ErrorIntegral(gym.make("SoftFingerReach-v0", obs_mode="image"))

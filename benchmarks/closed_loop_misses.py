@@ -1,0 +1,57 @@
+"""Where the scripted closed loop on perceived markers misses: per episode, the final
+marker error, the perception error, how far the target's tip lies from the finger's
+axis and the CNN's predicted error of each marker, worst first.
+
+    python benchmarks/closed_loop_misses.py --stiffness-scale 0.8 --episodes 50
+
+0.16.0 (loop-AP72k, the README's Environments section): on a 20 % softer finger the
+four misses of 50 sit at the largest bends (tip 68.8-72.5 mm from the axis against a
+median of 67.7 mm for the hits), where the predicted tip error is 3.7-4.8 mm.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+
+import softfinger_env  # noqa: F401
+from agents.scripted import ClosedLoopController, SteadyStateTable
+from perception.labels import MARKER_SCALE_MM
+
+SEEDS_FROM = 100_000  # the benchmark's held-out Reach seeds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--stiffness-scale", type=float, default=0.8)
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--show", type=int, default=10, help="print this many of the worst episodes")
+    args = ap.parse_args()
+    env = gym.make("SoftFingerReach-v0", stiffness_scale=args.stiffness_scale)
+    ctrl = ClosedLoopController(SteadyStateTable.build())
+    rows = []
+    for seed in range(SEEDS_FROM, SEEDS_FROM + args.episodes):
+        obs, info = env.reset(seed=seed)
+        ctrl.reset(obs)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(ctrl.act(obs))
+            done = terminated or truncated
+        tip = obs["target"].reshape(3, 3)[2] * MARKER_SCALE_MM
+        rows.append({"seed": seed, "final_error_mm": round(float(info["marker_error_mm"]), 2),
+                     "perception_error_mm": round(float(info["perception_error_mm"]), 2),
+                     "target_tip_off_axis_mm": round(float(np.linalg.norm(tip[:2])), 1),
+                     "predicted_error_mm": (np.asarray(obs["uncertainty"]) * MARKER_SCALE_MM).round(2).tolist()})
+    env.close()
+    rows.sort(key=lambda r: -r["final_error_mm"])
+    for r in rows[:args.show]:
+        print(r)
+    hits = [r["target_tip_off_axis_mm"] for r in rows if r["final_error_mm"] <= 2.0]
+    misses = [r["target_tip_off_axis_mm"] for r in rows if r["final_error_mm"] > 2.0]
+    print(f"success {len(hits)}/{len(rows)}; target tip off axis: hits median {np.median(hits):.1f} mm, misses {misses}")
+
+
+if __name__ == "__main__":
+    main()

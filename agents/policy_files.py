@@ -749,14 +749,24 @@ def load_replay_buffer(buffer: Any, path: Any) -> int:
                 limit = (want[name].nbytes if name in want else 64) + 4096  # the .npy header's few hundred bytes
                 if info.file_size > limit:
                     raise refuse(f"{name!r} takes {info.file_size} bytes, more than the {limit} this buffer holds")
+            def header(name: str) -> tuple[tuple[int, ...], Any]:
+                with z.open(members[name]) as f:
+                    version = np.lib.format.read_magic(f)
+                    read = {(1, 0): np.lib.format.read_array_header_1_0,
+                            (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if read is None:
+                        raise refuse(f"{name!r} is an .npy of version {version}, not the 1.0 or 2.0 numpy writes")
+                    shape, _, dtype = read(f)
+                return shape, dtype
+
             meta = {}
             for name, kind in _BUFFER_META.items():
-                with z.open(members[name]) as f:
-                    value = np.lib.format.read_array(f, allow_pickle=False)
-                if value.shape != () or value.dtype.kind != kind:
+                shape, dtype = header(name)
+                if shape != () or dtype.kind != kind:
                     raise refuse(f"{name!r} must be a single {dict(i='integer', b='bool', U='string')[kind]}, "
-                                 f"got {value.dtype} {value.shape}")
-                meta[name] = value.item()
+                                 f"got {dtype} {shape}")
+                with z.open(members[name]) as f:
+                    meta[name] = np.lib.format.read_array(f, allow_pickle=False).item()
             if meta["kind"] != type(buffer).__name__:
                 raise refuse(f"is a {meta['kind']}, the resumed model's buffer a {type(buffer).__name__}")
             size, pos, full = int(meta["buffer_size"]), int(meta["pos"]), bool(meta["full"])
@@ -769,16 +779,10 @@ def load_replay_buffer(buffer: Any, path: Any) -> int:
                 raise refuse(f"position {pos} is outside its {size} rows")
             saved = {}
             for name, target in want.items():
-                with z.open(members[name]) as f:
-                    version = np.lib.format.read_magic(f)
-                    header = {(1, 0): np.lib.format.read_array_header_1_0,
-                              (2, 0): np.lib.format.read_array_header_2_0}.get(version)
-                    if header is None:
-                        raise refuse(f"{name!r} is an .npy of version {version}, not the 1.0 or 2.0 numpy writes")
-                    shape, _, dtype = header(f)
-                    rows = _rows(name, pos, full, size, optimize)
-                    if dtype != target.dtype or shape != (rows, *target.shape[1:]):
-                        raise refuse(f"{name!r} is {dtype} {shape}, expected {target.dtype} {(rows, *target.shape[1:])}")
+                shape, dtype = header(name)
+                rows = _rows(name, pos, full, size, optimize)
+                if dtype != target.dtype or shape != (rows, *target.shape[1:]):
+                    raise refuse(f"{name!r} is {dtype} {shape}, expected {target.dtype} {(rows, *target.shape[1:])}")
                 with z.open(members[name]) as f:
                     a = np.lib.format.read_array(f, allow_pickle=False)
                 if a.dtype.kind == "f" and not np.all(np.isfinite(a)):

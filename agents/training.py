@@ -39,7 +39,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import yaml
 
-from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text, remove_stale_temporaries
 
 from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL,
                                           EARLIER_DEFAULT_PERCEPTION_MODELS, resolve_mirror_average)
@@ -232,11 +232,11 @@ def _read_eval_csv(path: Path) -> list[dict[str, float]]:
         with path.open() as f:
             rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
         for r in rows:
-            if set(r) != set(EVAL_CSV_FIELDS) or not all(np.isfinite(r[k]) for k in ("timesteps", "wall_s")):
+            if set(r) != set(EVAL_CSV_FIELDS) or not all(np.isfinite(v) for v in r.values()):
                 raise ValueError(f"a row {r}")
-    except (ValueError, TypeError, OSError) as exc:
+    except (ValueError, TypeError, OSError, csv.Error) as exc:
         raise ValueError(f"{path} must be train-agent's evaluation log, the columns {list(EVAL_CSV_FIELDS)} "
-                         f"with finite steps and seconds ({exc.__class__.__name__}: {exc})") from exc
+                         f"with finite values ({exc.__class__.__name__}: {exc})") from exc
     return rows
 
 
@@ -362,6 +362,7 @@ def save_checkpoint(model: Any, folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     from .policy_files import save_replay_buffer
 
+    remove_stale_temporaries(folder, "rl_model_*_steps.*")  # left by a run killed mid-write
     if getattr(model, "replay_buffer", None) is not None:  # the buffer first: a zip is complete only with it
         save_replay_buffer(model.replay_buffer, folder / f"rl_model_replay_buffer_{steps}_steps.npz")
     path = _save_model(model, folder / f"rl_model_{steps}_steps.zip")
@@ -376,6 +377,29 @@ def _save_model(model: Any, path: Path) -> Path:
     buf = io.BytesIO()
     model.save(buf)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+# Larger than any checkpoint of this project's policies (a 256 x 256 SAC is 3.4 MB).
+MAX_CHECKPOINT_BYTES = 512 * 2**20
+
+
+def _check_run_folder(out: Path) -> None:
+    """Refuse a run folder whose parts a resumed run writes into or reads (checkpoints/,
+    tb/, the checkpoint files) are links or lie outside it: a folder someone sent you
+    could otherwise have the run write, and delete old checkpoints, elsewhere."""
+    root = out.resolve()
+    for part in (out / "checkpoints", out / "tb"):
+        if part.is_symlink() or (part.exists() and root not in part.resolve().parents):
+            raise ValueError(f"{part} is a link or lies outside the run folder {out}; a run writes its "
+                             "checkpoints and logs there, so it must be a plain folder inside it")
+    folder = out / "checkpoints"
+    if folder.is_dir():
+        for p in folder.glob("rl_model_*_steps.*"):
+            if p.is_symlink() or not p.is_file():
+                raise ValueError(f"{p} is a link or not a plain file; a checkpoint must be a file the run wrote")
+            if p.stat().st_size > MAX_CHECKPOINT_BYTES * (64 if p.suffix == ".npz" else 1):
+                raise ValueError(f"{p} takes {p.stat().st_size} bytes, more than a checkpoint of this project "
+                                 f"({MAX_CHECKPOINT_BYTES} for a model, 64 times that for a replay buffer)")
 
 
 def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] = print) -> tuple[Path, Path | None, int] | None:
@@ -429,12 +453,12 @@ def _bind_extractor_max_kpa(kw: dict[str, Any], env: Any) -> None:
                          f"pressure is {envs_kpa:g} kPa: remove it (train-agent passes the envs' own) or make them agree")
     extractor_kwargs["max_kpa"] = envs_kpa
     if extractor_kwargs.get("mirror_average") is None:  # recorded, so that the saved policy reads as it trained
-        from perception.inference import BendingPerception
+        from softfinger_env.envs.perceived import resolve_mirror_average
 
         from .features import DEFAULT_BACKBONE
 
-        model = extractor_kwargs.get("perception_model", DEFAULT_BACKBONE)
-        extractor_kwargs["mirror_average"] = BendingPerception.load(model).mirror_average_default
+        extractor_kwargs["mirror_average"] = resolve_mirror_average(
+            extractor_kwargs.get("perception_model", DEFAULT_BACKBONE), None)
     kw["policy_kwargs"] = {**policy_kwargs, "features_extractor_kwargs": extractor_kwargs}
 
 
@@ -484,8 +508,12 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
     if threads:
         torch.set_num_threads(threads)
     cls = _algo_class(algo)
+    _check_run_folder(out)
     latest = _latest_checkpoint(out, algo in ("sac", "td3"), say)
     steps = latest[2] if latest is not None else 0
+    if latest is None:  # a start (or a run killed before its first checkpoint): no earlier evaluation stands
+        for name in ("eval.csv", "best_model.zip", "progress.json"):
+            (out / name).unlink(missing_ok=True)
     # A resumed run draws new episodes: its env and its sampling are seeded past the steps done.
     env = make_train_env(cfg, seed_offset=steps)
     callbacks: list[Any] = []
@@ -565,8 +593,10 @@ def _read_progress(path: Path) -> tuple[float, int]:
     try:
         progress = json.loads(path.read_text())
         wall_s, steps = progress["wall_s"], progress["timesteps"]
-        if isinstance(wall_s, bool) or isinstance(steps, bool) or not isinstance(steps, int):
-            raise TypeError
+        if isinstance(wall_s, bool) or not isinstance(wall_s, (int, float)):
+            raise TypeError(f"wall_s is {wall_s!r}, not a number of seconds")
+        if isinstance(steps, bool) or not isinstance(steps, int):
+            raise TypeError(f"timesteps is {steps!r}, not a whole number of steps")
         wall_s = float(wall_s)
     except (ValueError, TypeError, KeyError, OSError) as exc:
         raise ValueError(f"{path} must hold {{'wall_s': seconds, 'timesteps': steps}} as train-agent writes it "

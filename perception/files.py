@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator
 
@@ -19,31 +19,46 @@ import cv2
 import numpy as np
 
 
-# The process's file-creation mask, read once at import (reading it means setting it).
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
-
-
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     """A binary file to write `path` through, atomically: it lands under its final name,
     flushed to disk, only when the block ends without an exception (otherwise it is
-    removed). The temporary file is created anew (`tempfile.mkstemp`: O_EXCL, so a
-    symlink planted under a predictable temporary name in a folder someone sent you
-    cannot redirect the write to a file elsewhere), in `path`'s folder, which is made."""
+    removed). The temporary file beside it gets a fresh random name and is created
+    exclusively without following links (O_EXCL | O_NOFOLLOW), so a link planted under
+    a temporary name in a folder someone sent you cannot redirect the write; its mode is
+    0666 less the process's umask at that moment, as a plain `open` gives. `path`'s
+    folder is made."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(8)}.tmp")
+        try:
+            fd = os.open(tmp, flags, 0o666)
+            break
+        except FileExistsError:  # a name taken (by chance, or planted): draw another
+            continue
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a written file gets the usual mode
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temporaries(folder: str | os.PathLike[str], name_glob: str = "*") -> int:
+    """Remove the temporary files `atomic_file` left in `folder` for names matching
+    `name_glob` when a process was killed mid-write (SIGKILL leaves no chance to clean
+    up); returns how many. Call it where no other process writes those names."""
+    n = 0
+    for p in Path(folder).glob(f".{name_glob}.*.tmp"):
+        if p.is_file() and not p.is_symlink():
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

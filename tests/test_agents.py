@@ -432,3 +432,29 @@ def test_a_run_folders_logs_are_read_or_refused_by_name(tmp_path):
         c.write_text(header + "\n" + ",".join(row) + "\n")
         with pytest.raises(ValueError, match="eval.csv must be train-agent's evaluation log"):
             _read_eval_csv(c)
+
+
+def test_a_run_folder_whose_checkpoints_lead_elsewhere_is_refused(tmp_path):
+    """A sent run folder with checkpoints/ (or tb/) linked to a folder elsewhere would have
+    the run write there and delete the old checkpoints it finds; a checkpoint file that
+    is a link could be read without bound."""
+    from agents.training import _check_run_folder
+
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "rl_model_5_steps.zip").write_bytes(b"precious")
+    for part in ("checkpoints", "tb"):
+        run = tmp_path / f"run-{part}"
+        run.mkdir()
+        (run / part).symlink_to(victim, target_is_directory=True)
+        with pytest.raises(ValueError, match=f"run-{part}/{part} is a link or lies outside the run folder"):
+            _check_run_folder(run)
+        with pytest.raises(ValueError, match="is a link or lies outside"):
+            train_agent(run, "sac", progress_bar=False, say=lambda s: None, **RUN)
+    run = tmp_path / "run-file"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "rl_model_100_steps.zip").symlink_to("/dev/zero")
+    with pytest.raises(ValueError, match="rl_model_100_steps.zip is a link or not a plain file"):
+        _check_run_folder(run)
+    assert (victim / "rl_model_5_steps.zip").read_bytes() == b"precious"
+    _check_run_folder(tmp_path / "fresh")  # a folder not made yet is fine

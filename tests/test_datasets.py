@@ -337,6 +337,13 @@ def test_an_atomic_write_never_follows_a_link_planted_under_a_temporary_name(tmp
     assert elsewhere.read_text() == "keep me" and (run / "run.json").read_bytes() == b"{}"
     assert not (run / "run.json").is_symlink()
     assert (os.stat(run / "run.json").st_mode & 0o777) == 0o666 & ~_umask()
+    old_mask = os.umask(0o077)  # set after import: the write follows the mask of its moment
+    try:
+        atomic_write_bytes(run / "private.json", b"{}")
+    finally:
+        os.umask(old_mask)
+    assert (os.stat(run / "private.json").st_mode & 0o777) == 0o600
+    (run / "private.json").unlink()
     with pytest.raises(RuntimeError):
         with atomic_file(run / "run.json") as f:
             f.write(b"half")
@@ -351,3 +358,19 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+def test_temporaries_left_by_a_killed_write_are_removed_and_links_kept(tmp_path):
+    from perception.files import remove_stale_temporaries
+
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    stale = [folder / ".rl_model_5_steps.zip.0123abcd.tmp", folder / ".rl_model_replay_buffer_5_steps.npz.ff00.tmp"]
+    for p in stale:
+        p.write_bytes(b"half")
+    (folder / ".other.json.99.tmp").write_bytes(b"not ours")
+    (tmp_path / "elsewhere").write_text("keep")
+    (folder / ".rl_model_link.zip.1.tmp").symlink_to(tmp_path / "elsewhere")
+    assert remove_stale_temporaries(folder, "rl_model_*_steps.*") == 2
+    assert not any(p.exists() for p in stale)
+    assert (folder / ".other.json.99.tmp").exists() and (tmp_path / "elsewhere").read_text() == "keep"

@@ -112,7 +112,8 @@ class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
 class ErrorIntegral(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The observation gains `error_integral` (9,): the running sum of the observed
     marker error (target - markers, each coordinate clipped to +-`clip_mm`) times
-    `gain` per step, clipped to [-1, 1] (0 at reset). A memoryless policy cannot hold the
+    `gain` per step, clipped to [-1, 1], restarted at each reset (whose observation
+    holds its first error's term already). A memoryless policy cannot hold the
     integral a softer finger or a payload needs (the scripted loop's d +=
     gain * J^+ (target - markers)); handed it, it can act as a PI controller:
     feedforward from the target plus this integral. The clip keeps the large errors of

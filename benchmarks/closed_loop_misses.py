@@ -1,5 +1,5 @@
 """Where the scripted closed loop on perceived markers misses: per episode, the final
-marker error, the perception error, how far the target's tip lies from the finger's
+marker error, the last step's perception error, how far the target's tip lies from the finger's
 axis and the CNN's predicted error of each marker, worst first.
 
     python benchmarks/closed_loop_misses.py --stiffness-scale 0.8 --episodes 50
@@ -40,16 +40,17 @@ def main() -> None:
             obs, _, terminated, truncated, info = env.step(ctrl.act(obs))
             done = terminated or truncated
         tip = obs["target"].reshape(3, 3)[2] * MARKER_SCALE_MM
-        rows.append({"seed": seed, "final_error_mm": round(float(info["marker_error_mm"]), 2),
-                     "perception_error_mm": round(float(info["perception_error_mm"]), 2),
+        rows.append({"seed": seed, "success": bool(info["is_success"]),
+                     "final_error_mm": round(float(info["marker_error_mm"]), 2),
+                     "final_perception_error_mm": round(float(info["perception_error_mm"]), 2),
                      "target_tip_off_axis_mm": round(float(np.linalg.norm(tip[:2])), 1),
                      "predicted_error_mm": (np.asarray(obs["uncertainty"]) * MARKER_SCALE_MM).round(2).tolist()})
     env.close()
     rows.sort(key=lambda r: -r["final_error_mm"])
     for r in rows[:args.show]:
         print(r)
-    hits = [r["target_tip_off_axis_mm"] for r in rows if r["final_error_mm"] <= 2.0]
-    misses = [r["target_tip_off_axis_mm"] for r in rows if r["final_error_mm"] > 2.0]
+    hits = [r["target_tip_off_axis_mm"] for r in rows if r["success"]]
+    misses = [r["target_tip_off_axis_mm"] for r in rows if not r["success"]]
     print(f"success {len(hits)}/{len(rows)}; target tip off axis: hits median {np.median(hits):.1f} mm, misses {misses}")
 
 

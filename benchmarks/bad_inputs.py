@@ -104,7 +104,8 @@ def _resume_sent_run(tmp: Path, buffer: str) -> Any:
     whose replay buffer is `buffer`: "pickle" (a .pkl that opens a file as it is
     unpickled, as SB3's load_replay_buffer would) or "object" (an .npz holding an object
     array), or whose checkpoint's observation space opens a file ("checkpoint"), or
-    which holds `.run.json.tmp` linked to a file elsewhere ("link"); resumed with
+    which holds `.run.json.tmp` linked to a file elsewhere ("link"), or whose
+    checkpoints/ is a link to a folder elsewhere ("folder"); resumed with
     `train_agent`."""
     from agents.training import train_agent
 
@@ -129,6 +130,11 @@ def _resume_sent_run(tmp: Path, buffer: str) -> Any:
         elif buffer == "link":
             (tmp / "elsewhere.txt").write_text("keep me")
             (out / ".run.json.tmp").symlink_to(tmp / "elsewhere.txt")
+        elif buffer == "folder":
+            victim = tmp / "victim"
+            shutil.copytree(folder, victim)
+            shutil.rmtree(folder)
+            folder.symlink_to(victim, target_is_directory=True)
         else:
             z = dict(np.load(npz))
             np.savez(npz, **{**z, "rewards": np.array([_Opens(tmp / "ran")] * len(z["rewards"]), dtype=object)})
@@ -374,6 +380,8 @@ def cases(tmp: Path) -> list[tuple[str, Callable[[], Any]]]:
          lambda: _resume_sent_run(tmp, "checkpoint")),
         ("a sent train-agent run resumed, its `.run.json.tmp` a link to a file elsewhere",
          lambda: _resume_sent_run(tmp, "link")),
+        ("a sent train-agent run resumed, its `checkpoints/` a link to a folder elsewhere",
+         lambda: _resume_sent_run(tmp, "folder")),
         ("CLI: `softfinger train-perception --data missing`",
          lambda: _cli("train-perception", "--data", str(tmp / "missing"), "--out", str(tmp / "t"), cwd=str(tmp))),
         ("CLI: `softfinger eval-agent --agent closed-loop --damping -1`",

@@ -33,6 +33,15 @@ import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from perception.directions import MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN
+from perception.inference import MIRRORS
+
+
+# Per mirror view (perception.inference.MIRRORS): the direction / chamber permutation
+# that maps it back, and the signs of the markers' (x, y, z) that undo the flip.
+_VIEW_PERMS = [np.arange(4)[MIRROR_LEFT_RIGHT[:4]] if hf else np.arange(4) for hf, _ in MIRRORS]
+_VIEW_PERMS = [perm[MIRROR_UP_DOWN[:4]] if vf else perm for perm, (_, vf) in zip(_VIEW_PERMS, MIRRORS)]
+_VIEW_SIGNS = np.array([[-1.0 if hf else 1.0, -1.0 if vf else 1.0, 1.0] for hf, vf in MIRRORS])
 
 # The backbone's model unless told: loop-A reads the frame alone (no pressures to pass).
 DEFAULT_BACKBONE = "loop-A"
@@ -119,27 +128,17 @@ class PerceptionExtractor(BaseFeaturesExtractor):
         """`perception.inference.mirror_averaged` in torch (differentiable, one CNN call
         of 4N): the features of the image itself, and the direction probabilities and
         markers (units of l) averaged over the four views mapped back."""
-        from perception.directions import MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN
-        from perception.inference import MIRRORS
-
         n = x.shape[0]
         views = [x if not (hf or vf) else torch.flip(x, [d for d, f in ((3, hf), (2, vf)) if f]) for hf, vf in MIRRORS]
-        perms = []
-        for hf, vf in MIRRORS:
-            perm = np.arange(4)
-            if hf:
-                perm = perm[MIRROR_LEFT_RIGHT[:4]]
-            if vf:
-                perm = perm[MIRROR_UP_DOWN[:4]]
-            perms.append(torch.as_tensor(perm, device=x.device))
+        perms = [torch.as_tensor(perm, device=x.device) for perm in _VIEW_PERMS]
         pv = None if p is None else torch.cat([p[:, perm] for perm in perms])
         h = self.net.features(torch.cat(views), pv)
         logits, markers, _ = self.net.heads(h)
         probs_all, markers_all = torch.softmax(logits, dim=1), markers.reshape(len(markers), 3, 3)
         probs, points = [], []
-        for k, ((hf, vf), perm) in enumerate(zip(MIRRORS, perms)):
-            sign = torch.tensor([-1.0 if hf else 1.0, -1.0 if vf else 1.0, 1.0], device=x.device, dtype=markers.dtype)
-            points.append(markers_all[k * n:(k + 1) * n] * sign)
+        signs = torch.as_tensor(_VIEW_SIGNS, device=x.device, dtype=markers.dtype)
+        for k, perm in enumerate(perms):
+            points.append(markers_all[k * n:(k + 1) * n] * signs[k])
             probs.append(probs_all[k * n:(k + 1) * n][:, perm])
         return h[:n], torch.stack(probs).mean(0), torch.stack(points).mean(0).reshape(markers.shape[0] // 4, -1)
 

@@ -413,10 +413,10 @@ def _latest_checkpoint(out: Path, off_policy: bool, say: Callable[[str], None] =
         if m:
             found.append((int(m.group(1)), p))
     for steps, p in sorted(found, reverse=True):
-        found_buffers = [b for b in (folder / f"rl_model_replay_buffer_{steps}_steps.{ext}" for ext in ("npz", "pkl"))
-                         if b.is_file()]
         if not off_policy:  # an on-policy algorithm keeps no buffer: a file named like one is not read
             return p, None, steps
+        found_buffers = [b for b in (folder / f"rl_model_replay_buffer_{steps}_steps.{ext}" for ext in ("npz", "pkl"))
+                         if b.is_file()]
         if found_buffers:
             return p, found_buffers[0], steps
         say(f"{out}: skipping {p.name}: its replay buffer is missing")
@@ -747,8 +747,7 @@ def _legacy_policy_kwargs(policy_kwargs: Mapping[str, Any] | None) -> dict[str, 
         return None
     policy_kwargs = dict(policy_kwargs)
     extractor = _perception_extractor_kwargs(policy_kwargs)
-    if extractor is None or ("max_kpa" in extractor and extractor["max_kpa"] is not None
-                             and "mirror_average" in extractor):
+    if extractor is None or (extractor.get("max_kpa") is not None and "mirror_average" in extractor):
         return None
     if extractor.get("max_kpa") is None:
         extractor["max_kpa"] = LEGACY_EXTRACTOR_MAX_KPA

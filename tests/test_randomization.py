@@ -44,6 +44,30 @@ def test_draws_cover_their_ranges_and_every_lighting_level():
     assert {d["lighting_level"] for d in draws} == {"dark", "a_bit_dark", "common", "bright"}
 
 
+def test_nominal_episodes_are_drawn_last_at_their_probability():
+    rng = np.random.default_rng(1)
+    mixed = Randomization(nominal_probability=0.3)
+    draws = [mixed.draw(rng) for _ in range(600)]
+    nominal = [d for d in draws if d["tip_payload_g"] == 0.0]
+    assert 0.25 < len(nominal) / len(draws) < 0.35
+    assert all(d["stiffness_scale"] == 1.0 and d["push"] is None for d in nominal)
+    # The light is still drawn on a nominal finger.
+    assert {d["lighting_level"] for d in nominal} == {"dark", "a_bit_dark", "common", "bright"}
+    # Drawn after the rest: a seed's first draw is the plain one or that one made nominal.
+    for seed in range(40):
+        plain = Randomization().draw(np.random.default_rng(seed))
+        d = Randomization(nominal_probability=0.5).draw(np.random.default_rng(seed))
+        assert d == plain or d == {**plain, "tip_payload_g": 0.0, "stiffness_scale": 1.0, "push": None}
+    # The default draws nothing more: seed 0's draw and the generator's next number are
+    # those of 0.16.0 (the episode's target is drawn from the same generator after it).
+    rng = np.random.default_rng(0)
+    d = Randomization().draw(rng)
+    assert (d["tip_payload_g"], d["stiffness_scale"], d["lighting_level"]) == (2.0486761968097342, 0.7099165813171174, "common")
+    assert rng.random() == 0.8132702392002724
+    always = Randomization(nominal_probability=1.0, push_probability=1.0).draw(np.random.default_rng(0))
+    assert (always["tip_payload_g"], always["stiffness_scale"], always["push"]) == (0.0, 1.0, None)
+
+
 def test_a_randomised_target_is_reached_by_its_own_pressures():
     env = gym.make("SoftFingerReach-v0", randomize={"push_probability": 0.0, "tip_payload_g": (5.0, 10.0)}, max_episode_steps=400)
     _, info = env.reset(seed=3)
@@ -59,6 +83,8 @@ def test_a_randomised_target_is_reached_by_its_own_pressures():
     ({"payload": (0, 1)}, "unknown keys"),
     ({"tip_payload_g": (10.0, 5.0)}, "tip_payload_g"),
     ({"push_probability": 2.0}, "push_probability"),
+    ({"nominal_probability": 1.5}, "nominal_probability"),
+    ({"nominal_probability": "0.3"}, "nominal_probability"),
     ({"lighting_levels": ("dim",)}, "lighting_levels"),
     ("yes", "randomize must be"),
 ])

@@ -44,6 +44,12 @@ class Randomization:
     # temperature and sensor-noise ranges; None keeps the env's `lighting`.
     lighting_levels: tuple[str, ...] | None = LIGHTING_LEVELS
     lighting: LightingRandomization = field(default_factory=LightingRandomization)
+    # Probability that an episode's finger is the nominal one (0 g, stiffness 1.0, no
+    # push; the light is drawn as above). A uniform 0-50 g range puts 10 % of episodes
+    # below 5 g, and a policy trained on it may lean on a payload's sag: measured, SAC
+    # trained on payload and stiffness failed the nominal finger (benchmarks/results/
+    # agents_0.16). 0 draws nothing, so the default draws stay those of earlier versions.
+    nominal_probability: float = 0.0
 
     def __post_init__(self) -> None:
         _check_range("tip_payload_g", self.tip_payload_g, 0.0, MAX_TIP_PAYLOAD_G)
@@ -53,6 +59,9 @@ class Randomization:
         _check_range("push_duration_s", self.push_duration_s, 0.0)
         if not 0.0 <= self.push_probability <= 1.0:
             raise ValueError(f"randomize push_probability must be in [0, 1], got {self.push_probability!r}")
+        if (isinstance(self.nominal_probability, bool) or not isinstance(self.nominal_probability, (int, float))
+                or not 0.0 <= self.nominal_probability <= 1.0):
+            raise ValueError(f"randomize nominal_probability must be in [0, 1], got {self.nominal_probability!r}")
         if self.lighting_levels is not None:
             bad = [lvl for lvl in self.lighting_levels if lvl not in LIGHTING_LEVELS]
             if bad or not self.lighting_levels:
@@ -88,12 +97,18 @@ class Randomization:
                     "start_s": float(rng.uniform(*self.push_start_s)),
                     "duration_s": float(max(rng.uniform(*self.push_duration_s), 1e-3))}
         level = None if self.lighting_levels is None else str(self.lighting_levels[int(rng.integers(len(self.lighting_levels)))])
-        return {
+        drawn = {
             "tip_payload_g": float(rng.uniform(*self.tip_payload_g)),
             "stiffness_scale": float(rng.uniform(*self.stiffness_scale)),
             "push": push,
             "lighting_level": level,
         }
+        # Drawn last and only when asked for: the other values of a seed's draw do not move,
+        # and with the default the generator is left where 0.16.0 left it (with p > 0 what
+        # the episode draws after this, its target, differs).
+        if self.nominal_probability > 0.0 and rng.random() < self.nominal_probability:
+            drawn.update(tip_payload_g=0.0, stiffness_scale=1.0, push=None)
+        return drawn
 
     def lighting_config(self, level: str, noise_std: float) -> LightingConfig:
         return LightingConfig(level=level, noise_std=noise_std, randomization=self.lighting)  # type: ignore[arg-type]

@@ -188,10 +188,11 @@ def _spec_table(table: Any) -> Any:
 
 
 class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Residual policy learning on `agents.scripted.ClosedLoopController` (the calibrated
-    map, the integral on the observed markers and the derivative `damping`): the action
-    corrects what the controller does instead of replacing it, and a = 0 is the
-    controller exactly. Three ways to correct it (`mode`):
+    """Residual policy learning on the scripted controllers: `agents.scripted.ClosedLoopController`
+    (the calibrated map, the integral on the observed markers and the derivative
+    `damping`) or, in mode `"feedforward"`, the map alone: the action corrects what the
+    controller does instead of replacing it, and a = 0 is the controller exactly. Four
+    ways to correct it (`mode`):
 
     - `"command"`: the environment receives clip(base + `scale` * a, -1, 1), `base` the
       controller's command (4,) for this step, which the observation gains as
@@ -203,6 +204,13 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
       `target_mm` * a (mm, each marker coordinate), and the integral then drives the
       observed markers there. Where the perceived markers are biased, this is the
       correction the reward (the true marker error) asks for: aim off by the bias.
+    - `"feedforward"`: as `"command"`, but `base` is the calibrated map's command alone
+      (`agents.scripted.OpenLoopController`: no integral, no damping), so the policy's
+      correction is what moves where the finger settles. With `agents.wrappers.ErrorIntegral`
+      in the observation the policy can be the integral the controller leaves out: a = 0
+      is the open loop, exact on the nominal finger, and the policy learns only what a
+      payload, a stiffness or the sensor's bias changes (`scale` 0.75: 37.5 kPa a chamber,
+      the correction a 30 % softer finger needs at a full bend with room to spare).
     - `"gains"`: the action (2,) schedules the controller's own gains at each step:
       gain * 2^a0 (half to twice `gain`, at most 1) on the integral and
       damping * (1 + a1) (0 to twice `damping`) on the derivative, so a = 0 is the
@@ -232,7 +240,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     a = 0 before its critic has learnt what a correction is worth (measured in 0.8.0's
     and 0.11.0's runs, README "Agents")."""
 
-    MODES = ("command", "target", "gains")
+    MODES = ("command", "feedforward", "target", "gains")
 
     def __init__(self, env: gym.Env, mode: str = "command", scale: float = 0.2, target_mm: float = 5.0,
                  damping: float = 1.25, gain: float = 0.4, table: Any = None,
@@ -253,24 +261,25 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError("ResidualControl corrects the environment's own absolute command: wrap it inside "
                              f"action wrappers such as RelativePressure, not outside them "
                              f"(action space {env.action_space!r})")
-        from .scripted import ClosedLoopController
+        from .scripted import ClosedLoopController, OpenLoopController
 
         self.mode = mode
-        self.controller = ClosedLoopController(_table(table), gain=gain, damping=damping,
-                                               uncertainty_floor_mm=uncertainty_floor_mm)
-        if mode == "command":
+        # Built in every mode, so that its keywords are checked even where the open loop acts.
+        closed = ClosedLoopController(_table(table), gain=gain, damping=damping, uncertainty_floor_mm=uncertainty_floor_mm)
+        self.controller = OpenLoopController(closed.table) if mode == "feedforward" else closed
+        if mode in ("command", "feedforward"):
             self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
             self.observation_space = spaces.Dict({**space.spaces,
                                                   "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
         else:
             self.action_space = spaces.Box(-1.0, 1.0, shape=(9 if mode == "target" else 2,), dtype=np.float32)
-        self._gain, self._damping = self.controller.gain, self.controller.damping
+        self._gain, self._damping = getattr(self.controller, "gain", 0.0), getattr(self.controller, "damping", 0.0)
         self._base = -np.ones(4)
         self._obs_in: dict[str, np.ndarray] | None = None  # the last observation; None until reset
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._obs_in = obs
-        if self.mode != "command":
+        if self.mode not in ("command", "feedforward"):
             return obs
         self._base = np.asarray(self.controller.act(obs), np.float64)
         return {**obs, "base_action": self._base.astype(np.float32)}
@@ -288,7 +297,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if a.shape != (n,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {n} finite corrections in [-1, 1] (mode {self.mode!r}), got {action!r}")
         a = np.clip(a, -1.0, 1.0)
-        if self.mode == "command":
+        if self.mode in ("command", "feedforward"):
             base = self._base
             command = np.clip(base + self.scale * a, -1.0, 1.0)
         elif self.mode == "target":

@@ -84,6 +84,38 @@ def _closed_loop_pair(table, mode, gain, damping, **kw):
     return env, gym.make("SoftFingerReach-v0", **kw), ClosedLoopController(table, gain=gain, damping=damping)
 
 
+def test_feedforward_residual_is_the_open_loop_at_zero_and_its_correction_moves_where_the_finger_settles():
+    from agents.scripted import OpenLoopController, SteadyStateTable
+    from agents.wrappers import ResidualControl
+
+    table = SteadyStateTable.build(n=7)
+    kw = {"obs_mode": "state", "tip_payload_g": 30.0}
+    env = ResidualControl(gym.make("SoftFingerReach-v0", **kw), mode="feedforward", scale=0.5, table=table)
+    ref, ctrl = gym.make("SoftFingerReach-v0", **kw), OpenLoopController(table)
+    assert env.action_space.shape == (4,) and "base_action" in env.observation_space.spaces
+    obs, _ = env.reset(seed=3)
+    ref_obs, _ = ref.reset(seed=3)
+    ctrl.reset(ref_obs)
+    for _ in range(60):  # a = 0: the open loop's commands, step for step (no integral: it never looks)
+        want = ctrl.act(ref_obs)
+        np.testing.assert_allclose(obs["base_action"], want, atol=1e-6)
+        obs, _, _, _, info = env.step(np.zeros(4, np.float32))
+        ref_obs, _, _, _, ref_info = ref.step(want)
+    np.testing.assert_allclose(obs["base_action"], ctrl.act(ref_obs), atol=1e-6)
+    assert info["marker_error_mm"] == pytest.approx(ref_info["marker_error_mm"], abs=1e-9)
+    assert info["marker_error_mm"] > 2.0  # the payload's sag, which the open loop leaves
+    # A constant correction moves the settled finger (the "command" mode's integral would undo it).
+    base = obs["base_action"].astype(np.float64)
+    a = np.array([0.5, -0.5, 0.5, -0.5], np.float32)
+    for _ in range(60):
+        obs, _, _, _, moved = env.step(a)
+    np.testing.assert_allclose(env.unwrapped._prev_action, np.clip(base + 0.5 * a, -1, 1), atol=1e-6)
+    assert abs(moved["marker_error_mm"] - info["marker_error_mm"]) > 1.0
+    env.close()
+    with pytest.raises(ValueError, match="gain"):  # the closed loop's keywords are checked in this mode too
+        ResidualControl(gym.make("SoftFingerReach-v0", obs_mode="state"), mode="feedforward", gain=-1.0, table=table)
+
+
 def test_residual_control_is_the_closed_loop_at_zero_in_every_episode_and_adds_the_scaled_correction():
     from agents.scripted import SteadyStateTable
     from agents.wrappers import ResidualControl

@@ -202,7 +202,7 @@ def _train_agent(args: argparse.Namespace) -> int:
                 overrides=_key_values(args.hyperparam, "--hyperparam"), conf_file=args.conf_file,
                 eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
                 max_wall_s=None if args.max_minutes is None else 60.0 * args.max_minutes,
-                progress_bar=not args.no_progress, trust_code=args.trust_code)
+                stop_at_steps=args.stop_at_steps, progress_bar=not args.no_progress, trust_code=args.trust_code)
     return 0
 
 
@@ -525,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--checkpoint-freq", type=int, default=10_000)
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time (wall-clock, evaluations excluded)")
+    p.add_argument("--stop-at-steps", type=int, default=None,
+                   help="stop at this many steps as --max-minutes stops: a run the budget stopped at N steps is "
+                        "retrained exactly with --stop-at-steps N (and its --n-timesteps)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--trust-code", action="store_true",
                    help="resume a checkpoint as SB3 does, unpickling it (and a replay buffer pickled before 0.16.0); "

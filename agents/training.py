@@ -154,10 +154,17 @@ def resolve_config(
     eval_episodes: int = 20,
     checkpoint_freq: int = 10_000,
     max_wall_s: float | None = None,
+    stop_at_steps: int | None = None,
 ) -> dict[str, Any]:
     """The run's whole configuration as JSON-able data: the YAML entry, then the
     keywords on top of it (`overrides` for hyperparameters, `env_kwargs` merged into the
-    entry's, `obs_mode` last)."""
+    entry's, `obs_mode` last).
+
+    `stop_at_steps`: stop at this step count the way `max_wall_s` stops, so that a run a
+    wall-clock budget stopped at N steps is retrained exactly by `stop_at_steps=N` (SB3
+    ends a run its callback stops before that step's transition is stored and its
+    gradient update made, which a run that reaches `n_timesteps` makes); recorded only
+    when given."""
     _algo_class(algo)
     hp = load_hyperparams(algo, env_id, conf_file)
     hp.update(dict(overrides or {}))
@@ -181,6 +188,10 @@ def resolve_config(
             raise ValueError(f"{name} must be >= {low}, got {value!r}")
     if max_wall_s is not None and not (np.isfinite(max_wall_s) and max_wall_s > 0):
         raise ValueError(f"max_wall_s must be a positive number of seconds or None, got {max_wall_s!r}")
+    if stop_at_steps is not None and (isinstance(stop_at_steps, bool) or not isinstance(stop_at_steps, int)
+                                      or not 1 <= stop_at_steps <= steps):
+        raise ValueError(f"stop_at_steps must be a whole number of steps from 1 to n_timesteps ({steps}) or None, "
+                         f"got {stop_at_steps!r}")
     wrapper = hp.get("env_wrapper")
     wrapper_from_spec(wrapper)  # importable, or a clear error now
     hp = {k: v for k, v in hp.items() if k not in _MOVED_KEYS}
@@ -197,7 +208,8 @@ def resolve_config(
     algo_kwargs(algo, hp)  # policy_kwargs, schedules and noise evaluate, or a clear error now
     return {"algo": algo, "env_id": env_id, "env_kwargs": kwargs, "env_wrapper": wrapper, "hyperparams": hp, "n_timesteps": steps,
             "n_envs": envs, "seed": int(seed), "eval_freq": int(eval_freq), "eval_episodes": int(eval_episodes),
-            "checkpoint_freq": int(checkpoint_freq), "max_wall_s": max_wall_s}
+            "checkpoint_freq": int(checkpoint_freq), "max_wall_s": max_wall_s} | (
+                {} if stop_at_steps is None else {"stop_at_steps": stop_at_steps})
 
 
 def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
@@ -281,6 +293,9 @@ def _callbacks(cfg: Mapping[str, Any], out: Path, wall_before: float, say: Calla
                 self.next_eval = _next_multiple(self.num_timesteps, cfg["eval_freq"])
             if cfg["max_wall_s"] is not None and self.wall_s() >= cfg["max_wall_s"]:
                 say(f"wall-clock budget of {cfg['max_wall_s']:.0f} s reached at {self.num_timesteps} steps")
+                return False
+            if cfg.get("stop_at_steps") is not None and self.num_timesteps >= cfg["stop_at_steps"]:
+                say(f"stopped at {self.num_timesteps} steps (stop_at_steps), as a wall-clock budget stops")
                 return False
             return True
 
@@ -468,7 +483,7 @@ def train_agent(out: str | os.PathLike[str], algo: str = "sac", env_id: str = "S
                 **config: Any) -> Path:
     """Train (or resume, or find finished) the run in `out`; returns its model.zip.
     `config`: `resolve_config`'s keywords (obs_mode, env_kwargs, n_timesteps, n_envs,
-    seed, overrides, conf_file, eval_freq, eval_episodes, checkpoint_freq, max_wall_s).
+    seed, overrides, conf_file, eval_freq, eval_episodes, checkpoint_freq, max_wall_s, stop_at_steps).
     `on_eval` is called with each held-out evaluation's row of eval.csv (sweeps report it).
     A resumed checkpoint is read as `load_agent` reads a policy, running nothing from
     it; `trust_code=True` lets SB3 unpickle it (and a replay buffer pickled before

@@ -306,8 +306,20 @@ def test_a_wall_clock_budget_stops_training(tmp_path):
     train_agent(tmp_path / "r", "sac", progress_bar=False, say=said.append,
                 **{**RUN, "n_timesteps": 100_000, "max_wall_s": 2.0, "eval_freq": 10_000})
     meta = json.loads((tmp_path / "r" / "model.json").read_text())
-    assert 0 < meta["timesteps"] < 100_000
+    n = meta["timesteps"]
+    assert RUN["overrides"]["learning_starts"] < n < 100_000, n  # it made gradient updates
     assert any("wall-clock budget" in s for s in said)
+    # stop_at_steps=N retrains the budget-stopped run exactly; n_timesteps=N alone makes
+    # one more transition and update, so it does not.
+    budget = {**RUN, "n_timesteps": 100_000, "eval_freq": 10_000}
+    train_agent(tmp_path / "again", "sac", progress_bar=False, say=lambda s: None, **budget, stop_at_steps=n)
+    train_agent(tmp_path / "plain", "sac", progress_bar=False, say=lambda s: None, **{**budget, "n_timesteps": n})
+    weights = {k: load_agent(tmp_path / k).policy.state_dict() for k in ("r", "again", "plain")}
+    assert json.loads((tmp_path / "again" / "run.json").read_text())["stop_at_steps"] == n
+    assert all(torch.equal(weights["r"][k], weights["again"][k]) for k in weights["r"])
+    assert not all(torch.equal(weights["r"][k], weights["plain"][k]) for k in weights["r"])
+    with pytest.raises(ValueError, match="stop_at_steps"):
+        train_agent(tmp_path / "bad", "sac", progress_bar=False, say=lambda s: None, **{**RUN, "stop_at_steps": 301})
 
 
 def test_the_perception_backbone_gives_the_policy_what_the_sensor_reads():

@@ -5,7 +5,8 @@
 
 Controllers (`CONTROLLERS`): the open loop (the calibrated map, never looking), the
 scripted closed loop on perceived markers, the same on true markers (a privileged
-reference), and trained SB3 policies: the shipped `sac-reach-perception` and any
+reference), and trained SB3 policies: every shipped one (`agents/policies/*.zip`:
+`sac-reach-perception`, `sac-reach-randomized`) and any
 `--agent NAME=PATH` (a run folder or model .zip of `softfinger train-agent`, evaluated
 on the observation it was trained on). Conditions: `agents.evaluation.CONDITIONS`.
 
@@ -70,7 +71,7 @@ class ControllerSpec:
 
 
 def default_controllers(agents: Mapping[str, str] | None = None) -> list[ControllerSpec]:
-    """The benchmark's controllers: scripted ones, the shipped SAC, and `agents` (name -> path)."""
+    """The benchmark's controllers: scripted ones, every shipped policy, and `agents` (name -> path)."""
     from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL, resolve_mirror_average
 
     from .training import POLICIES_DIR, resolve_agent, trained_env_kwargs

@@ -136,6 +136,23 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
                                             "perception_mirror_average": False},  # as shipped (before 0.14.0's default)
                              "n_timesteps": 60_000, "seed": 0,
                              "eval_freq": 5000, "eval_episodes": 20},
+    # SAC trained under randomised payload (0-50 g) and stiffness (0.7-1.3), 30 % of
+    # episodes on the nominal finger (without them SAC failed the nominal finger: 43 %),
+    # with the marker error's integral and the markers' velocity in its observation
+    # (a memoryless policy as a PI controller), 128 x 128 units and batches of 128 (2.5x
+    # faster gradient steps than the sac.yml entry's 256: 50,367 steps in 30 min here
+    # against 35,447). Made with --n-timesteps 55000 --max-minutes 30, which stopped it at
+    # 50,367 steps: stop_at_steps retrains that run exactly. Measured on the benchmark's
+    # 100 seeds: 88 % nominal (median 0.79 mm), 85 % on payload and stiffness
+    # (benchmarks/results/agents_0.17/); issue 9's 95 % / 90 % are not met.
+    "sac-reach-randomized": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
+                             "env_kwargs": {"randomize": {"push_probability": 0.0, "lighting_levels": None,
+                                                          "nominal_probability": 0.3},
+                                            "perception_model": "loop-AP72k", "perception_mirror_average": True},
+                             "overrides": {"env_wrapper": ["agents.wrappers.ErrorIntegral", "agents.wrappers.MarkerVelocity"],
+                                           "policy_kwargs": "dict(net_arch=[128, 128])", "batch_size": 128},
+                             "n_timesteps": 55_000, "stop_at_steps": 50_367, "seed": 0,
+                             "eval_freq": 5000, "eval_episodes": 20},
 }
 
 

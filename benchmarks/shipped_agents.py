@@ -1,0 +1,23 @@
+"""The benchmark's rows of the shipped SB3 policies alone (`agents/policies/*.zip`), every
+condition, 100 Reach episodes a cell on the benchmark's seeds, Track circle and sweep:
+`softfinger benchmark`'s trained rows without the scripted ones (resumes cell by cell
+into --out).
+
+    python benchmarks/shipped_agents.py --out runs/benchmark-shipped --workers 2 [--only sac-reach-randomized]
+"""
+
+import argparse
+
+from agents.benchmark import default_controllers, run_benchmark
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--only", nargs="+", default=None, help="these shipped names (default: every shipped policy)")
+    args = ap.parse_args()
+    specs = [s for s in default_controllers() if s.kind == "sb3" and (args.only is None or s.name in args.only)]
+    if not specs:
+        ap.error(f"no shipped policy among {args.only}")
+    run_benchmark(args.out, episodes=args.episodes, controllers=specs, workers=args.workers)

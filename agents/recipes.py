@@ -142,7 +142,9 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
     # (a memoryless policy as a PI controller), 128 x 128 units and batches of 128 (2.5x
     # faster gradient steps than the sac.yml entry's 256: 50,367 steps in 30 min here
     # against 35,447). Made with --n-timesteps 55000 --max-minutes 30, which stopped it at
-    # 50,367 steps: stop_at_steps retrains that run exactly. Measured on the benchmark's
+    # 50,367 steps: stop_at_steps stops the recipe there, as the budget stopped the run
+    # (the mechanism gives identical weights on a small run, tests/test_agents.py; this
+    # 30-min recipe was not rerun). Measured on the benchmark's
     # 100 seeds: 88 % nominal (median 0.79 mm), 85 % on payload and stiffness
     # (benchmarks/results/agents_0.17/); issue 9's 95 % / 90 % are not met.
     "sac-reach-randomized": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",

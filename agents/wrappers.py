@@ -241,6 +241,8 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
     and 0.11.0's runs, README "Agents")."""
 
     MODES = ("command", "feedforward", "target", "gains")
+    # The modes whose action is added to a base command that the observation shows.
+    _COMMAND_MODES = ("command", "feedforward")
 
     def __init__(self, env: gym.Env, mode: str = "command", scale: float = 0.2, target_mm: float = 5.0,
                  damping: float = 1.25, gain: float = 0.4, table: Any = None,
@@ -267,19 +269,19 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # Built in every mode, so that its keywords are checked even where the open loop acts.
         closed = ClosedLoopController(_table(table), gain=gain, damping=damping, uncertainty_floor_mm=uncertainty_floor_mm)
         self.controller = OpenLoopController(closed.table) if mode == "feedforward" else closed
-        if mode in ("command", "feedforward"):
+        if mode in self._COMMAND_MODES:
             self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
             self.observation_space = spaces.Dict({**space.spaces,
                                                   "base_action": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)})
         else:
             self.action_space = spaces.Box(-1.0, 1.0, shape=(9 if mode == "target" else 2,), dtype=np.float32)
-        self._gain, self._damping = getattr(self.controller, "gain", 0.0), getattr(self.controller, "damping", 0.0)
+        self._gain, self._damping = closed.gain, closed.damping
         self._base = -np.ones(4)
         self._obs_in: dict[str, np.ndarray] | None = None  # the last observation; None until reset
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._obs_in = obs
-        if self.mode not in ("command", "feedforward"):
+        if self.mode not in self._COMMAND_MODES:
             return obs
         self._base = np.asarray(self.controller.act(obs), np.float64)
         return {**obs, "base_action": self._base.astype(np.float32)}
@@ -297,7 +299,7 @@ class ResidualControl(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if a.shape != (n,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {n} finite corrections in [-1, 1] (mode {self.mode!r}), got {action!r}")
         a = np.clip(a, -1.0, 1.0)
-        if self.mode in ("command", "feedforward"):
+        if self.mode in self._COMMAND_MODES:
             base = self._base
             command = np.clip(base + self.scale * a, -1.0, 1.0)
         elif self.mode == "target":

@@ -17,7 +17,9 @@ if __name__ == "__main__":
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", nargs="+", default=None, help="these shipped names (default: every shipped policy)")
     args = ap.parse_args()
-    specs = [s for s in default_controllers() if s.kind == "sb3" and (args.only is None or s.name in args.only)]
-    if not specs:
-        ap.error(f"no shipped policy among {args.only}")
+    shipped = [s for s in default_controllers() if s.kind == "sb3"]
+    unknown = sorted(set(args.only or ()) - {s.name for s in shipped})
+    if unknown:
+        ap.error(f"--only {unknown}: not shipped policies; shipped: {[s.name for s in shipped]}")
+    specs = [s for s in shipped if args.only is None or s.name in args.only]
     run_benchmark(args.out, episodes=args.episodes, controllers=specs, workers=args.workers)

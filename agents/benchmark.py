@@ -2,6 +2,7 @@
 
     softfinger benchmark --out runs/benchmark               # 100 episodes a cell
     softfinger benchmark --out runs/benchmark --quick       # a few episodes: does it all run?
+    softfinger benchmark --out runs/b --controllers 'open loop' sac-reach-randomized   # these rows only
 
 Controllers (`CONTROLLERS`): the open loop (the calibrated map, never looking), the
 scripted closed loop on perceived markers, the same on true markers (a privileged
@@ -100,6 +101,22 @@ def default_controllers(agents: Mapping[str, str] | None = None) -> list[Control
         specs.append(ControllerSpec(name, "sb3", kw, path=path, env_wrapper=meta.get("env_wrapper"),
                                     note=f"{kw.get('obs_mode', 'perception')} obs; {budget}"))
     return specs
+
+
+def select_controllers(specs: Sequence[ControllerSpec], names: Sequence[str] | None) -> list[ControllerSpec]:
+    """The controllers of `specs` named in `names`, in `specs`' order (None: all of them).
+
+    A name that is not among them is an error that lists the known names, so a typo never
+    gives a silently smaller benchmark."""
+    specs = list(specs)
+    if names is None:
+        return specs
+    names = list(names)
+    known = [s.name for s in specs]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise ValueError(f"controllers must be among {known}, got {names!r}")
+    return [s for s in specs if s.name in names]
 
 
 def scripted_controller(kind: str, table: Any, env_id: str, **closed_loop: Any) -> Any:

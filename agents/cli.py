@@ -285,10 +285,10 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _benchmark(args: argparse.Namespace) -> int:
-    from agents.benchmark import default_controllers, run_benchmark
+    from agents.benchmark import default_controllers, run_benchmark, select_controllers
 
     agents = _key_values(args.agent, "--agent", parse=False)
-    controllers = default_controllers({k: str(v) for k, v in agents.items()})
+    controllers = select_controllers(default_controllers({k: str(v) for k, v in agents.items()}), args.controllers)
     if args.quick:
         episodes, conditions, track = 2, args.conditions or ["nominal", "payload_20g"], 1
     else:
@@ -583,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", "--episodes", dest="episodes", type=int, default=100, help="Reach episodes a cell (Track: a tenth)")
     p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), default=None, help="default: all")
     p.add_argument("--agent", nargs="*", metavar="NAME=PATH", help="also benchmark these trained agents")
+    p.add_argument("--controllers", nargs="+", metavar="NAME", default=None,
+                   help="only these controllers, by their row names (e.g. 'closed loop (perceived)', "
+                        "sac-reach-randomized, an --agent NAME; default: all)")
     p.add_argument("--workers", type=int, default=1, help="cells run in this many processes")
     p.set_defaults(func=_benchmark)
     return parser

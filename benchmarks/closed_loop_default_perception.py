@@ -1,7 +1,8 @@
 """The benchmark's scripted closed loops on perceived markers (with and without damping)
 through the environments' default perception model, every condition, 100 Reach episodes
 a cell on the benchmark's seeds, Track circle and sweep: `softfinger benchmark`'s
-perceived rows alone (resumes cell by cell into --out).
+perceived rows alone (resumes cell by cell into --out). The same as `softfinger benchmark
+--controllers 'closed loop (perceived)' 'closed loop + damping (perceived)'`.
 
     python benchmarks/closed_loop_default_perception.py --out runs/benchmark-default-perception --workers 2
 
@@ -10,7 +11,9 @@ perceived rows alone (resumes cell by cell into --out).
 
 import argparse
 
-from agents.benchmark import default_controllers, run_benchmark
+from agents.benchmark import default_controllers, run_benchmark, select_controllers
+
+PERCEIVED = ["closed loop (perceived)", "closed loop + damping (perceived)"]
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -18,5 +21,5 @@ if __name__ == "__main__":
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    specs = [s for s in default_controllers() if "(perceived)" in s.name]
+    specs = select_controllers(default_controllers(), PERCEIVED)
     run_benchmark(args.out, episodes=args.episodes, controllers=specs, workers=args.workers)

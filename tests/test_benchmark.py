@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from agents.benchmark import ControllerSpec, run_benchmark
+from agents.benchmark import ControllerSpec, run_benchmark, select_controllers
 from agents.training import train_agent
 
 
@@ -66,3 +66,30 @@ def test_track_cells_alone_give_the_track_table_and_plots(tmp_path):
     rms = json.loads((out / "benchmark.json").read_text())["results"]["track|open loop|circle"]["tip_rms_mm"]
     assert f"| open loop | {rms:.2f} |" in md and 0 < rms < 2.0  # the look-ahead map follows the nominal circle
     assert not (out / "success.png").exists() and (out / "track_circle.png").stat().st_size > 1000
+
+
+def test_select_controllers_keeps_the_benchmarks_order_and_refuses_unknown_names():
+    specs = [ControllerSpec(n, "open_loop") for n in ("open loop", "closed loop (perceived)", "sac")]
+    assert [s.name for s in select_controllers(specs, ["sac", "open loop"])] == ["open loop", "sac"]
+    assert select_controllers(specs, None) == specs
+    for bad in (["open-loop"], ["sac", "sacc"], []):
+        with pytest.raises(ValueError, match=r"controllers must be among \['open loop', 'closed loop \(perceived\)', 'sac'\]"):
+            select_controllers(specs, bad)
+
+
+def test_benchmark_controllers_runs_only_the_named_rows(tmp_path, monkeypatch):
+    """`softfinger benchmark --controllers A B` hands run_benchmark A and B alone, shipped names included."""
+    import agents.benchmark as bm
+    from agents.cli import main
+
+    seen = {}
+
+    def fake_run(out, controllers, **kw):
+        seen["names"] = [c.name for c in controllers]
+        (tmp_path / "b" / "benchmark.md").write_text("table")
+        return {}
+
+    monkeypatch.setattr(bm, "run_benchmark", fake_run)
+    assert main(["benchmark", "--out", str(tmp_path / "b"), "--quick",
+                 "--controllers", "sac-reach-randomized", "closed loop (perceived)"]) == 0
+    assert seen["names"] == ["closed loop (perceived)", "sac-reach-randomized"]

@@ -24,6 +24,7 @@ from agents.cli import main
     (["eval-agent", "--agent", "closed-loop", "--uncertainty-floor-mm", "inf"], "--uncertainty-floor-mm must be a finite"),
     (["sweep", "--out", "OUT/s", "--grid", "gamma=0.9"], "grid['gamma'] must be a non-empty list"),
     (["benchmark", "--out", "OUT/b", "--episodes", "0"], "episodes must be >= 1"),
+    (["benchmark", "--out", "OUT/b", "--controllers", "open-loop"], "controllers must be among"),
 ])
 def test_user_errors_are_one_line_on_stderr_with_exit_status_2(argv, match, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # commands without --out write under ./runs

@@ -64,6 +64,41 @@ class RelativePressure(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(obs), reward, terminated, truncated, info
 
 
+class NetCommand(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """The action is the net command (x, y) in [-1, 1]^2 instead of four chamber
+    commands: x = (right - left) / P_max, y = (down - up) / P_max, split onto one chamber
+    per axis as the Reach targets, the Track paths and the scripted controllers split it
+    (`softfinger_env.sim.paths.net_to_chambers`), never two opposing ones.
+
+    Every Reach target is the rest shape of a net command in that square, so no target
+    is out of reach; what goes is the redundancy of four commands for a two-dimensional
+    bend (opposing chambers pressurised together bend the simulated finger exactly as
+    their difference does), which halves what a policy must explore and keeps it in the regime the
+    scripted controllers and the targets use.
+
+        env = NetCommand(gym.make("SoftFingerReach-v0"))
+
+    rl-zoo3's `env_wrapper: agents.wrappers.NetCommand`, alone or with the others."""
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ActionWrapper.__init__(self, env)
+        space = env.action_space
+        if not (isinstance(space, spaces.Box) and space.shape == (4,)
+                and np.all(space.low == -1.0) and np.all(space.high == 1.0)):
+            raise ValueError(f"NetCommand needs the environments' four chamber commands Box(-1, 1, (4,)), got {space!r}")
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def action(self, action: np.ndarray) -> np.ndarray:
+        a = np.asarray(action, np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be a net command of 2 finite numbers (x: right - left, y: down - up, "
+                             f"in [-1, 1], values outside clipped), got {action!r}")
+        x, y = np.clip(a, -1.0, 1.0)
+        fraction = np.array([max(-y, 0.0), max(y, 0.0), max(-x, 0.0), max(x, 0.0)])  # up, down, left, right
+        return (2.0 * fraction - 1.0).astype(np.float32)  # -1 = 0 kPa, +1 = P_max
+
+
 class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The observation gains `markers_velocity` (9,): the observed markers' change since
     the previous step times `scale` (observation units per step; 0 at reset), clipped to

@@ -300,3 +300,33 @@ def test_the_error_integral_sums_the_clipped_marker_error_and_starts_afresh_each
         ErrorIntegral(gym.make("SoftFingerReach-v0", obs_mode="state"), gain=0.0)
     with pytest.raises(ValueError, match="'markers' and 'target'"):
         ErrorIntegral(gym.make("SoftFingerReach-v0", obs_mode="image"))
+
+
+def test_net_command_splits_the_bend_onto_one_chamber_per_axis_and_reaches_the_target():
+    from agents.wrappers import NetCommand
+
+    env = NetCommand(gym.make("SoftFingerReach-v0", obs_mode="state"))
+    assert env.action_space.shape == (2,)
+    # x = (right - left) / P_max, y = (down - up) / P_max; -1 = 0 kPa, +1 = P_max.
+    np.testing.assert_allclose(env.action(np.array([0.5, -0.25])), [-0.5, -1.0, -1.0, 0.0])
+    np.testing.assert_allclose(env.action(np.array([-2.0, 0.75])), [-1.0, 0.5, 1.0, -1.0])  # clipped at -1
+    _, info = env.reset(seed=3)
+    p = env.unwrapped.target.pressure_kpa / env.unwrapped.max_kpa  # the target's own pressures (one chamber per axis)
+    net = np.array([p[3] - p[2], p[1] - p[0]])
+    assert np.abs(net).max() > 0.3  # a real bend
+    for _ in range(90):
+        _, _, _, _, info = env.step(net.astype(np.float32))
+    # Holding the target's net command is the open loop on its own finger: exact.
+    assert info["marker_error_mm"] < 0.2 and info["is_success"]
+    np.testing.assert_allclose(info["pressure_kpa"], env.unwrapped.target.pressure_kpa, atol=0.5)
+    with pytest.raises(ValueError, match="net command of 2 finite numbers"):
+        env.step(np.array([0.1, np.nan], np.float32))
+    with pytest.raises(ValueError, match="needs the environments' four chamber commands"):
+        NetCommand(env)  # already two-dimensional
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(make_env("SoftFingerReach-v0", {"obs_mode": "state"}, "agents.wrappers.NetCommand"), skip_render_check=True)
+    assert [str(w.message) for w in caught if "different from the unwrapped" not in str(w.message)] == []
+    env.close()

@@ -155,6 +155,25 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
                                            "policy_kwargs": "dict(net_arch=[128, 128])", "batch_size": 128},
                              "n_timesteps": 55_000, "stop_at_steps": 50_367, "seed": 0,
                              "eval_freq": 5000, "eval_episodes": 20},
+    # sac-reach-randomized's configuration with the action as the net command (x, y)
+    # (agents.wrappers.NetCommand: one chamber per axis, as the targets are made; in the
+    # simulated finger opposing chambers bend it exactly by their difference, so four
+    # commands carry a null space the policy explored for nothing) and Adam's foreach
+    # implementation (gradient steps 14.7 against 17.2-20.4 ms on one core here). Made with
+    # --n-timesteps 100000 --max-minutes 30, which stopped it at 45,180 steps beside the
+    # same run on seed 1. Measured on the benchmark's 100 seeds: 92 % nominal (median
+    # 0.86 mm), 90 % on payload and stiffness (0.54 mm); seed 1: 96 % / 85 %
+    # (benchmarks/results/agents_0.18/).
+    "sac-reach-net-command": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
+                              "env_kwargs": {"randomize": {"push_probability": 0.0, "lighting_levels": None,
+                                                           "nominal_probability": 0.3},
+                                             "perception_model": "loop-AP72k", "perception_mirror_average": True},
+                              "overrides": {"env_wrapper": ["agents.wrappers.NetCommand", "agents.wrappers.ErrorIntegral",
+                                                            "agents.wrappers.MarkerVelocity"],
+                                            "policy_kwargs": "dict(net_arch=[128, 128], optimizer_kwargs=dict(foreach=True))",
+                                            "batch_size": 128},
+                              "n_timesteps": 100_000, "stop_at_steps": 45_180, "seed": 0,
+                              "eval_freq": 5000, "eval_episodes": 20},
 }
 
 

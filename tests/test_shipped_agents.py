@@ -29,6 +29,7 @@ def test_every_recipe_is_shipped_with_the_metadata_it_describes():
             assert model.batch_size == kw["batch_size"]
         if "policy_kwargs" in kw:
             assert model.policy.net_arch == kw["policy_kwargs"]["net_arch"]
+            assert model.policy.optimizer_kwargs == kw["policy_kwargs"].get("optimizer_kwargs", {})
 
 
 @pytest.mark.slow
@@ -44,13 +45,15 @@ def test_the_shipped_sac_reaches_on_fresh_seeds_through_the_sensor():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("condition", ["nominal", "payload_stiffness"])
-def test_the_randomised_sac_holds_on_the_nominal_and_the_disturbed_finger(condition):
-    model = load_agent("sac-reach-randomized")
+@pytest.mark.parametrize("name", ["sac-reach-randomized", "sac-reach-net-command"])
+def test_the_randomised_sacs_hold_on_the_nominal_and_the_disturbed_finger(name, condition):
+    model = load_agent(name)
     kw = trained_env_kwargs(model.softfinger)  # its env keywords less its training randomisation
     assert "randomize" not in kw
     if condition == "payload_stiffness":  # the ranges it was trained on, without its nominal share
         kw["randomize"] = {"push_probability": 0.0, "lighting_levels": None}
-    # Fresh seeds; a reduced form of what it measures on 100 (88 % nominal, 85 % disturbed).
+    # Fresh seeds; a reduced form of what they measure on 100 (88 % / 85 % and 92 % / 90 %,
+    # nominal / disturbed).
     s = summarize(run_episodes(model, "SoftFingerReach-v0", kw, seeds=range(300_000, 300_010),
                                env_wrapper=model.softfinger.get("env_wrapper")))
     assert s["success_rate"] >= 0.7 and s["marker_error_median_mm"] <= 1.5, s

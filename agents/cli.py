@@ -217,6 +217,10 @@ def _eval_agent(args: argparse.Namespace) -> int:
         raise ValueError(f"--condition must be one of {list(CONDITIONS)}, got {args.condition!r}")
     if args.damping and args.agent != "closed-loop":
         raise ValueError(f"--damping is the closed loop's (--agent closed-loop), got --agent {args.agent}")
+    if args.damping is not None:  # before the steady-state table is built (seconds), not after
+        from agents.checks import non_negative
+
+        non_negative("damping", args.damping)
     if args.uncertainty_floor_mm is not None and args.agent != "closed-loop":
         raise ValueError(f"--uncertainty-floor-mm is the closed loop's (--agent closed-loop), got --agent {args.agent}")
     if args.uncertainty_floor_mm is not None and not (math.isfinite(args.uncertainty_floor_mm)

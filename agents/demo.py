@@ -464,7 +464,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
                 action, state = controller.predict(obs, state=state, episode_start=episode_start, deterministic=True)
                 episode_start = np.zeros(1, bool)
                 leg = u.path.leg(u.sim.time_s) if hasattr(u.path, "leg") else ""  # the leg this step's target is on
-                obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(4))
+                obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(env.action_space.shape))
                 t_global += dt
                 tip_true = info["markers_true_mm"][2]
                 tip_pred = info["markers_pred_mm"][2]

@@ -215,3 +215,17 @@ def test_a_finished_demo_under_an_earlier_default_model_is_reported_not_refused(
     (old / "summary.json").write_text(json.dumps(summary))
     with pytest.raises(ValueError, match="another config"):
         run_demo(old, cfg, progress=False)
+
+
+def test_a_policy_with_a_two_dimensional_action_runs_the_demo(tmp_path):
+    """sac-reach-net-command acts through agents.wrappers.NetCommand: the demo steps the
+    wrapped env with the policy's own action shape (it once reshaped every action to 4)."""
+    import json
+
+    res = run_demo(tmp_path / "n", DemoConfig(controller="sac-reach-net-command", seconds=0.2, segments=("circle",),
+                                              gif_seconds=0), progress=False)
+    with open(res.files["steps"]) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6 and json.loads(res.files["summary_json"].read_text())["perception"] == "loop-AP72k"
+    errors = [float(r["tip_error_mm"]) for r in rows]
+    assert all(np.isfinite(errors)) and max(errors) < 20.0, errors  # a circle starting near rest, held near it

@@ -94,9 +94,9 @@ class NetCommand(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be a net command of 2 finite numbers (x: right - left, y: down - up, "
                              f"in [-1, 1], values outside clipped), got {action!r}")
-        x, y = np.clip(a, -1.0, 1.0)
-        fraction = np.array([max(-y, 0.0), max(y, 0.0), max(-x, 0.0), max(x, 0.0)])  # up, down, left, right
-        return (2.0 * fraction - 1.0).astype(np.float32)  # -1 = 0 kPa, +1 = P_max
+        from softfinger_env.sim.paths import net_to_chambers
+
+        return (2.0 * net_to_chambers(a, 1.0) - 1.0).astype(np.float32)  # fractions of P_max; -1 = 0 kPa, +1 = P_max
 
 
 class MarkerVelocity(gym.Wrapper, gym.utils.RecordConstructorArgs):

@@ -188,6 +188,37 @@ class ErrorIntegral(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(obs), reward, terminated, truncated, info
 
 
+class PrecisionReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Adds `reward_precision = weight * exp(-marker_error_mm / scale_mm)` to the reward
+    (and to `info`): a term that is flat far from the target and steep within a few
+    `scale_mm` of it. The environments' reward, -marker_error_mm / 10 mm, pays the same
+    0.1 a step for the last millimetre as for the first, so a policy that stops 3 mm
+    short of a target (outside the 2 mm success threshold) loses little; measured on
+    `sac-reach-net-command`'s nominal misses: 7 of 8 held the finger 2.4-5.0 mm from the
+    perceived target while the CNN read it to within 0.9 mm. With the defaults the term
+    is worth 0.37 a step at 2 mm, 0.61 at 1 mm and 1 on the target. It reads the true
+    marker error in `info` (the reward's own input), never the observation.
+
+        env = PrecisionReward(gym.make("SoftFingerReach-v0"), weight=1.0, scale_mm=2.0)
+
+    rl-zoo3's `env_wrapper: agents.wrappers.PrecisionReward` (or with keywords,
+    `{agents.wrappers.PrecisionReward: {scale_mm: 1.0}}`), alone or with the others."""
+
+    def __init__(self, env: gym.Env, weight: float = 1.0, scale_mm: float = 2.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, weight=weight, scale_mm=scale_mm)
+        gym.Wrapper.__init__(self, env)
+        self.weight = positive("weight", weight, 100.0, "reward a step on the target")
+        self.scale_mm = positive("scale_mm", scale_mm, 100.0, "mm")
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        error = info.get("marker_error_mm")
+        if error is None or not np.isfinite(error):
+            raise ValueError(f"PrecisionReward needs a finite info['marker_error_mm'] from the environment, got {error!r}")
+        bonus = self.weight * float(np.exp(-float(error) / self.scale_mm))
+        return obs, float(reward) + bonus, terminated, truncated, {**info, "reward_precision": bonus}
+
+
 _TABLES: dict[str, Any] = {}
 
 

@@ -330,3 +330,32 @@ def test_net_command_splits_the_bend_onto_one_chamber_per_axis_and_reaches_the_t
         check_env(make_env("SoftFingerReach-v0", {"obs_mode": "state"}, "agents.wrappers.NetCommand"), skip_render_check=True)
     assert [str(w.message) for w in caught if "different from the unwrapped" not in str(w.message)] == []
     env.close()
+
+
+def test_precision_reward_adds_the_exponential_of_the_true_marker_error_and_nothing_else():
+    from agents.wrappers import PrecisionReward
+
+    inner = gym.make("SoftFingerReach-v0", obs_mode="state")
+    env = PrecisionReward(gym.make("SoftFingerReach-v0", obs_mode="state"), weight=0.5, scale_mm=2.0)
+    obs_a, _ = inner.reset(seed=4)
+    obs_b, _ = env.reset(seed=4)
+    np.testing.assert_array_equal(obs_a["markers"], obs_b["markers"])
+    action = 2.0 * inner.unwrapped.target.pressure_kpa / inner.unwrapped.max_kpa - 1.0  # the target's own command
+    bonuses = []
+    for _ in range(90):
+        obs_a, r_a, *_, info_a = inner.step(action.astype(np.float32))
+        obs_b, r_b, *_, info_b = env.step(action.astype(np.float32))
+        np.testing.assert_array_equal(obs_a["markers"], obs_b["markers"])  # the reward only, not the dynamics
+        assert info_b["reward_precision"] == pytest.approx(0.5 * np.exp(-info_a["marker_error_mm"] / 2.0), rel=1e-12)
+        assert r_b == pytest.approx(r_a + info_b["reward_precision"], rel=1e-12)
+        bonuses.append(info_b["reward_precision"])
+    # Far at the start (nearly nothing), on the target at the end (nearly the whole weight).
+    assert bonuses[0] < 0.01 and bonuses[-1] > 0.45 and info_b["is_success"]
+    for kwargs, match in (({"scale_mm": 0.0}, "scale_mm must be in"), ({"weight": float("nan")}, "weight must be in")):
+        with pytest.raises(ValueError, match=match):
+            PrecisionReward(inner, **kwargs)
+    spec = make_env("SoftFingerReach-v0", {"obs_mode": "state"},
+                    [{"agents.wrappers.PrecisionReward": {"scale_mm": 1.0}}]).spec
+    assert spec.additional_wrappers[-1].kwargs == {"weight": 1.0, "scale_mm": 1.0}
+    inner.close()
+    env.close()

@@ -45,7 +45,7 @@ def test_the_shipped_sac_reaches_on_fresh_seeds_through_the_sensor():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("condition", ["nominal", "payload_stiffness"])
-# sac-reach-precision, the shipped policy that meets issue 9's targets; sac-reach-randomized and
+# sac-reach-precision, the shipped policy nearest issue 9's targets; sac-reach-randomized and
 # sac-reach-net-command run the same loading, wrapping and evaluation path (their files: the
 # metadata test above).
 @pytest.mark.parametrize("name", ["sac-reach-precision"])

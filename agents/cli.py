@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime
 import json
 import math
@@ -193,7 +194,7 @@ def _train_agent(args: argparse.Namespace) -> int:
     if args.recipe is not None:
         from agents.recipes import AGENT_RECIPES
 
-        recipe = dict(AGENT_RECIPES[args.recipe])
+        recipe = copy.deepcopy(AGENT_RECIPES[args.recipe])  # recipes share nested dicts; train_agent gets its own
         train_agent(args.out, str(recipe.pop("algo")), str(recipe.pop("env_id")), progress_bar=not args.no_progress,
                     trust_code=args.trust_code, **recipe)
         return 0

@@ -174,27 +174,22 @@ AGENT_RECIPES: dict[str, dict[str, object]] = {
                                             "batch_size": 128},
                               "n_timesteps": 100_000, "stop_at_steps": 45_180, "seed": 0,
                               "eval_freq": 5000, "eval_episodes": 20},
-    # sac-reach-net-command's configuration with agents.wrappers.PrecisionReward (weight 2,
-    # scale 2 mm: 2 * exp(-error / 2 mm) added to the reward, steep near the target, where
-    # 7 of sac-reach-net-command's 8 nominal misses stopped 2.4-5.0 mm short). Made with
-    # --n-timesteps 100000 --max-minutes 30, which stopped it at 43,935 steps beside a
-    # second run. Measured on the benchmark's 100 seeds: 97 % nominal (median 0.61 mm),
-    # 97 % on payload and stiffness (0.44 mm); chosen among four such runs there, so also
-    # measured on 200 fresh seeds (from 300000, 400000, 500000): 93.5 % and 96.0 %
-    # (benchmarks/results/agents_0.19/); issue 9's 95 % nominal is not shown.
-    "sac-reach-precision": {"algo": "sac", "env_id": "SoftFingerReach-v0", "obs_mode": "perception",
-                            "env_kwargs": {"randomize": {"push_probability": 0.0, "lighting_levels": None,
-                                                         "nominal_probability": 0.3},
-                                           "perception_model": "loop-AP72k", "perception_mirror_average": True},
-                            "overrides": {"env_wrapper": ["agents.wrappers.NetCommand",
-                                                          {"agents.wrappers.PrecisionReward": {"weight": 2.0,
-                                                                                               "scale_mm": 2.0}},
-                                                          "agents.wrappers.ErrorIntegral",
-                                                          "agents.wrappers.MarkerVelocity"],
-                                          "policy_kwargs": "dict(net_arch=[128, 128], optimizer_kwargs=dict(foreach=True))",
-                                          "batch_size": 128},
-                            "n_timesteps": 100_000, "stop_at_steps": 43_935, "seed": 0,
-                            "eval_freq": 5000, "eval_episodes": 20},
+}
+# sac-reach-net-command's configuration with agents.wrappers.PrecisionReward (weight 2,
+# scale 2 mm: 2 * exp(-error / 2 mm) added to the reward, steep near the target, where
+# 7 of sac-reach-net-command's 8 nominal misses stopped 2.4-5.0 mm short). Made with
+# --n-timesteps 100000 --max-minutes 30, which stopped it at 43,935 steps beside a
+# second run. Measured on the benchmark's 100 seeds: 97 % nominal (median 0.61 mm),
+# 97 % on payload and stiffness (0.44 mm); chosen among four such runs there, so also
+# measured on 200 fresh seeds (from 300000, 400000, 500000): 93.5 % and 96.0 %
+# (benchmarks/results/agents_0.19/); issue 9's 95 % nominal is not shown.
+AGENT_RECIPES["sac-reach-precision"] = {
+    **AGENT_RECIPES["sac-reach-net-command"],
+    "overrides": {**AGENT_RECIPES["sac-reach-net-command"]["overrides"],  # type: ignore[dict-item]
+                  "env_wrapper": ["agents.wrappers.NetCommand",
+                                  {"agents.wrappers.PrecisionReward": {"weight": 2.0, "scale_mm": 2.0}},
+                                  "agents.wrappers.ErrorIntegral", "agents.wrappers.MarkerVelocity"]},
+    "stop_at_steps": 43_935,
 }
 
 

@@ -8,7 +8,7 @@ Controllers (`CONTROLLERS`): the open loop (the calibrated map, never looking), 
 scripted closed loop on perceived markers, the same on true markers (a privileged
 reference), and trained SB3 policies: every shipped one (`agents/policies/*.zip`:
 `sac-reach-perception`, `sac-reach-randomized`, `sac-reach-net-command`,
-`sac-reach-precision`) and any
+`sac-reach-precision`, `sac-reach-half-nominal`) and any
 `--agent NAME=PATH` (a run folder or model .zip of `softfinger train-agent`, evaluated
 on the observation it was trained on). Conditions: `agents.evaluation.CONDITIONS`.
 

@@ -541,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "eval-agent", help="a trained or scripted controller on held-out seeds under a condition (JSON)")
     p.add_argument("--agent", required=True,
-                   help="a shipped policy (sac-reach-perception, sac-reach-randomized, sac-reach-net-command, sac-reach-precision), a train-agent run folder or .zip, or open-loop / closed-loop")
+                   help="a shipped policy (sac-reach-perception, sac-reach-randomized, sac-reach-net-command, sac-reach-precision, sac-reach-half-nominal), a train-agent run folder or .zip, or open-loop / closed-loop")
     p.add_argument("--trust-code", action="store_true",
                    help="load a model file that holds pickled code (a lambda schedule) as SB3 does; only for a file "
                         "you trust (default: refused, since loading it would run that code)")

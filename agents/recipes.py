@@ -191,6 +191,21 @@ AGENT_RECIPES["sac-reach-precision"] = {
                                   "agents.wrappers.ErrorIntegral", "agents.wrappers.MarkerVelocity"]},
     "stop_at_steps": 43_935,
 }
+# sac-reach-precision's configuration with half of the episodes on the nominal finger
+# (randomize.nominal_probability 0.5, not 0.3): its nominal misses were its own
+# precision at middle bends, not the sensor's. Made with --n-timesteps 100000
+# --max-minutes 30, which stopped it at 75,621 steps beside a second run (this machine
+# made 10,000 steps in about 215 s that day against 342-409 s for the earlier runs).
+# Chosen on the benchmark's 100 seeds (100 % nominal, median 0.44 mm; 93 % on payload
+# and stiffness) against a target_entropy -4 run (97 / 91 %), then measured on 400
+# fresh seeds: 99.2 % nominal, 94.0 % on payload and stiffness (sac-reach-precision on
+# the same: 94.5 / 97.0 %), benchmarks/results/agents_0.20/.
+AGENT_RECIPES["sac-reach-half-nominal"] = {
+    **AGENT_RECIPES["sac-reach-precision"],
+    "env_kwargs": {**AGENT_RECIPES["sac-reach-precision"]["env_kwargs"],  # type: ignore[dict-item]
+                   "randomize": {"push_probability": 0.0, "lighting_levels": None, "nominal_probability": 0.5}},
+    "stop_at_steps": 75_621,
+}
 
 
 def reproduce(out: str | os.PathLike[str], names: Sequence[str] | None = None,

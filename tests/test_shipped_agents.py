@@ -45,18 +45,19 @@ def test_the_shipped_sac_reaches_on_fresh_seeds_through_the_sensor():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("condition", ["nominal", "payload_stiffness"])
-# sac-reach-precision, the shipped policy nearest issue 9's targets; sac-reach-randomized and
-# sac-reach-net-command run the same loading, wrapping and evaluation path (their files: the
-# metadata test above).
-@pytest.mark.parametrize("name", ["sac-reach-precision"])
+# sac-reach-half-nominal, the shipped policy that meets issue 9's targets on fresh seeds;
+# sac-reach-randomized, sac-reach-net-command and sac-reach-precision run the same loading,
+# wrapping and evaluation path (their files: the metadata test above).
+@pytest.mark.parametrize("name", ["sac-reach-half-nominal"])
 def test_the_randomised_sacs_hold_on_the_nominal_and_the_disturbed_finger(name, condition):
     model = load_agent(name)
     kw = trained_env_kwargs(model.softfinger)  # its env keywords less its training randomisation
     assert "randomize" not in kw
     if condition == "payload_stiffness":  # the ranges it was trained on, without its nominal share
         kw["randomize"] = {"push_probability": 0.0, "lighting_levels": None}
-    # Fresh seeds; a reduced form of what it measures (nominal 94.7 % of 300 episodes on four
-    # seed sets; these ten are among the hardest: 7 of 10 here, 8 for sac-reach-net-command).
+    # Fresh seeds; a reduced form of its targets (95 % nominal, 90 % disturbed): on 400 fresh
+    # episodes it reaches 99.2 % and 94.0 % (the 50 from 300000: 98 % and 82 %), on these ten
+    # 10 and 10.
     s = summarize(run_episodes(model, "SoftFingerReach-v0", kw, seeds=range(300_000, 300_010),
                                env_wrapper=model.softfinger.get("env_wrapper")))
-    assert s["success_rate"] >= 0.7 and s["marker_error_median_mm"] <= 1.5, s
+    assert s["success_rate"] >= (0.9 if condition == "nominal" else 0.8) and s["marker_error_median_mm"] <= 1.0, s

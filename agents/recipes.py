@@ -199,7 +199,9 @@ AGENT_RECIPES["sac-reach-precision"] = {
 # Chosen on the benchmark's 100 seeds (100 % nominal, median 0.44 mm; 93 % on payload
 # and stiffness) against a target_entropy -4 run (97 / 91 %), then measured on 400
 # fresh seeds: 99.2 % nominal, 94.0 % on payload and stiffness (sac-reach-precision on
-# the same: 94.5 / 97.0 %), benchmarks/results/agents_0.20/.
+# the same: 94.5 / 97.0 %), benchmarks/results/agents_0.20/. Measured after the choice:
+# the 30 % share trained to the same 75,621 steps is as good nominally and better on the
+# disturbed finger, so the steps, not the share, made the gain.
 AGENT_RECIPES["sac-reach-half-nominal"] = {
     **AGENT_RECIPES["sac-reach-precision"],
     "env_kwargs": {**AGENT_RECIPES["sac-reach-precision"]["env_kwargs"],  # type: ignore[dict-item]

@@ -194,9 +194,9 @@ AGENT_RECIPES["sac-reach-precision"] = {
 # sac-reach-precision's configuration with half of the episodes on the nominal finger
 # (randomize.nominal_probability 0.5, not 0.3): the precision-term runs' nominal misses
 # (analysed for the weight-1 run) were the policy's precision at middle bends, not the
-# sensor's. Made with --n-timesteps 100000
-# --max-minutes 30, which stopped it at 75,621 steps beside a second run (this machine
-# made 10,000 steps in about 215 s that day against 342-409 s for the earlier runs).
+# sensor's. Made with --n-timesteps 100000 --max-minutes 30, which stopped it at 75,621
+# steps beside a second run (this machine made 10,000 steps in about 215 s that day
+# against 342-409 s for the earlier runs).
 # Chosen on the benchmark's 100 seeds (100 % nominal, median 0.44 mm; 93 % on payload
 # and stiffness) against a target_entropy -4 run (97 / 91 %), then measured on 400
 # fresh seeds: 99.2 % nominal, 94.0 % on payload and stiffness (sac-reach-precision on
@@ -206,7 +206,8 @@ AGENT_RECIPES["sac-reach-precision"] = {
 AGENT_RECIPES["sac-reach-half-nominal"] = {
     **AGENT_RECIPES["sac-reach-precision"],
     "env_kwargs": {**AGENT_RECIPES["sac-reach-precision"]["env_kwargs"],  # type: ignore[dict-item]
-                   "randomize": {"push_probability": 0.0, "lighting_levels": None, "nominal_probability": 0.5}},
+                   "randomize": {**AGENT_RECIPES["sac-reach-precision"]["env_kwargs"]["randomize"],  # type: ignore[index]
+                                 "nominal_probability": 0.5}},
     "stop_at_steps": 75_621,
 }
 

@@ -63,3 +63,31 @@ def test_loop_fit_mirrors_the_pressures_with_the_frame_for_a_model_that_reads_th
     markers, unc = loop_fit._forward(ReadsOnlyPressures(), images, pressure)
     np.testing.assert_allclose(markers, expected)
     np.testing.assert_allclose(unc, np.ones((2, 3)))
+
+
+def test_perception_levers_tip_prior_mirrors_poses_and_learns_a_known_shape(monkeypatch):
+    """benchmarks/perception_levers.py: a mirrored pose has its x (left-right) or y
+    (up-down) negated and the matching chambers swapped (up, down, left, right), and the
+    tip prior fitted on straight fingers (tip = 100 mm along the line through the first
+    two markers) predicts the tip of new ones from their first two markers."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    levers = importlib.import_module("perception_levers")
+    markers = np.array([[[1.0, 2.0, 40.0], [2.0, 4.0, 70.0], [3.0, 6.0, 99.0]]])
+    pressure = np.array([[10.0, 20.0, 30.0, 40.0]])
+    m, p = levers._mirror(markers, pressure, True, False)
+    assert np.array_equal(m[0, :, 0], [-1.0, -2.0, -3.0]) and np.array_equal(m[0, :, 1:], markers[0, :, 1:])
+    assert np.array_equal(p, [[10.0, 20.0, 40.0, 30.0]])
+    m, p = levers._mirror(markers, pressure, False, True)
+    assert np.array_equal(m[0, :, 1], [-2.0, -4.0, -6.0]) and np.array_equal(p, [[20.0, 10.0, 30.0, 40.0]])
+    rng = np.random.default_rng(0)
+
+    def straight(n):
+        d = rng.normal(size=(n, 3)) * [0.3, 0.3, 0.0] + [0.0, 0.0, 1.0]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return d[:, None, :] * np.array([40.0, 70.0, 100.0])[None, :, None], rng.uniform(0, 100, (n, 4))
+
+    prior = levers.TipPrior(*straight(4000), use_pressure=False, steps=1500)
+    test, p_test = straight(200)
+    err = np.linalg.norm(prior(test[:, :2], p_test) - test[:, 2], axis=-1)
+    assert err.mean() < 0.5, err.mean()  # against about 10 mm for the tip 30 mm past m2 along the axis
+    assert np.linalg.norm(test[:, 1] + [0.0, 0.0, 30.0] - test[:, 2], axis=-1).mean() > 2 * err.mean()

@@ -50,7 +50,7 @@ def _err(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
 
 def _summary(e: np.ndarray) -> dict[str, float]:
     return {"mean_mm": round(float(e.mean()), 3), "p95_mm": round(float(np.percentile(e, 95)), 3),
-            "tip_p95_mm": round(float(np.percentile(e[:, 2], 95)), 3)}
+            "tip_mean_mm": round(float(e[:, 2].mean()), 3), "tip_p95_mm": round(float(np.percentile(e[:, 2], 95)), 3)}
 
 
 def poses(n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -116,13 +116,17 @@ class TipPrior:
             return m12[:, 1] + self.net(torch.tensor(self._features(m12, pressure))).numpy() * 30.0
 
 
-def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.ndarray) -> dict[str, float]:
+def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.ndarray) -> dict[str, object]:
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     x = model.preprocess(images).numpy()
-    p = model.pressure_input(pressure_kpa, len(pressure_kpa)).numpy()
+    p = model.pressure_input(pressure_kpa, len(pressure_kpa)).numpy() if model.reads_pressure else None
+
+    def feed(s: slice) -> dict[str, np.ndarray]:
+        return {"image": x[s]} if p is None else {"image": x[s], "pressure": p[s]}
+
     tmp = Path(tempfile.mkdtemp())
     buf = io.BytesIO()
     model.export_onnx(buf)
@@ -134,7 +138,7 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
     class Reader(CalibrationDataReader):
         def get_next(self) -> dict[str, np.ndarray] | None:
             i = next(calib, None)
-            return None if i is None else {"image": x[i:i + 1], "pressure": p[i:i + 1]}
+            return None if i is None else feed(slice(i, i + 1))
 
     quantize_static(str(tmp / "pre.onnx"), str(tmp / "int8.onnx"), Reader(), quant_format=QuantFormat.QDQ,
                     per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
@@ -152,12 +156,14 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
         t = []
         for i in range(n_cal, min(len(x) - b, n_cal + 200)):
             t0 = time.perf_counter()
-            s.run(None, {"image": x[i:i + b], "pressure": p[i:i + b]})
+            s.run(None, feed(slice(i, i + b)))
             t.append(time.perf_counter() - t0)
         return round(statistics.median(t) * 1e3, 3)
 
-    out = {f"{k}_batch{b}_ms": ms(s, b) for b in (1, 4) for k, s in (("float32", s32), ("int8", s8))}
-    test = {"image": x[n_cal:], "pressure": p[n_cal:]}
+    out: dict[str, object] = {"what": "bare ONNX Runtime sessions on preprocessed views, one thread: batches of 1 and of 4 frames",
+                              "onnxruntime": ort.__version__}
+    out.update({f"{k}_batch{b}_ms": ms(s, b) for b in (1, 4) for k, s in (("float32", s32), ("int8", s8))})
+    test = feed(slice(n_cal, None))
     d = np.linalg.norm((s32.run(None, test)[1] - s8.run(None, test)[1]).reshape(-1, 3, 3), axis=-1) * model.marker_scale_mm
     out.update({"markers_difference_mean_mm": round(float(d.mean()), 3), "markers_difference_p95_mm": round(float(np.percentile(d, 95)), 3)})
     return out
@@ -173,9 +179,11 @@ def main() -> None:
     torch.set_num_threads(1)
     models = [BendingPerception.load(m) for m in args.models]
     first = models[0]
-    priors = {f"mlp{'_with_pressure' if up else ''}": TipPrior(*poses(args.pose_episodes, 50_000), use_pressure=up)
+    pose_markers, pose_pressure = poses(args.pose_episodes, 50_000)
+    priors = {f"mlp{'_with_pressure' if up else ''}": TipPrior(pose_markers, pose_pressure, use_pressure=up)
               for up in (False, True)}
-    result: dict[str, object] = {"models": args.models, "episodes": args.episodes, "conditions": {}}
+    result: dict[str, object] = {"models": args.models, "episodes": args.episodes, "pose_episodes": args.pose_episodes,
+                                 "poses": len(pose_markers), "conditions": {}}
     for cond in ("nominal", "randomised"):
         fr = rollout_frames(n_episodes=args.episodes, seed=EVAL_SEED, randomize=cond == "randomised")
         true, p = fr.markers_mm, fr.pressure_kpa
@@ -188,7 +196,7 @@ def main() -> None:
                    for lo, hi in BANDS_MM if ((off >= lo) & (off < hi)).any()}
         ensemble = {"+".join(args.models[:k]): _summary(_err(np.mean(mirrored[:k], axis=0), true))
                     for k in range(1, len(models) + 1)}
-        prior: dict[str, object] = {"cnn_tip": _summary(e)}
+        prior: dict[str, object] = {"cnn": _summary(e)}
         for name, f in priors.items():
             tip = f(mirrored[0][:, :2], p)
             prior[name] = {"floor_tip_mean_mm": round(float(_err(f(true[:, :2], p), true[:, 2]).mean()), 3)}
@@ -200,7 +208,7 @@ def main() -> None:
         for tau in (1.5, 2.0, 3.0):
             sel = unc_once[:, 2] > tau
             adaptive[f"tip_uncertainty_above_{tau}_mm"] = {
-                "readings_per_frame": round(float(1 + 3 * sel.mean()), 2),
+                "readings_per_frame": round(float(1 + 3 * sel.mean()), 2), "share_read_four_times": round(float(sel.mean()), 3),
                 **_summary(_err(np.where(sel[:, None, None], mirrored[0], once), true))}
         adaptive["read_once"] = {"readings_per_frame": 1.0, **_summary(_err(once, true))}
         adaptive["mirror_averaged"] = {"readings_per_frame": 4.0, **_summary(e)}

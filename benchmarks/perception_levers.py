@@ -37,7 +37,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from agents.perception_eval import EVAL_SEED, ROLLOUT_POLICIES, _policy_actions, forward_batches, rollout_frames  # noqa: E402
+from agents.perception_eval import EVAL_SEED, ROLLOUT_POLICIES, _policy_actions, _stats, forward_batches, rollout_frames  # noqa: E402
 from perception.directions import mirror_pressure  # noqa: E402
 from perception.inference import BendingPerception  # noqa: E402
 
@@ -49,8 +49,9 @@ def _err(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
 
 
 def _summary(e: np.ndarray) -> dict[str, float]:
-    return {"mean_mm": round(float(e.mean()), 3), "p95_mm": round(float(np.percentile(e, 95)), 3),
-            "tip_mean_mm": round(float(e[:, 2].mean()), 3), "tip_p95_mm": round(float(np.percentile(e[:, 2], 95)), 3)}
+    """eval-perception's overall figures (`agents.perception_eval._stats`) of (N, 3) errors, to 3 decimals."""
+    stats = _stats(e)
+    return {k: round(stats[k], 3) for k in ("mean_mm", "p95_mm", "tip_mean_mm", "tip_p95_mm")}
 
 
 def poses(n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -127,11 +128,6 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
     def feed(s: slice) -> dict[str, np.ndarray]:
         return {"image": x[s]} if p is None else {"image": x[s], "pressure": p[s]}
 
-    tmp = Path(tempfile.mkdtemp())
-    buf = io.BytesIO()
-    model.export_onnx(buf)
-    (tmp / "fp32.onnx").write_bytes(buf.getvalue())
-    quant_pre_process(str(tmp / "fp32.onnx"), str(tmp / "pre.onnx"))
     n_cal = min(100, len(x) // 3)  # calibration frames; latency and differences on the rest
     calib = iter(range(n_cal))
 
@@ -140,9 +136,6 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
             i = next(calib, None)
             return None if i is None else feed(slice(i, i + 1))
 
-    quantize_static(str(tmp / "pre.onnx"), str(tmp / "int8.onnx"), Reader(), quant_format=QuantFormat.QDQ,
-                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
-
     def session(path: Path) -> ort.InferenceSession:
         o = ort.SessionOptions()
         o.intra_op_num_threads = o.inter_op_num_threads = 1
@@ -150,7 +143,15 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
         o.log_severity_level = 3
         return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
 
-    s32, s8 = session(tmp / "fp32.onnx"), session(tmp / "int8.onnx")
+    with tempfile.TemporaryDirectory() as folder:  # the quantiser works on files; the sessions keep their graphs
+        tmp = Path(folder)
+        buf = io.BytesIO()
+        model.export_onnx(buf)
+        (tmp / "fp32.onnx").write_bytes(buf.getvalue())
+        quant_pre_process(str(tmp / "fp32.onnx"), str(tmp / "pre.onnx"))
+        quantize_static(str(tmp / "pre.onnx"), str(tmp / "int8.onnx"), Reader(), quant_format=QuantFormat.QDQ,
+                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        s32, s8 = session(tmp / "fp32.onnx"), session(tmp / "int8.onnx")
 
     def ms(s: ort.InferenceSession, b: int) -> float:
         t = []
@@ -176,6 +177,9 @@ def main() -> None:
     ap.add_argument("--pose-episodes", type=int, default=40, help="state-mode episodes per policy and condition for the prior")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
+    for flag, value in (("--episodes", args.episodes), ("--pose-episodes", args.pose_episodes)):
+        if value < 1:
+            ap.error(f"{flag} must be a positive integer, got {value}")
     torch.set_num_threads(1)
     models = [BendingPerception.load(m) for m in args.models]
     first = models[0]
@@ -191,9 +195,9 @@ def main() -> None:
         _, once, unc_once, _ = forward_batches(first, fr.images, fr.pressure(slice(None), first), 64, False)
         e = _err(mirrored[0], true)
         off = np.linalg.norm(true[:, 2, :2], axis=-1)
-        by_bend = {f"{lo}-{hi}": {"share_of_frames": round(float(((off >= lo) & (off < hi)).mean()), 3),
-                                  "per_marker_mean_mm": e[(off >= lo) & (off < hi)].mean(0).round(3).tolist()}
-                   for lo, hi in BANDS_MM if ((off >= lo) & (off < hi)).any()}
+        bands = {f"{lo}-{hi}": (off >= lo) & (off < hi) for lo, hi in BANDS_MM}
+        by_bend = {name: {"share_of_frames": round(float(sel.mean()), 3), "per_marker_mean_mm": e[sel].mean(0).round(3).tolist()}
+                   for name, sel in bands.items() if sel.any()}
         ensemble = {"+".join(args.models[:k]): _summary(_err(np.mean(mirrored[:k], axis=0), true))
                     for k in range(1, len(models) + 1)}
         prior: dict[str, object] = {"cnn": _summary(e)}

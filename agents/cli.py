@@ -90,7 +90,8 @@ def _train(args: argparse.Namespace) -> int:
     loss = LossWeights(lam=args.lam)
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
-                      augment=args.augment, mirror=args.mirror, init_from=args.init_from, net=net, loss=loss)
+                      augment=args.augment, mirror=args.mirror, init_from=args.init_from,
+                      distill_from=args.distill_from, net=net, loss=loss)
     print(f"weights: {train(args.data, args.out, cfg)}")  # one dataset, or several trained on as one
     return 0
 
@@ -468,6 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "model, its fusion layer starts by ignoring them)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="fine-tune: start from these weights (a shipped name, a model.pt or a run folder) of the same network")
+    p.add_argument("--distill-from", default=None, metavar="WEIGHTS",
+                   help="the marker head learns these weights' mirror-averaged reading of each training frame instead of "
+                        "the labels (one reading that learns what four give; the labels still train the direction and "
+                        "uncertainty heads); the model must read the same input")
     p.set_defaults(func=_train)
 
     p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")

@@ -72,6 +72,14 @@ class TrainConfig:
     # Start from these weights (a shipped name, a model.pt or a run folder) instead of a
     # fresh initialisation: fine-tuning. The network's shape must be the same.
     init_from: str | None = None
+    # Learn the marker head from these weights' mirror-averaged reading of each training
+    # frame (a shipped name, a model.pt or a run folder; `perception.inference.mirror_averaged`:
+    # the frame and its three mirror images, four readings averaged) instead of from the
+    # labels: one reading a frame that learns what four give. The labels still train the
+    # direction head and the uncertainty head (the predicted error stays the error against
+    # the labels), and validation is against the ground truth as always. The teacher must
+    # read the same input (method, view, pressures). None: the labels (the paper's way).
+    distill_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -92,6 +100,8 @@ class TrainConfig:
             raise ValueError("adaptive_colour changes method B's colour regions: it applies to method B only")
         if self.init_from is not None and not (isinstance(self.init_from, str) and self.init_from):
             raise ValueError(f"init_from must be a shipped model name or a path, got {self.init_from!r}")
+        if self.distill_from is not None and not (isinstance(self.distill_from, str) and self.distill_from):
+            raise ValueError(f"distill_from must be a shipped model name or a path, got {self.distill_from!r}")
         if self.augment and self.method != "A":
             raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
@@ -171,11 +181,19 @@ def mirror_batch(x: np.ndarray, markers: np.ndarray, directions: np.ndarray, fli
                          f"{len(flip_h)} and {len(flip_v)} flags: expected one of each per frame")
     x[flip_h] = x[flip_h][:, :, ::-1]
     x[flip_v] = x[flip_v][:, ::-1]
-    markers[flip_h, :, 0] *= -1
-    markers[flip_v, :, 1] *= -1
+    markers = mirror_markers(markers, flip_h, flip_v)
     directions[flip_h] = MIRROR_LEFT_RIGHT[directions[flip_h]]
     directions[flip_v] = MIRROR_UP_DOWN[directions[flip_v]]
     return x, markers, directions
+
+
+def mirror_markers(markers: np.ndarray, flip_h: np.ndarray, flip_v: np.ndarray) -> np.ndarray:
+    """The markers (N, 3, 3) of the mirrored frames (`mirror_batch`): x negated where
+    `flip_h`, y where `flip_v`. Returns a copy."""
+    out = np.array(markers, copy=True)
+    out[np.asarray(flip_h, bool), :, 0] *= -1
+    out[np.asarray(flip_v, bool), :, 1] *= -1
+    return out
 
 
 def to_tensor(batch: np.ndarray, method: Method) -> torch.Tensor:
@@ -336,8 +354,10 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: (s + 1) / warmup if s < warmup else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup)))
     )
+    teacher, teacher_sha = (None, None) if cfg.distill_from is None else _teacher(cfg, method)
     run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256,
-                                     **({"init_from_sha256": init_sha} if init_sha else {})}))
+                                     **({"init_from_sha256": init_sha} if init_sha else {}),
+                                     **({"distill_from_sha256": teacher_sha} if teacher_sha else {})}))
     log_rows: list[dict[str, float]] = []
     start_epoch = 0
     last = out / "last.pt"
@@ -362,6 +382,8 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         return out / "model.pt"
     # After the checks above, so that a finished or mismatched run says so at once.
     x = preprocess_all(ds, method, progress=progress, workers=cfg.num_threads or None)
+    # The marker head's targets (units of l): the labels, or the teacher's reading of each training frame.
+    y_fit = y_mk if teacher is None else _teacher_markers(teacher, str(cfg.distill_from), x, train_idx, y_mk, method, ds.pressure_kpa, progress)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -376,16 +398,19 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
             b = order[s : s + cfg.batch_size]
             xc, mk, dr = x[b], y_mk[b], y_dir[b]
             pb = None if y_p is None else y_p[b]
+            fit = y_fit[b]
             if cfg.mirror:
                 fh, fv = rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5
                 xc, mk, dr = mirror_batch(xc, mk, dr, fh, fv)
+                fit = fit if teacher is None else mirror_markers(fit, fh, fv)
                 pb = None if pb is None else mirror_pressure(pb, fh, fv)
             xb = method.to_input(xc)
             if augment is not None:
                 xb = augment(xb, rng)
             logits, pred, log_var = net.forward_all(torch.from_numpy(xb), None if pb is None else torch.from_numpy(pb))
             target = torch.from_numpy(mk).float()
-            loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), target, cfg.loss)
+            fit_target = target if teacher is None else torch.from_numpy(fit).float()
+            loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), fit_target, cfg.loss)
             if log_var is not None:  # its gradient reaches the uncertainty head only
                 u = uncertainty_loss(log_var, pred, target)
                 loss = loss + u
@@ -453,6 +478,7 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         "dataset_collect_config": ds.info.get("collect_config"),  # a list, one per part, for several datasets
         **({"dataset_parts": [{k: p[k] for k in ("sha256", "n_samples")} for p in ds.info["parts"]]} if "parts" in ds.info else {}),
         **({"init_from_sha256": init_sha} if init_sha else {}),
+        **({"distill_from_sha256": teacher_sha} if teacher_sha else {}),
         "validation_metrics": {k: v for k, v in final.items() if k.startswith("val_")},
         **({"novelty": novelty} if novelty else {}),
         "train_seconds_this_session": round(time.perf_counter() - t0, 1),
@@ -497,6 +523,44 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
                          f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "
                          f"(adaptive_colour {cfg.adaptive_colour})")
     return net, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _teacher(cfg: TrainConfig, method: Method) -> tuple[Any, str]:
+    """The `distill_from` model (checked to read what this run's network reads) and the sha256 of its file."""
+    import hashlib
+
+    from .inference import BendingPerception, resolve_weights
+
+    path = resolve_weights(str(cfg.distill_from))
+    teacher = BendingPerception.load(path)
+    meta = teacher.metadata
+    reads = (meta.get("method"), tuple(meta.get("input_hw", ())), tuple(meta.get("crop_px", ())),
+             bool(meta.get("adaptive_colour", False)), teacher.reads_pressure)
+    want = (cfg.method, tuple(cfg.net.input_hw), tuple(method.crop.crop_px), cfg.adaptive_colour, cfg.net.pressure_input)
+    if reads != want:
+        raise ValueError(f"distill_from {cfg.distill_from!r} reads (method, view, crop, adaptive colour, pressures) = {reads}; "
+                         f"this run trains a network that reads {want}: the teacher must read the same input")
+    return teacher, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _teacher_markers(teacher: Any, name: str, x: np.ndarray, idx: np.ndarray, labels: np.ndarray, method: Method,
+                     pressure_kpa: np.ndarray, progress: bool) -> np.ndarray:
+    """The labels (N, 3, 3, units of l) with the frames `idx` replaced by the teacher's
+    mirror-averaged markers on them (the frames as preprocessed, before any augmentation)."""
+    out = np.array(labels, dtype=np.float64, copy=True)
+    chunks = range(0, len(idx), 64)
+    if progress:
+        from tqdm import tqdm
+
+        chunks = tqdm(chunks, unit="batch", desc="teacher")
+    for s in chunks:
+        b = idx[s : s + 64]
+        p = pressure_kpa[b] if teacher.reads_pressure else None
+        out[b] = teacher.forward_full(to_tensor(x[b], method), p, mirror_average=True)[1] / MARKER_SCALE_MM
+    if not np.all(np.isfinite(out[idx])):
+        raise ValueError(f"distill_from {name!r}: the teacher's markers are not finite on "
+                         f"{int((~np.isfinite(out[idx])).any(axis=(1, 2)).sum())} training frames")
+    return out
 
 
 def _features(net: BendingNet, x: np.ndarray, method: Method, pressure: np.ndarray | None = None) -> torch.Tensor:

@@ -127,3 +127,42 @@ def test_the_command_line_sets_the_network_and_lambda_and_refuses_a_negative_lam
     assert main([*argv, "--lam", "-1", "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert "-1" in err and "lambda" in err and not (tmp_path / "bad" / "model.pt").exists()
+
+
+def test_distilling_learns_the_teachers_mirror_averaged_markers_and_keeps_the_labels_elsewhere(tmp_path, small_dataset):  # noqa: F811
+    import json
+
+    from perception.dataset import load_dataset
+    from perception.inference import BendingPerception
+    from perception.preprocess import preprocessor
+    from perception.train import _teacher, _teacher_markers, preprocess_all
+
+    base = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1)
+    teacher_pt = train(small_dataset, tmp_path / "teacher", base, progress=False)
+    ds = load_dataset(small_dataset)
+    method = preprocessor("B")
+    x = preprocess_all(ds, method)
+    labels = ds.markers("label_images") / 100.0
+    idx = np.flatnonzero(ds.split == "train")
+    teacher, sha = _teacher(TrainConfig(method="B", distill_from=str(teacher_pt)), method)
+    got = _teacher_markers(teacher, "t", x, idx, labels, method, ds.pressure_kpa, progress=False)
+    want = BendingPerception.load(teacher_pt).forward_full(torch.from_numpy(method.to_input(x[idx])), mirror_average=True)[1]
+    np.testing.assert_allclose(got[idx] * 100.0, want, atol=1e-4)
+    rest = np.setdiff1d(np.arange(len(ds)), idx)
+    np.testing.assert_array_equal(got[rest], labels[rest])
+    assert np.abs(got[idx] - labels[idx]).max() > 1e-3  # an untrained teacher is not the labels
+    # Trained on its targets: seeded, other weights than the labels give, the teacher's sha256 recorded.
+    cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, distill_from=str(teacher_pt), mirror=True)
+    one = train(small_dataset, tmp_path / "one", cfg, progress=False)
+    two = train(small_dataset, tmp_path / "two", cfg, progress=False)
+    plain = train(small_dataset, tmp_path / "plain", TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1,
+                                                                mirror=True), progress=False)
+    a, b, c = (torch.load(p, weights_only=True) for p in (one, two, plain))
+    torch.testing.assert_close(a["marker_head.weight"], b["marker_head.weight"])
+    assert not torch.allclose(a["marker_head.weight"], c["marker_head.weight"], atol=1e-4)
+    assert json.loads(one.with_suffix(".json").read_text())["distill_from_sha256"] == sha
+    with pytest.raises(ValueError, match=r"distill_from .* reads \(method, view, crop, adaptive colour, pressures\) = \('B'"):
+        train(small_dataset, tmp_path / "wrong", TrainConfig(method="A", epochs=1, distill_from=str(teacher_pt)),
+              progress=False)
+    with pytest.raises(ValueError, match="distill_from must be"):
+        TrainConfig(distill_from="")

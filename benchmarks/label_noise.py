@@ -1,0 +1,79 @@
+"""How far the label camera's markers (the paper's labels) are from the simulator's truth.
+
+    python benchmarks/label_noise.py --data D5 D6 D7 D8 [--out label_noise.json]
+
+For each dataset folder (or all of them pooled): the frames the label images could not
+label, then each marker's label error (mm, against `markers_gt_mm`) overall and by how far
+out in the command square the frame's net command lies (max(|x|, |y|) of x = (right -
+left) / P_max, y = (down - up) / P_max, P_max 100 kPa): mean, p95, max and the share of
+frames with an error above 0.5, 1 and 5 mm. Where the finger bends in one plane its dots lie
+on a line seen end-on by the other view, whose dots then merge
+(`perception.labels.fuse_orthogonal_views` takes the covering dot's coordinate); a path
+from the reference dot that is not the finger's order swaps dots. Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from perception.dataset import load_dataset
+
+BANDS = ((0.0, 0.5), (0.5, 0.75), (0.75, 0.875), (0.875, 1.0))
+P_MAX_KPA = 100.0  # the recipes' loop collections (FingerConfig's max_pressure_kpa)
+
+
+def _stats(err: np.ndarray) -> dict[str, object]:
+    """err (N, 3) mm, finite rows only."""
+    if len(err) == 0:
+        return {"frames": 0}
+    worst = err.max(axis=1)
+    return {"frames": int(len(err)),
+            "mean_mm": [round(float(v), 4) for v in err.mean(axis=0)],
+            "p95_mm": [round(float(v), 4) for v in np.percentile(err, 95, axis=0)],
+            "max_mm": [round(float(v), 2) for v in err.max(axis=0)],
+            **{f"share_any_marker_above_{t}_mm": round(float((worst > t).mean()), 4) for t in (0.5, 1, 5)},
+            "frames_any_marker_above_5_mm": int((worst > 5).sum())}
+
+
+def label_noise(folders: list[str]) -> dict[str, object]:
+    sets = [load_dataset(f) for f in folders]
+    out = label_error_stats(np.concatenate([d.markers_gt_mm for d in sets]), np.concatenate([d.markers_label_mm for d in sets]),
+                            np.concatenate([d.pressure_kpa for d in sets]))
+    return {"datasets": [str(Path(f)) for f in folders], **out}
+
+
+def label_error_stats(g: np.ndarray, lb: np.ndarray, pk: np.ndarray) -> dict[str, object]:
+    """Label error statistics of true markers `g` and labels `lb` (N, 3, 3) mm, pressures `pk` (N, 4) kPa."""
+    err = np.linalg.norm(lb - g, axis=-1)
+    ok = np.all(np.isfinite(err), axis=1)
+    x = (pk[:, 3] - pk[:, 2]) / P_MAX_KPA
+    y = (pk[:, 1] - pk[:, 0]) / P_MAX_KPA
+    edge = np.maximum(np.abs(x), np.abs(y))
+    bands = {}
+    for lo, hi in BANDS:
+        m = ok & (edge >= lo) & ((edge < hi) if hi < BANDS[-1][1] else np.ones_like(ok))
+        bands[f"{lo}-{hi}"] = _stats(err[m])
+    return {"frames": int(len(err)),
+            "unlabelled_frames": int((~ok).sum()), "all": _stats(err[ok]),
+            "by_net_command_max_abs": bands}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", nargs="+", required=True, help="dataset folders (pooled)")
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    args = ap.parse_args()
+    out = json.dumps(label_noise(args.data), indent=1)
+    print(out)
+    if args.out:
+        from perception.files import atomic_write_text
+
+        atomic_write_text(Path(args.out), out + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -2,14 +2,14 @@
 
     python benchmarks/label_noise.py --data D5 D6 D7 D8 [--out label_noise.json]
 
-For each dataset folder (or all of them pooled): the frames the label images could not
-label, then each marker's label error (mm, against `markers_gt_mm`) overall and by how far
-out in the command square the frame's net command lies (max(|x|, |y|) of x = (right -
-left) / P_max, y = (down - up) / P_max, P_max 100 kPa): mean, p95, max and the share of
-frames with an error above 0.5, 1 and 5 mm. Where the finger bends in one plane its dots lie
-on a line seen end-on by the other view, whose dots then merge
-(`perception.labels.fuse_orthogonal_views` takes the covering dot's coordinate); a path
-from the reference dot that is not the finger's order swaps dots. Prints JSON.
+The datasets pooled: the frames the label images could not label, then each marker's
+label error (mm, against `markers_gt_mm`) overall and by how far out in the square the
+frame's net pressure lies (its measured chamber pressures: max(|x|, |y|) of x = (right -
+left) / P_max, y = (down - up) / P_max, P_max its collection's maximum chamber pressure):
+mean, p95, max and the share of frames with an error above 0.5, 1 and 5 mm. (Near full
+bends in one plane the dots lie on a line the other view sees end-on, where they merge:
+`perception.labels.fuse_orthogonal_views` then gives a hidden dot the covering dot's
+coordinate.) Prints JSON.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import numpy as np
 from perception.dataset import load_dataset
 
 BANDS = ((0.0, 0.5), (0.5, 0.75), (0.75, 0.875), (0.875, 1.0))
-P_MAX_KPA = 100.0  # the recipes' loop collections (FingerConfig's max_pressure_kpa)
 
 
 def _stats(err: np.ndarray) -> dict[str, object]:
@@ -41,17 +40,20 @@ def _stats(err: np.ndarray) -> dict[str, object]:
 
 def label_noise(folders: list[str]) -> dict[str, object]:
     sets = [load_dataset(f) for f in folders]
+    # Each frame's pressures as a share of its own collection's maximum (dataset.json's finger config).
+    share = np.concatenate([d.pressure_kpa / float(d.info["finger_config"]["chambers"]["max_pressure_kpa"]) for d in sets])
     out = label_error_stats(np.concatenate([d.markers_gt_mm for d in sets]), np.concatenate([d.markers_label_mm for d in sets]),
-                            np.concatenate([d.pressure_kpa for d in sets]))
+                            share * 100.0, p_max_kpa=100.0)
     return {"datasets": [str(Path(f)) for f in folders], **out}
 
 
-def label_error_stats(g: np.ndarray, lb: np.ndarray, pk: np.ndarray) -> dict[str, object]:
-    """Label error statistics of true markers `g` and labels `lb` (N, 3, 3) mm, pressures `pk` (N, 4) kPa."""
+def label_error_stats(g: np.ndarray, lb: np.ndarray, pk: np.ndarray, p_max_kpa: float = 100.0) -> dict[str, object]:
+    """Label error statistics of true markers `g` and labels `lb` (N, 3, 3) mm, measured
+    pressures `pk` (N, 4) kPa of a finger whose chambers reach `p_max_kpa`."""
     err = np.linalg.norm(lb - g, axis=-1)
     ok = np.all(np.isfinite(err), axis=1)
-    x = (pk[:, 3] - pk[:, 2]) / P_MAX_KPA
-    y = (pk[:, 1] - pk[:, 0]) / P_MAX_KPA
+    x = (pk[:, 3] - pk[:, 2]) / p_max_kpa
+    y = (pk[:, 1] - pk[:, 0]) / p_max_kpa
     edge = np.maximum(np.abs(x), np.abs(y))
     bands = {}
     for lo, hi in BANDS:
@@ -59,7 +61,7 @@ def label_error_stats(g: np.ndarray, lb: np.ndarray, pk: np.ndarray) -> dict[str
         bands[f"{lo}-{hi}"] = _stats(err[m])
     return {"frames": int(len(err)),
             "unlabelled_frames": int((~ok).sum()), "all": _stats(err[ok]),
-            "by_net_command_max_abs": bands}
+            "by_net_pressure_max_abs": bands}
 
 
 def main() -> None:

@@ -165,7 +165,8 @@ def fuse_orthogonal_views(
     sideways sees the bend in its own plane, so its chain order is right; the other
     view's dots are matched to them by their shared z (a dot hidden behind another
     in that view then takes the covering dot's sideways coordinate, which is the
-    same to within the overlap).
+    same to within the overlap: near full bends in one plane it can be about 2 mm
+    off; `benchmarks/label_noise.py` counts the label errors of a collection).
     """
     views = {"side": (np.asarray(side, float), side_axes), "front": (np.asarray(front, float), front_axes)}
     for name, (_, axes) in views.items():

@@ -354,7 +354,9 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: (s + 1) / warmup if s < warmup else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup)))
     )
-    teacher, teacher_sha = (None, None) if cfg.distill_from is None else _teacher(cfg, method)
+    # The teacher's file is hashed here (the run key holds it), its network loaded after the
+    # finished-run check below.
+    teacher_sha = None if cfg.distill_from is None else _file_sha256(cfg.distill_from)
     run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256,
                                      **({"init_from_sha256": init_sha} if init_sha else {}),
                                      **({"distill_from_sha256": teacher_sha} if teacher_sha else {})}))
@@ -380,10 +382,18 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
         if progress:
             print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
         return out / "model.pt"
+    # The teacher's network, checked to read this run's input before the preprocessing.
+    distilling = cfg.distill_from is not None
+    teacher = _teacher(cfg, method)[0] if distilling else None
     # After the checks above, so that a finished or mismatched run says so at once.
     x = preprocess_all(ds, method, progress=progress, workers=cfg.num_threads or None)
-    # The marker head's targets (units of l): the labels, or the teacher's reading of each training frame.
-    y_fit = y_mk if teacher is None else _teacher_markers(teacher, str(cfg.distill_from), x, train_idx, y_mk, method, ds.pressure_kpa, progress)
+    # The marker head's targets (units of l): the labels, or the teacher's reading of each
+    # training frame (recomputed when a run resumes; the loss terms logged for the markers
+    # are then against them).
+    y_fit = y_mk
+    if teacher is not None:
+        y_fit = _teacher_markers(teacher, str(cfg.distill_from), x, train_idx, y_mk, method, ds.pressure_kpa, progress)
+        del teacher
     bar = None
     if progress:
         from tqdm import tqdm
@@ -402,14 +412,14 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
             if cfg.mirror:
                 fh, fv = rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5
                 xc, mk, dr = mirror_batch(xc, mk, dr, fh, fv)
-                fit = fit if teacher is None else mirror_markers(fit, fh, fv)
+                fit = mirror_markers(fit, fh, fv) if distilling else fit
                 pb = None if pb is None else mirror_pressure(pb, fh, fv)
             xb = method.to_input(xc)
             if augment is not None:
                 xb = augment(xb, rng)
             logits, pred, log_var = net.forward_all(torch.from_numpy(xb), None if pb is None else torch.from_numpy(pb))
             target = torch.from_numpy(mk).float()
-            fit_target = target if teacher is None else torch.from_numpy(fit).float()
+            fit_target = torch.from_numpy(fit).float() if distilling else target
             loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), fit_target, cfg.loss)
             if log_var is not None:  # its gradient reaches the uncertainty head only
                 u = uncertainty_loss(log_var, pred, target)
@@ -523,6 +533,15 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
                          f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "
                          f"(adaptive_colour {cfg.adaptive_colour})")
     return net, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _file_sha256(weights: str) -> str:
+    """The sha256 of a weights file (a shipped name, a model.pt or a run folder)."""
+    import hashlib
+
+    from .inference import resolve_weights
+
+    return hashlib.sha256(resolve_weights(weights).read_bytes()).hexdigest()
 
 
 def _teacher(cfg: TrainConfig, method: Method) -> tuple[Any, str]:

@@ -95,7 +95,7 @@ def test_perception_levers_tip_prior_mirrors_poses_and_learns_a_known_shape(monk
 
 def test_label_noise_bands_frames_by_the_net_command_and_counts_label_errors(monkeypatch):
     """benchmarks/label_noise.py on markers whose label errors are known: a frame at the
-    edge of the command square with a 2 mm error at its tip, one with a swapped pair, one
+    edge of the pressure square with a 2 mm error at its tip, one with a swapped pair, one
     the label images could not label."""
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     label_noise = importlib.import_module("label_noise")
@@ -106,7 +106,7 @@ def test_label_noise_bands_frames_by_the_net_command_and_counts_label_errors(mon
     lab[2, [0, 2]] = gt[2, [2, 0]]  # first and tip markers swapped
     lab[3] = np.nan  # unlabelled
     p = np.zeros((n, 4))
-    p[1] = (0.0, 0.0, 0.0, 100.0)  # right chamber full: net command (1, 0), the outer band
+    p[1] = (0.0, 0.0, 0.0, 100.0)  # right chamber full: net pressure (1, 0), the outer band
     p[2] = (60.0, 0.0, 0.0, 0.0)  # (0, -0.6)
     p[4] = (0.0, 90.0, 10.0, 0.0)  # (-0.1, 0.9): the outer band
     out = label_noise.label_error_stats(gt, lab, p)
@@ -114,6 +114,6 @@ def test_label_noise_bands_frames_by_the_net_command_and_counts_label_errors(mon
     assert out["frames"] == 5 and out["unlabelled_frames"] == 1 and out["all"]["frames"] == 4
     assert out["all"]["max_mm"] == [round(swap, 2), 0.0, round(swap, 2)]
     assert out["all"]["share_any_marker_above_1_mm"] == 0.5 and out["all"]["share_any_marker_above_5_mm"] == 0.25
-    bands = out["by_net_command_max_abs"]
+    bands = out["by_net_pressure_max_abs"]
     assert [b["frames"] for b in bands.values()] == [1, 1, 0, 2] and bands["0.75-0.875"] == {"frames": 0}
     assert bands["0.875-1.0"]["mean_mm"] == [0.0, 0.0, 1.0] and bands["0.875-1.0"]["share_any_marker_above_1_mm"] == 0.5

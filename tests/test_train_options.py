@@ -166,3 +166,33 @@ def test_distilling_learns_the_teachers_mirror_averaged_markers_and_keeps_the_la
               progress=False)
     with pytest.raises(ValueError, match="distill_from must be"):
         TrainConfig(distill_from="")
+
+
+def test_a_distilled_run_fits_its_targets_frame_by_frame_and_its_uncertainty_to_the_labels(tmp_path, small_dataset,  # noqa: F811
+                                                                                           monkeypatch):
+    """Targets that equal the labels train exactly the weights the labels train (so each
+    frame gets its own target, mirrored with it); with other targets the marker loss
+    sees them and the uncertainty loss still the labels."""
+    import perception.train as pt
+
+    monkeypatch.setattr(pt, "_file_sha256", lambda weights: "0" * 64)
+    monkeypatch.setattr(pt, "_teacher", lambda cfg, method: (object(), "0" * 64))
+    offset = {"mm": 0.0}
+    monkeypatch.setattr(pt, "_teacher_markers",
+                        lambda teacher, name, x, idx, labels, method, p, progress: labels + offset["mm"] / 100.0)
+    kw = dict(method="B", epochs=1, batch_size=8, num_threads=1, mirror=True, uncertainty=True)
+    plain = torch.load(train(small_dataset, tmp_path / "plain", TrainConfig(**kw), progress=False), weights_only=True)
+    same = torch.load(train(small_dataset, tmp_path / "same", TrainConfig(**kw, distill_from="t"), progress=False),
+                      weights_only=True)
+    for k in plain:
+        torch.testing.assert_close(same[k], plain[k], rtol=0, atol=0)
+    seen = {"marker": [], "uncertainty": []}
+    loss, unc = pt.multitask_loss, pt.uncertainty_loss
+    monkeypatch.setattr(pt, "multitask_loss", lambda lg, pred, d, target, w: seen["marker"].append(target) or loss(lg, pred, d, target, w))
+    monkeypatch.setattr(pt, "uncertainty_loss", lambda lv, pred, target: seen["uncertainty"].append(target) or unc(lv, pred, target))
+    offset["mm"] = 5.0  # every target 5 mm (0.05 l) along each axis from the labels
+    train(small_dataset, tmp_path / "offset", TrainConfig(**kw, distill_from="t"), progress=False)
+    pairs = list(zip(seen["marker"], seen["uncertainty"], strict=True))
+    *steps, validation = pairs  # one epoch's training steps, then its validation
+    assert len(steps) >= 2 and all(torch.allclose((m - u).abs(), torch.full_like(m, 0.05), atol=1e-6) for m, u in steps)
+    torch.testing.assert_close(validation[0], validation[1])  # validation: against the ground truth

@@ -40,20 +40,26 @@ def _stats(err: np.ndarray) -> dict[str, object]:
 
 def label_noise(folders: list[str]) -> dict[str, object]:
     sets = [load_dataset(f) for f in folders]
+    for f, d in zip(folders, sets):
+        # A recording has no simulator truth and may lack the finger's pressures: nothing to compare.
+        if not (np.isfinite(d.markers_gt_mm).any() and np.isfinite(d.pressure_kpa).all()
+                and "max_pressure_kpa" in d.info.get("finger_config", {}).get("chambers", {})):
+            raise ValueError(f"{f}: label_noise.py needs a simulated collection (ground-truth markers, measured "
+                             f"pressures and the finger config's max_pressure_kpa in dataset.json)")
     # Each frame's pressures as a share of its own collection's maximum (dataset.json's finger config).
     share = np.concatenate([d.pressure_kpa / float(d.info["finger_config"]["chambers"]["max_pressure_kpa"]) for d in sets])
     out = label_error_stats(np.concatenate([d.markers_gt_mm for d in sets]), np.concatenate([d.markers_label_mm for d in sets]),
-                            share * 100.0, p_max_kpa=100.0)
+                            share)
     return {"datasets": [str(Path(f)) for f in folders], **out}
 
 
-def label_error_stats(g: np.ndarray, lb: np.ndarray, pk: np.ndarray, p_max_kpa: float = 100.0) -> dict[str, object]:
-    """Label error statistics of true markers `g` and labels `lb` (N, 3, 3) mm, measured
-    pressures `pk` (N, 4) kPa of a finger whose chambers reach `p_max_kpa`."""
+def label_error_stats(g: np.ndarray, lb: np.ndarray, share: np.ndarray) -> dict[str, object]:
+    """Label error statistics of true markers `g` and labels `lb` (N, 3, 3) mm, with the
+    measured chamber pressures `share` (N, 4: up, down, left, right) as shares of P_max."""
     err = np.linalg.norm(lb - g, axis=-1)
     ok = np.all(np.isfinite(err), axis=1)
-    x = (pk[:, 3] - pk[:, 2]) / p_max_kpa
-    y = (pk[:, 1] - pk[:, 0]) / p_max_kpa
+    x = share[:, 3] - share[:, 2]
+    y = share[:, 1] - share[:, 0]
     edge = np.maximum(np.abs(x), np.abs(y))
     bands = {}
     for lo, hi in BANDS:

@@ -39,6 +39,7 @@ import torch  # noqa: E402
 
 from agents.perception_eval import EVAL_SEED, ROLLOUT_POLICIES, _policy_actions, _stats, forward_batches, rollout_frames  # noqa: E402
 from perception.directions import mirror_pressure  # noqa: E402
+from perception.train import mirror_markers  # noqa: E402
 from perception.inference import BendingPerception  # noqa: E402
 
 BANDS_MM = ((0, 40), (40, 55), (55, 65), (65, 70), (70, 80))
@@ -76,14 +77,10 @@ def poses(n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _mirror(markers: np.ndarray, pressure: np.ndarray, h: bool, v: bool) -> tuple[np.ndarray, np.ndarray]:
     """The mirrored poses: markers' x negated for a left-right flip, y for an up-down one,
-    the chamber pressures swapped with them (`perception.directions.mirror_pressure`)."""
-    markers = markers.copy()
-    if h:
-        markers[..., 0] *= -1
-    if v:
-        markers[..., 1] *= -1
-    n = len(pressure)
-    return markers, mirror_pressure(pressure, np.full(n, h), np.full(n, v))
+    the chamber pressures swapped with them (`perception.train.mirror_markers`,
+    `perception.directions.mirror_pressure`)."""
+    fh, fv = np.full(len(markers), h), np.full(len(markers), v)
+    return mirror_markers(markers, fh, fv), mirror_pressure(pressure, fh, fv)
 
 
 class TipPrior:

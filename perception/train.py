@@ -383,8 +383,7 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
             print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
         return out / "model.pt"
     # The teacher's network, checked to read this run's input before the preprocessing.
-    distilling = cfg.distill_from is not None
-    teacher = _teacher(cfg, method)[0] if distilling else None
+    teacher = None if cfg.distill_from is None else _teacher(cfg, method)
     # After the checks above, so that a finished or mismatched run says so at once.
     x = preprocess_all(ds, method, progress=progress, workers=cfg.num_threads or None)
     # The marker head's targets (units of l): the labels, or the teacher's reading of each
@@ -408,19 +407,18 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
             b = order[s : s + cfg.batch_size]
             xc, mk, dr = x[b], y_mk[b], y_dir[b]
             pb = None if y_p is None else y_p[b]
-            fit = y_fit[b]
+            fit = y_fit[b]  # the marker head's targets: the labels mk, or the teacher's
             if cfg.mirror:
                 fh, fv = rng.random(len(b)) < 0.5, rng.random(len(b)) < 0.5
                 xc, mk, dr = mirror_batch(xc, mk, dr, fh, fv)
-                fit = mirror_markers(fit, fh, fv) if distilling else fit
+                fit = mirror_markers(fit, fh, fv)
                 pb = None if pb is None else mirror_pressure(pb, fh, fv)
             xb = method.to_input(xc)
             if augment is not None:
                 xb = augment(xb, rng)
             logits, pred, log_var = net.forward_all(torch.from_numpy(xb), None if pb is None else torch.from_numpy(pb))
             target = torch.from_numpy(mk).float()
-            fit_target = torch.from_numpy(fit).float() if distilling else target
-            loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), fit_target, cfg.loss)
+            loss, terms = multitask_loss(logits, pred, torch.from_numpy(dr), torch.from_numpy(fit).float(), cfg.loss)
             if log_var is not None:  # its gradient reaches the uncertainty head only
                 u = uncertainty_loss(log_var, pred, target)
                 loss = loss + u
@@ -512,8 +510,6 @@ def _pressure_range_kpa(ds: Dataset, idx: np.ndarray) -> list[float]:
 
 def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
     """The network of `cfg.init_from` (checked to be the shape `cfg` trains) and the sha256 of its file."""
-    import hashlib
-
     from .checkpoint import load_weights
     from .inference import resolve_weights
 
@@ -532,7 +528,7 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
         raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()} "
                          f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "
                          f"(adaptive_colour {cfg.adaptive_colour})")
-    return net, hashlib.sha256(path.read_bytes()).hexdigest()
+    return net, _file_sha256(str(path))
 
 
 def _file_sha256(weights: str) -> str:
@@ -544,14 +540,11 @@ def _file_sha256(weights: str) -> str:
     return hashlib.sha256(resolve_weights(weights).read_bytes()).hexdigest()
 
 
-def _teacher(cfg: TrainConfig, method: Method) -> tuple[Any, str]:
-    """The `distill_from` model (checked to read what this run's network reads) and the sha256 of its file."""
-    import hashlib
+def _teacher(cfg: TrainConfig, method: Method) -> Any:
+    """The `distill_from` model, checked to read what this run's network reads."""
+    from .inference import BendingPerception
 
-    from .inference import BendingPerception, resolve_weights
-
-    path = resolve_weights(str(cfg.distill_from))
-    teacher = BendingPerception.load(path)
+    teacher = BendingPerception.load(str(cfg.distill_from))
     meta = teacher.metadata
     reads = (meta.get("method"), tuple(meta.get("input_hw", ())), tuple(meta.get("crop_px", ())),
              bool(meta.get("adaptive_colour", False)), teacher.reads_pressure)
@@ -559,7 +552,7 @@ def _teacher(cfg: TrainConfig, method: Method) -> tuple[Any, str]:
     if reads != want:
         raise ValueError(f"distill_from {cfg.distill_from!r} reads (method, view, crop, adaptive colour, pressures) = {reads}; "
                          f"this run trains a network that reads {want}: the teacher must read the same input")
-    return teacher, hashlib.sha256(path.read_bytes()).hexdigest()
+    return teacher
 
 
 def _teacher_markers(teacher: Any, name: str, x: np.ndarray, idx: np.ndarray, labels: np.ndarray, method: Method,

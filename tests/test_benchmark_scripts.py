@@ -109,7 +109,7 @@ def test_label_noise_bands_frames_by_the_net_command_and_counts_label_errors(mon
     p[1] = (0.0, 0.0, 0.0, 100.0)  # right chamber full: net pressure (1, 0), the outer band
     p[2] = (60.0, 0.0, 0.0, 0.0)  # (0, -0.6)
     p[4] = (0.0, 90.0, 10.0, 0.0)  # (-0.1, 0.9): the outer band
-    out = label_noise.label_error_stats(gt, lab, p)
+    out = label_noise.label_error_stats(gt, lab, p / 100.0)  # kPa of a 100 kPa finger as shares
     swap = float(np.linalg.norm(gt[2, 2] - gt[2, 0]))
     assert out["frames"] == 5 and out["unlabelled_frames"] == 1 and out["all"]["frames"] == 4
     assert out["all"]["max_mm"] == [round(swap, 2), 0.0, round(swap, 2)]

@@ -130,12 +130,13 @@ def test_the_command_line_sets_the_network_and_lambda_and_refuses_a_negative_lam
 
 
 def test_distilling_learns_the_teachers_mirror_averaged_markers_and_keeps_the_labels_elsewhere(tmp_path, small_dataset):  # noqa: F811
+    import hashlib
     import json
 
     from perception.dataset import load_dataset
     from perception.inference import BendingPerception
     from perception.preprocess import preprocessor
-    from perception.train import _teacher, _teacher_markers, preprocess_all
+    from perception.train import _file_sha256, _teacher, _teacher_markers, preprocess_all
 
     base = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1)
     teacher_pt = train(small_dataset, tmp_path / "teacher", base, progress=False)
@@ -144,7 +145,9 @@ def test_distilling_learns_the_teachers_mirror_averaged_markers_and_keeps_the_la
     x = preprocess_all(ds, method)
     labels = ds.markers("label_images") / 100.0
     idx = np.flatnonzero(ds.split == "train")
-    teacher, sha = _teacher(TrainConfig(method="B", distill_from=str(teacher_pt)), method)
+    teacher = _teacher(TrainConfig(method="B", distill_from=str(teacher_pt)), method)
+    sha = hashlib.sha256(teacher_pt.read_bytes()).hexdigest()
+    assert _file_sha256(str(teacher_pt.parent)) == sha  # a run folder names its model.pt
     got = _teacher_markers(teacher, "t", x, idx, labels, method, ds.pressure_kpa, progress=False)
     want = BendingPerception.load(teacher_pt).forward_full(torch.from_numpy(method.to_input(x[idx])), mirror_average=True)[1]
     np.testing.assert_allclose(got[idx] * 100.0, want, atol=1e-4)
@@ -176,7 +179,7 @@ def test_a_distilled_run_fits_its_targets_frame_by_frame_and_its_uncertainty_to_
     import perception.train as pt
 
     monkeypatch.setattr(pt, "_file_sha256", lambda weights: "0" * 64)
-    monkeypatch.setattr(pt, "_teacher", lambda cfg, method: (object(), "0" * 64))
+    monkeypatch.setattr(pt, "_teacher", lambda cfg, method: object())
     offset = {"mm": 0.0}
     monkeypatch.setattr(pt, "_teacher_markers",
                         lambda teacher, name, x, idx, labels, method, p, progress: labels + offset["mm"] / 100.0)

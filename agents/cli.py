@@ -91,7 +91,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
                       augment=args.augment, mirror=args.mirror, init_from=args.init_from,
-                      distill_from=args.distill_from, net=net, loss=loss)
+                      distill_from=args.distill_from, bent_weight=args.bent_weight, net=net, loss=loss)
     print(f"weights: {train(args.data, args.out, cfg)}")  # one dataset, or several trained on as one
     return 0
 
@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="closed-loop (default), open-loop, sac (the shipped sac-reach-perception), or an SB3 run "
                         "folder / .zip")
     p.add_argument("--weights", default=None,
-                   help="the perception model in the loop (default: the environments' loop-AP72k; for a trained policy, "
+                   help="the perception model in the loop (default: the environments' loop-AP120k-bent; for a trained policy, "
                         "the model it was trained on)")
     p.add_argument("--segments", nargs="+", default=["star", "circle"],
                    help="Track trajectories, one episode each (default: star circle)")
@@ -473,6 +473,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the marker head learns these weights' mirror-averaged reading of each training frame instead of "
                         "the labels (one reading that learns what four give; the labels still train the direction and "
                         "uncertainty heads); the model must read the same input")
+    p.add_argument("--bent-weight", type=float, default=1.0, metavar="W",
+                   help="draw the frames whose labelled tip lies >= 55 mm off the axis (where the camera loses sight of "
+                        "the tip section) W times as often as the others, with replacement (default: 1, every frame once an epoch)")
     p.set_defaults(func=_train)
 
     p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")

@@ -24,13 +24,20 @@ from typing import Any, Sequence, Union
 import numpy as np
 import torch
 
-from .checkpoint import save_weights
+from .checkpoint import CheckpointError, save_weights
 from .dataset import Dataset, concat_datasets, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS, MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN, mirror_pressure
 from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
+
+# How far off the finger's axis (mm, the tip marker's x-y distance in the base frame) a
+# tip counts as bent far for TrainConfig.bent_weight: beyond it the camera at the base
+# starts to lose sight of the yellow tip section (about two thirds of the rollouts' frames
+# at 55-65 mm show none of it, every frame beyond 65 mm; `benchmarks/tip_visibility.py`).
+BENT_TIP_OFF_AXIS_MM = 55.0
+
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite: the run stops and saves nothing further."""
@@ -80,6 +87,15 @@ class TrainConfig:
     # the labels), and validation is against the ground truth as always. The teacher must
     # read the same input (method, view, pressures). None: the labels (the paper's way).
     distill_from: str | None = None
+    # Draw the training frames whose labelled tip lies at least BENT_TIP_OFF_AXIS_MM off the
+    # finger's axis this many times as often as the others (each epoch the same number of
+    # draws, with replacement; 1: every frame once an epoch, as before). Where the tip lies
+    # that far out the camera at the base loses sight of the yellow tip section (no yellow in
+    # the view on about two in three frames at 55-65 mm and on every frame beyond 65 mm, the
+    # environments' rollouts), and the environments' rollouts go there more often than the loop collections
+    # do (38 % of the nominal rollouts' frames and 18 % of the randomised ones' against 19 %
+    # of data_loop_s5..s8's).
+    bent_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -102,6 +118,8 @@ class TrainConfig:
             raise ValueError(f"init_from must be a shipped model name or a path, got {self.init_from!r}")
         if self.distill_from is not None and not (isinstance(self.distill_from, str) and self.distill_from):
             raise ValueError(f"distill_from must be a shipped model name or a path, got {self.distill_from!r}")
+        if not (isinstance(self.bent_weight, (int, float)) and math.isfinite(self.bent_weight) and self.bent_weight > 0):
+            raise ValueError(f"bent_weight must be a positive finite number, got {self.bent_weight!r}")
         if self.augment and self.method != "A":
             raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
@@ -110,6 +128,17 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def draw_probabilities(markers_mm: np.ndarray, bent_weight: float) -> np.ndarray | None:
+    """Each training frame's chance to be drawn, from its labelled markers (N, 3, 3) mm:
+    `bent_weight` times as high where the tip lies at least BENT_TIP_OFF_AXIS_MM off the
+    axis (TrainConfig.bent_weight); None for a weight of 1 (every frame once an epoch)."""
+    if bent_weight == 1.0:
+        return None
+    off_axis = np.linalg.norm(np.asarray(markers_mm)[:, 2, :2], axis=-1)
+    w = np.where(off_axis >= BENT_TIP_OFF_AXIS_MM, float(bent_weight), 1.0)
+    return w / w.sum()
 
 
 def preprocess_all(ds: Dataset, method: Method, progress: bool = False, workers: int | None = None) -> np.ndarray:
@@ -295,6 +324,26 @@ def _with_defaults(run_key: Any) -> Any:
     return {**run_key, "train_config": merged}
 
 
+# The run key's hashes of the weights a run starts from or learns from.
+_SOURCE_SHAS = ("init_from_sha256", "distill_from_sha256")
+
+
+def _finished_without_sources(last: Path, run_key: dict[str, Any], epochs: int) -> bool:
+    """Whether `last` holds this run, finished, comparing the run keys without the hashes of
+    the weights it started or learnt from (whose files are gone, so cannot be hashed)."""
+    if not last.exists():
+        return False
+    try:
+        state = torch.load(last, map_location="cpu", weights_only=True)
+    except Exception:  # damaged: not a finished run
+        return False
+    stored = _with_defaults(state.get("run_key"))
+    if not isinstance(stored, dict):
+        return False
+    strip = lambda key: {k: v for k, v in key.items() if k not in _SOURCE_SHAS}  # noqa: E731
+    return strip(stored) == strip(json.loads(json.dumps(run_key))) and int(state.get("epoch", 0)) >= epochs
+
+
 def _save_state(path: Path, state: dict[str, Any]) -> None:
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -341,11 +390,22 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
                              f"(NaN in the pressure columns); collect a dataset with pressures")
         y_p = (ds.pressure_kpa / PRESSURE_SCALE_KPA).astype(np.float32)
 
+    draw_p = draw_probabilities(markers[train_idx], cfg.bent_weight)
+
     augment = Augmentation() if cfg.augment else None
     net = BendingNet(cfg.net)
-    init_sha = None
-    if cfg.init_from is not None:
-        net, init_sha = _initial_weights(cfg)
+    init_sha = teacher_sha = None
+    # A weights file the run starts from or learns from that is gone: a finished run still
+    # says so (below); any other run cannot go on without it.
+    gone: CheckpointError | None = None
+    try:
+        if cfg.init_from is not None:
+            net, init_sha = _initial_weights(cfg)
+        # The teacher's file is hashed here (the run key holds it), its network loaded after
+        # the finished-run check below.
+        teacher_sha = None if cfg.distill_from is None else _file_sha256(cfg.distill_from)
+    except CheckpointError as exc:
+        gone = exc
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     total = cfg.epochs * steps_per_epoch
@@ -354,15 +414,18 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: (s + 1) / warmup if s < warmup else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup)))
     )
-    # The teacher's file is hashed here (the run key holds it), its network loaded after the
-    # finished-run check below.
-    teacher_sha = None if cfg.distill_from is None else _file_sha256(cfg.distill_from)
     run_key = json.loads(json.dumps({"train_config": cfg.to_dict(), "dataset_sha256": ds.sha256,
                                      **({"init_from_sha256": init_sha} if init_sha else {}),
                                      **({"distill_from_sha256": teacher_sha} if teacher_sha else {})}))
     log_rows: list[dict[str, float]] = []
     start_epoch = 0
     last = out / "last.pt"
+    if gone is not None:
+        if _finished_without_sources(last, run_key, cfg.epochs) and (out / "model.pt").exists():
+            if progress:
+                print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
+            return out / "model.pt"
+        raise gone
     if last.exists():
         try:
             state = torch.load(last, map_location="cpu", weights_only=True)
@@ -401,7 +464,7 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
         net.train()
-        order = rng.permutation(train_idx)
+        order = rng.permutation(train_idx) if draw_p is None else rng.choice(train_idx, size=len(train_idx), p=draw_p)
         sums: dict[str, float] = {}
         for s in range(0, len(order), cfg.batch_size):
             b = order[s : s + cfg.batch_size]

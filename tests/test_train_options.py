@@ -199,3 +199,74 @@ def test_a_distilled_run_fits_its_targets_frame_by_frame_and_its_uncertainty_to_
     *steps, validation = pairs  # one epoch's training steps, then its validation
     assert len(steps) >= 2 and all(torch.allclose((m - u).abs(), torch.full_like(m, 0.05), atol=1e-6) for m, u in steps)
     torch.testing.assert_close(validation[0], validation[1])  # validation: against the ground truth
+
+
+def test_bent_frames_are_drawn_bent_weight_times_as_often_and_a_weight_of_one_keeps_the_epochs():
+    from perception.train import BENT_TIP_OFF_AXIS_MM, draw_probabilities
+
+    mk = np.zeros((4, 3, 3))
+    mk[:, 2] = [[10, 0, 99], [0, -60, 80], [45, 45, 70], [BENT_TIP_OFF_AXIS_MM - 0.1, 0, 80]]  # tips 10, 60, 63.6, 54.9 mm off
+    np.testing.assert_allclose(draw_probabilities(mk, 3.0), [1 / 8, 3 / 8, 3 / 8, 1 / 8])
+    np.testing.assert_allclose(draw_probabilities(mk, 0.5), [2 / 6, 1 / 6, 1 / 6, 2 / 6])
+    assert draw_probabilities(mk, 1.0) is None
+    for bad in (0.0, -2.0, float("nan"), float("inf"), "2"):
+        with pytest.raises(ValueError, match="bent_weight must be a positive finite number"):
+            TrainConfig(bent_weight=bad)
+
+
+def test_a_bent_weight_changes_what_an_epoch_draws_seeded_and_is_recorded(tmp_path, small_dataset, monkeypatch):  # noqa: F811
+    import json
+
+    import perception.train as train_mod
+
+    seen: list[np.ndarray] = []
+    real = train_mod.mirror_markers
+
+    def spy(markers, fh, fv):  # each batch's labels (in units of l) go through it with mirror=True
+        seen.append(np.asarray(markers) * train_mod.MARKER_SCALE_MM)
+        return real(markers, fh, fv)
+
+    monkeypatch.setattr(train_mod, "mirror_markers", spy)
+    ds = train_mod.load_dataset(small_dataset)
+    off = np.linalg.norm(ds.markers_label_mm[:, 2, :2], axis=-1)
+    train_bent = ((ds.split == "train") & (off >= train_mod.BENT_TIP_OFF_AXIS_MM)).sum()
+    assert 0 < train_bent < (ds.split == "train").sum()  # the fixture has frames on both sides
+    shares = {}
+    for w in (1.0, 50.0):
+        seen.clear()
+        cfg = TrainConfig(method="B", epochs=3, batch_size=8, num_threads=1, mirror=True, bent_weight=w)
+        path = train(small_dataset, tmp_path / f"w{w}", cfg, progress=False)
+        drawn = np.concatenate(seen)
+        shares[w] = float((np.linalg.norm(drawn[:, 2, :2], axis=-1) >= train_mod.BENT_TIP_OFF_AXIS_MM).mean())
+        assert json.loads(path.with_suffix(".json").read_text())["train_config"]["bent_weight"] == w
+    assert shares[1.0] == pytest.approx(train_bent / (ds.split == "train").sum())  # each frame once an epoch
+    assert shares[50.0] > 0.8 > shares[1.0]
+    again = torch.load(train(small_dataset, tmp_path / "again", TrainConfig(method="B", epochs=3, batch_size=8, num_threads=1,
+                                                                           mirror=True, bent_weight=50.0), progress=False),
+                       weights_only=True)
+    first = torch.load(tmp_path / "w50.0" / "model.pt", weights_only=True)
+    for k in first:
+        torch.testing.assert_close(first[k], again[k])
+
+
+def test_a_finished_run_whose_starting_or_teaching_weights_are_gone_says_finished(tmp_path, small_dataset, capsys):  # noqa: F811
+    import shutil
+
+    from perception.checkpoint import CheckpointError
+
+    base = train(small_dataset, tmp_path / "base", TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1), progress=False)
+    for option in ("init_from", "distill_from"):
+        source = tmp_path / f"source_{option}"
+        shutil.copytree(base.parent, source)
+        cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, **{option: str(source)})
+        done = train(small_dataset, tmp_path / option, cfg, progress=False)
+        shutil.rmtree(source)
+        capsys.readouterr()
+        assert train(small_dataset, tmp_path / option, cfg, progress=True) == done
+        assert "already finished" in capsys.readouterr().out
+        # Not finished (another epoch count is another run): the missing weights are named.
+        longer = TrainConfig(method="B", epochs=2, batch_size=8, num_threads=1, **{option: str(source)})
+        with pytest.raises(CheckpointError, match="no weights at"):
+            train(small_dataset, tmp_path / option, longer, progress=False)
+        with pytest.raises(CheckpointError, match="no weights at"):
+            train(small_dataset, tmp_path / f"{option}_fresh", cfg, progress=False)

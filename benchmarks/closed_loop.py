@@ -4,6 +4,8 @@ and on perceived markers, nominal and with a softer finger.
     python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-AP72k and loop-A
     python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
     python benchmarks/closed_loop.py --models loop-AP48k --mirror-average --trust-mm 0   # also each frame with its mirror images
+    python benchmarks/closed_loop.py --models loop-AP120k-bent --mirror-average --default-only --stiffness 0.8 \
+        --episodes 150 --seed-offset 50   # the default reading alone, on the 150 seeds after the first 50
 
 Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
 feedback), the table plus an integral term on the observed markers (by default each
@@ -33,12 +35,12 @@ from softfinger_env.envs.perceived import Perceiver
 SEEDS_FROM = 100_000  # held out: no other benchmark or test uses these Reach seeds
 
 
-def run(env_kw: dict, ctrl, episodes: int) -> dict:
+def run(env_kw: dict, ctrl, episodes: int, first_seed: int = SEEDS_FROM) -> dict:
     env = gym.make("SoftFingerReach-v0", **env_kw)
     success, final, perception = [], [], []
     t0 = time.perf_counter()
     steps = 0
-    for seed in range(SEEDS_FROM, SEEDS_FROM + episodes):
+    for seed in range(first_seed, first_seed + episodes):
         obs, info = env.reset(seed=seed)
         ctrl.reset(obs)
         done = False
@@ -69,7 +71,15 @@ def main() -> None:
     ap.add_argument("--table", default=None, help="cache file for the steady-state table (built if missing)")
     ap.add_argument("--mirror-average", action="store_true",
                     help="also put each model in the loop reading every frame with its mirror images (perception_mirror_average=True)")
+    ap.add_argument("--seed-offset", type=int, default=0,
+                    help=f"start at Reach seed {SEEDS_FROM:,} + this (more seeds past the first --episodes without rerunning them)")
+    ap.add_argument("--default-only", action="store_true",
+                    help="of the perceived rows, only the environments' default reading (mirror-averaged where --mirror-average, "
+                         "else read once) with the controller's default weights")
     args = ap.parse_args()
+    if args.episodes < 1 or args.seed_offset < 0:
+        ap.error(f"--episodes must be >= 1 and --seed-offset >= 0, got {args.episodes} and {args.seed_offset}")
+    first = SEEDS_FROM + args.seed_offset
     if args.table and Path(args.table).exists():
         table = pickle.loads(Path(args.table).read_bytes())
     else:
@@ -80,29 +90,34 @@ def main() -> None:
     for k in args.stiffness:
         cond = f"stiffness_scale={k}"
         results[cond] = {
-            "lookup, true markers": run({"obs_mode": "state", "stiffness_scale": k}, OpenLoopController(table), args.episodes),
+            "lookup, true markers": run({"obs_mode": "state", "stiffness_scale": k}, OpenLoopController(table), args.episodes, first),
             "lookup + integral, true markers": run({"obs_mode": "state", "stiffness_scale": k},
-                                                   ClosedLoopController(table), args.episodes),
+                                                   ClosedLoopController(table), args.episodes, first),
         }
         for m in args.models:
             # Each frame read once here; --mirror-average adds the mirror-averaged rows.
             kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k, "perception_mirror_average": False}
+            if args.default_only:
+                mirror = bool(args.mirror_average)
+                name = f"lookup + integral, perceived ({m}{', mirror-averaged' if mirror else ''})"
+                results[cond][name] = run({**kw, "perception_mirror_average": mirror}, ClosedLoopController(table), args.episodes, first)
+                continue
             # The controller's default weighs each marker by the CNN's predicted error
             # (models with an uncertainty head); equal weights as the reference.
-            results[cond][f"lookup + integral, perceived ({m})"] = run(kw, ClosedLoopController(table), args.episodes)
+            results[cond][f"lookup + integral, perceived ({m})"] = run(kw, ClosedLoopController(table), args.episodes, first)
             results[cond][f"lookup + integral, equal marker weights, perceived ({m})"] = run(
-                kw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes)
+                kw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes, first)
             if args.trust_mm and Perceiver(m).has_uncertainty:
                 results[cond][f"lookup + uncertainty-weighted integral (trust {args.trust_mm} mm), perceived ({m})"] = run(
-                    kw, ClosedLoopController(table, trust_mm=args.trust_mm, uncertainty_floor_mm=None), args.episodes)
+                    kw, ClosedLoopController(table, trust_mm=args.trust_mm, uncertainty_floor_mm=None), args.episodes, first)
             if args.mirror_average:
                 mkw = {**kw, "perception_mirror_average": True}
                 results[cond][f"lookup + integral, perceived ({m}, mirror-averaged)"] = run(
-                    mkw, ClosedLoopController(table), args.episodes)
+                    mkw, ClosedLoopController(table), args.episodes, first)
                 results[cond][f"lookup + integral, equal marker weights, perceived ({m}, mirror-averaged)"] = run(
-                    mkw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes)
+                    mkw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes, first)
         print(json.dumps({cond: results[cond]}), flush=True)
-    print(json.dumps({"episodes": args.episodes, "seeds_from": SEEDS_FROM, "results": results}, indent=1))
+    print(json.dumps({"episodes": args.episodes, "seeds_from": first, "results": results}, indent=1))
 
 
 if __name__ == "__main__":

@@ -82,12 +82,18 @@ def by_bend(pred: np.ndarray, true: np.ndarray, edges_mm: tuple[float, ...] = (0
 TIP_IN_SIGHT_PX = 20
 
 
+def tip_in_sight(views: np.ndarray) -> np.ndarray:
+    """Whether each CNN view (N, 115, 224, 3) uint8 shows the yellow tip section (N,) bool:
+    at least TIP_IN_SIGHT_PX pixels of the paper's colour rule's yellow."""
+    rule = ChannelRelation()
+    return np.array([(rule.classify(v) == YELLOW).sum() >= TIP_IN_SIGHT_PX for v in views], dtype=bool)
+
+
 def by_tip_sight(pred: np.ndarray, true: np.ndarray, views: np.ndarray, unc: np.ndarray | None = None) -> dict[str, object]:
     """Errors of frames whose CNN view (N, 115, 224, 3) shows the yellow tip section and of
     those that do not, with the share of the summed marker error each holds, and with
     `unc` (N, 3) the model's mean predicted error of each marker there."""
-    rule = ChannelRelation()
-    seen = np.array([(rule.classify(v) == YELLOW).sum() >= TIP_IN_SIGHT_PX for v in views])
+    seen = tip_in_sight(views)
     per_marker = np.linalg.norm(pred - true, axis=-1)
     err = per_marker.mean(1)
     out: dict[str, object] = {}

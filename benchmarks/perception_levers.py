@@ -167,16 +167,26 @@ def int8_check(model: BendingPerception, images: np.ndarray, pressure_kpa: np.nd
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=["loop-AP72k", "loop-AP48k", "loop-AP"])
+def rollout_arguments(ap: argparse.ArgumentParser, models: list[str]) -> None:
+    """The options of this script that tip_visibility.py shares."""
+    ap.add_argument("--models", nargs="+", default=models)
     ap.add_argument("--episodes", type=int, default=10, help="rollout episodes per policy and condition (eval-perception's 10)")
-    ap.add_argument("--pose-episodes", type=int, default=40, help="state-mode episodes per policy and condition for the prior")
+    ap.add_argument("--pose-episodes", type=int, default=40, help="state-mode episodes per policy and condition for the tip prior")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
-    args = ap.parse_args()
+
+
+def check_rollout_arguments(ap: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse, by name, episode counts below 1 (`rollout_arguments`)."""
     for flag, value in (("--episodes", args.episodes), ("--pose-episodes", args.pose_episodes)):
         if value < 1:
             ap.error(f"{flag} must be a positive integer, got {value}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    rollout_arguments(ap, ["loop-AP72k", "loop-AP48k", "loop-AP"])
+    args = ap.parse_args()
+    check_rollout_arguments(ap, args)
     torch.set_num_threads(1)
     models = [BendingPerception.load(m) for m in args.models]
     first = models[0]

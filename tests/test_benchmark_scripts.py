@@ -6,6 +6,7 @@ import importlib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,3 +118,43 @@ def test_label_noise_bands_frames_by_the_net_command_and_counts_label_errors(mon
     bands = out["by_net_pressure_max_abs"]
     assert [b["frames"] for b in bands.values()] == [1, 1, 0, 2] and bands["0.75-0.875"] == {"frames": 0}
     assert bands["0.875-1.0"]["mean_mm"] == [0.0, 0.0, 1.0] and bands["0.875-1.0"]["share_any_marker_above_1_mm"] == 0.5
+
+
+def test_tip_visibility_splits_tip_errors_by_sight_and_swaps_in_in_sight_errors(monkeypatch):
+    """benchmarks/tip_visibility.py's split of tip errors on known errors: three frames in
+    sight at 1, 2 and 3 mm and two hidden at 10 and 20 mm; the hidden frames given in-sight
+    errors leave the p95 inside the in-sight errors' range."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    tv = importlib.import_module("tip_visibility")
+    err = np.array([1.0, 10.0, 2.0, 20.0, 3.0])
+    seen = np.array([True, False, True, False, True])
+    out = tv.split_by_sight(err, seen)
+    assert out["in_sight"] == {"frames": 3, "tip_mean_mm": 2.0, "tip_p95_mm": 2.9}
+    assert out["hidden"] == {"frames": 2, "tip_mean_mm": 15.0, "tip_p95_mm": 19.5}
+    assert out["all"]["frames"] == 5 and out["all"]["tip_p95_mm"] == 18.0 and out["share_hidden"] == 0.4
+    assert 1.0 <= out["tip_p95_mm_if_hidden_read_as_in_sight"] <= 3.0
+    assert out == tv.split_by_sight(err, seen)  # seeded
+    assert tv.split_by_sight(err, np.ones(5, bool))["hidden"] == {"frames": 0}
+    tips = np.array([[10.0, 0, 99], [0, 50, 80], [60, 0, 70], [40, 40, 70]])  # 10, 50, 60, 56.6 mm off the axis
+    assert tv.bend_shares(tips) == {"0-40": 0.25, "40-55": 0.25, "55-65": 0.5, "65-70": 0.0, "70-100": 0.0}
+
+
+def test_label_noise_refuses_by_name_a_dataset_without_truth_pressures_or_max_pressure(monkeypatch):
+    import types
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    label_noise = importlib.import_module("label_noise")
+
+    def fake(truth=True, pressures=True, max_kpa=True):
+        chambers = {"max_pressure_kpa": 100.0} if max_kpa else {}
+        return types.SimpleNamespace(markers_gt_mm=np.zeros((2, 3, 3)) if truth else np.full((2, 3, 3), np.nan),
+                                     markers_label_mm=np.zeros((2, 3, 3)),
+                                     pressure_kpa=np.zeros((2, 4)) if pressures else np.full((2, 4), np.nan),
+                                     info={"finger_config": {"chambers": chambers}})
+
+    monkeypatch.setattr(label_noise, "load_dataset", lambda f: fake())
+    assert label_noise.label_noise(["sim"])["frames"] == 2  # a complete one is measured
+    for missing in ({"truth": False}, {"pressures": False}, {"max_kpa": False}):
+        monkeypatch.setattr(label_noise, "load_dataset", lambda f, m=missing: fake(**m))
+        with pytest.raises(ValueError, match="recorded: label_noise.py needs a simulated collection"):
+            label_noise.label_noise(["recorded"])

@@ -2,7 +2,7 @@
 
 The finger tracks two moving targets on `SoftFingerTrack-v0` -- the "star" (out to
 the four directions, then the diagonals) and the tip "circle" -- observing itself only
-through its embedded camera and the shipped perception CNN (`loop-AP72k` by default), with
+through its embedded camera and the shipped perception CNN (`loop-AP120k-bent` by default), with
 the scripted closed loop (`agents.scripted.ClosedLoopController`, look-ahead 3 steps,
 the benchmark's Track setting), the open loop, or a trained SB3 policy
 (`controller="sac-reach-perception"`, a run folder or a .zip).
@@ -56,7 +56,7 @@ class DemoConfig:
     """What the demo runs. `controller`: "closed-loop" (the default), "open-loop", or a
     trained SB3 policy (a shipped name such as "sac-reach-perception", a run folder or a
     .zip). `weights`: the perception model in the loop (None: the environments' default,
-    `loop-AP72k`, or for a trained policy the model it was trained on). `segments`: Track trajectories in
+    `loop-AP120k-bent`, or for a trained policy the model it was trained on). `segments`: Track trajectories in
     order, each one episode (10 s) unless `seconds` shortens them. `seed`: the first
     episode's seed (the next adds 1). `gif_seconds`: the GIF's length, taken from the start
     of each segment in equal parts; `gif_fps` its frame rate, at half the video's size."""

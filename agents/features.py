@@ -15,7 +15,7 @@ its outputs; the same information as `obs_mode="perception"`), `freeze=False`
 fine-tunes it with the policy's loss. `mirror_average` reads each image and its three
 mirror images and averages the outputs mapped back, as the perceived observation does
 (`perception.inference.mirror_averaged`; None: as the model's metadata says, which is
-what `obs_mode="perception"` does by default: on for `loop-AP48k` and `loop-AP72k`),
+what `obs_mode="perception"` does by default: on for `loop-AP48k`, `loop-AP72k` and `loop-AP120k-bent`),
 for four times the CNN's work.
 
 SB3 hands the extractor images transposed to channels-first and divided by 255,
@@ -56,7 +56,7 @@ class PerceptionExtractor(BaseFeaturesExtractor):
                  mirror_average: bool | None = None) -> None:
         """`max_kpa`: the envs' maximum pressure (kPa), of which `obs["pressure"]` is a
         fraction (`env.unwrapped.max_kpa`). A model that reads the pressures (`loop-AP`,
-        `loop-AP72k`) needs it: the observation space does not say it, and a wrong value
+        `loop-AP72k`, `loop-AP120k-bent`) needs it: the observation space does not say it, and a wrong value
         would scale every pressure the CNN reads without any error. `softfinger
         train-agent` passes the training envs' own value; frame-only models ignore it."""
         from perception.inference import BendingPerception

@@ -59,6 +59,12 @@ DATASETS: dict[str, dict[str, object]] = {
     # Two more on seeds 3 and 4 (13 min each here, side by side): the 72,000 frames of loop-AP72k.
     "data_loop_s3": {"mode": "loop", "n_samples": 12000, "seed": 3},
     "data_loop_s4": {"mode": "loop", "n_samples": 12000, "seed": 4},
+    # Four more on seeds 5-8 (13-15 min each here, two side by side): the 48,000 frames
+    # loop-AP120k-bent is fine-tuned on, alone (not pooled with loop-AP72k's 72,000).
+    "data_loop_s5": {"mode": "loop", "n_samples": 12000, "seed": 5},
+    "data_loop_s6": {"mode": "loop", "n_samples": 12000, "seed": 6},
+    "data_loop_s7": {"mode": "loop", "n_samples": 12000, "seed": 7},
+    "data_loop_s8": {"mode": "loop", "n_samples": 12000, "seed": 8},
     # The paper's bending processes with the light drawn around each level in turn, through
     # the realistic endoscope camera ("camera" picks the FingerConfig's sensor; the rest is
     # CollectConfig): the report's every-level training set at the paper's size.
@@ -106,6 +112,17 @@ RECIPES: dict[str, Recipe] = {
     "loop-AP72k": Recipe(("data_loop", "data_loop_s1", "data_loop_s2", "data_loop_s3", "data_loop_s4"),
                          {"method": "A", "epochs": 8, "uncertainty": True, "augment": True,
                           "learning_rate": 0.001, "init_from": "loop-AP48k", "net": {"pressure_input": True}}),
+    # loop-AP72k fine-tuned on four more loop collections alone, the frames whose tip lies
+    # at least 55 mm off the axis (where the camera loses sight of the tip section) drawn
+    # twice as often (bent_weight 2): 8 epochs of the 43,019 training frames, 31 min here
+    # after 5.5 min of preprocessing. Rollouts, mirror-averaged: 0.54 / 0.59 mm nominal /
+    # randomised against loop-AP72k's 0.56 / 0.59 (tip p95 2.28 / 3.40 against 2.50 / 3.27
+    # mm); the closed loop on the 20 % softer finger 94.0 % against 90.0 % over 200 seeds
+    # (benchmarks/results/perception_0.23). The environments' default since 0.23.0.
+    "loop-AP120k-bent": Recipe(("data_loop_s5", "data_loop_s6", "data_loop_s7", "data_loop_s8"),
+                               {"method": "A", "epochs": 8, "uncertainty": True, "augment": True,
+                                "learning_rate": 0.001, "init_from": "loop-AP72k", "bent_weight": 2.0,
+                                "net": {"pressure_input": True}}),
     # Holds in every light with a real endoscope's camera (benchmarks/every_level.py, 23 min
     # here: 0.18-0.27 mm mean and 100 % direction accuracy in each of the four levels).
     "every-level-A": Recipe("data_every_level_realistic", {"method": "A", "augment": True, "num_threads": 1}),

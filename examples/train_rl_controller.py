@@ -1,7 +1,7 @@
 """Train an RL controller that sees the finger only through its embedded camera.
 
 SAC from Stable-Baselines3 on `SoftFingerReach-v0` with the perceived observation (the
-embedded camera through the environments' default CNN, `loop-AP72k` read with its mirror
+embedded camera through the environments' default CNN, `loop-AP120k-bent` read with its mirror
 images), the shipped rl-zoo3 hyperparameters, held-out
 evaluations, checkpoints and TensorBoard logs in `--out`; then the trained policy on
 held-out seeds under two conditions. Interrupted, the same command resumes.

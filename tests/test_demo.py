@@ -194,21 +194,23 @@ def test_without_weights_a_policy_runs_on_the_model_it_was_trained_on_and_a_scri
 
 
 def test_a_finished_demo_under_an_earlier_default_model_is_reported_not_refused(demo, tmp_path, capsys):
-    """A demo folder made by 0.14.0 recorded its then-default model (loop-AP48k, read
-    mirror-averaged); the README's command run again after an upgrade says what it holds
-    instead of refusing it, while naming another model is still another config."""
+    """A demo folder made by 0.14.0 or by 0.15.0-0.22.0 recorded its then-default model
+    (loop-AP48k, loop-AP72k, read mirror-averaged); the README's command run again after
+    an upgrade says what it holds instead of refusing it, while naming another model is
+    still another config."""
     import shutil
 
     result, cfg = demo
     old = tmp_path / "d014"
     shutil.copytree(result.out, old)
     summary = json.loads((old / "summary.json").read_text())
-    assert summary["config"]["weights"] == "loop-AP72k" and summary["config"]["mirror_average"] is True
-    summary["config"]["weights"] = "loop-AP48k"
-    (old / "summary.json").write_text(json.dumps(summary))
-    again = run_demo(old, cfg, progress=False)
-    assert again.summary["config"]["weights"] == "loop-AP48k"
-    assert "finished demo made with loop-AP48k, an earlier version's default perception" in capsys.readouterr().err
+    assert summary["config"]["weights"] == "loop-AP120k-bent" and summary["config"]["mirror_average"] is True
+    for earlier in ("loop-AP72k", "loop-AP48k"):
+        summary["config"]["weights"] = earlier
+        (old / "summary.json").write_text(json.dumps(summary))
+        again = run_demo(old, cfg, progress=False)
+        assert again.summary["config"]["weights"] == earlier
+        assert f"finished demo made with {earlier}, an earlier version's default perception" in capsys.readouterr().err
     with pytest.raises(ValueError, match="another config"):
         run_demo(old, dataclasses.replace(cfg, weights="loop-AP72k"), progress=False)
     summary["config"].update(weights="loop-A", mirror_average=False)  # never the default

@@ -429,7 +429,7 @@ def test_a_default_env_behaves_as_its_documented_defaults():
         0.0, 2.0, 0.0, 1.0, 10.0)
     assert (u.obs_mode, u.render_mode, u.render_size, u.push, u.frame_skip, u.metadata["render_fps"]) == (
         "perception", None, (640, 480), None, 33, 30)
-    assert Path(u._perceiver.path).name == "loop-AP72k.pt" and u._perceiver.num_threads == 1
+    assert Path(u._perceiver.path).name == "loop-AP120k-bent.pt" and u._perceiver.num_threads == 1
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.ones(4, np.float32))
     assert info["reward_ctrl"] == 0.0 and not info["physics_diverged"]

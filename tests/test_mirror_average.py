@@ -10,7 +10,7 @@ import torch
 
 import softfinger_env  # noqa: F401
 from perception.inference import MIRRORS, BendingPerception, mirror_averaged
-from softfinger_env.envs.perceived import Perceiver
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
 
 
 def _dot_reader(x, pressure_kpa):
@@ -136,16 +136,17 @@ def test_both_backends_mirror_average_the_same_and_the_shipped_model_reads_close
 
 def test_the_environments_take_it_as_a_keyword_and_refuse_a_non_bool():
     """The perceived env reads what the Perceiver reads of the same rendered view (an
-    image-mode env on the same seed renders it): mirror-averaged for loop-AP72k, the
-    default, by default (its metadata), once with the keyword False."""
+    image-mode env on the same seed renders it): mirror-averaged for the default model
+    (loop-AP120k-bent) by default (its metadata), once with the keyword False."""
     action = np.array([0.5, -1.0, -1.0, 0.2], np.float32)
     seen = gym.make("SoftFingerReach-v0", obs_mode="image")
     seen.reset(seed=4)
     obs, _, _, _, truth = seen.step(action)
     seen.close()
     pressure = truth["pressure_kpa"][None]
-    mirrored = Perceiver("loop-AP72k", 1, "torch", mirror_average=True)(obs["image"][None], pressure)[0][0]
-    plain = Perceiver("loop-AP72k", 1, "torch", mirror_average=False)(obs["image"][None], pressure)[0][0]
+    assert DEFAULT_PERCEPTION_MODEL == "loop-AP120k-bent"
+    mirrored = Perceiver(DEFAULT_PERCEPTION_MODEL, 1, "torch", mirror_average=True)(obs["image"][None], pressure)[0][0]
+    plain = Perceiver(DEFAULT_PERCEPTION_MODEL, 1, "torch", mirror_average=False)(obs["image"][None], pressure)[0][0]
     assert np.abs(mirrored - plain).max() > 0.01  # the two readings differ
     for kwargs, expected in (({}, mirrored), ({"perception_mirror_average": False}, plain),
                              ({"perception_mirror_average": True}, mirrored)):
@@ -163,11 +164,12 @@ def test_each_model_is_read_as_its_metadata_says_unless_told():
 
     assert BendingPerception.load("loop-AP48k").mirror_average_default is True
     assert BendingPerception.load("loop-AP72k").mirror_average_default is True
+    assert BendingPerception.load("loop-AP120k-bent").mirror_average_default is True
     assert BendingPerception.load("loop-A").mirror_average_default is False
     assert (Perceiver("loop-AP48k").mirror_average, Perceiver("loop-A").mirror_average) == (True, False)
     assert Perceiver("loop-A", mirror_average=True).mirror_average is True
-    assert [resolve_mirror_average(m, None) for m in ("loop-AP72k", "loop-AP48k", "loop-AP", "loop-A", "default-B")] == [
-        True, True, False, False, False]
+    assert [resolve_mirror_average(m, None) for m in ("loop-AP120k-bent", "loop-AP72k", "loop-AP48k", "loop-AP", "loop-A",
+                                                      "default-B")] == [True, True, True, False, False, False]
     assert resolve_mirror_average("loop-AP48k", False) is False
 
 

@@ -93,8 +93,12 @@ def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(lev
 # (read once); bounds about 25 % above, as for the paper models, except where a model must
 # stay better than the one it replaced as the default: loop-AP's is below loop-A's
 # measured 1.14, loop-AP48k's below loop-AP's 0.79 (8 % above its own: the frames and the
-# forward are deterministic), loop-AP72k's below loop-AP48k's 0.72.
-LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00, "loop-AP48k": 0.78, "loop-AP72k": 0.715}
+# forward are deterministic), loop-AP72k's below loop-AP48k's 0.72. loop-AP120k-bent
+# (0.76 mm) replaced loop-AP72k for the nominal rollouts and the closed loop on the softer
+# finger (README), not for these frames, where it reads worse once: its bound is 5 % above
+# its own.
+LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00, "loop-AP48k": 0.78, "loop-AP72k": 0.715,
+                   "loop-AP120k-bent": 0.80}
 
 
 @pytest.fixture(scope="module")

@@ -78,15 +78,15 @@ def test_paper_models_have_no_uncertainty_and_their_observation_no_entry():
 
 
 def test_the_loop_model_reports_its_predicted_error_in_observation_and_info():
-    env = gym.make("SoftFingerReach-v0")  # the default: perceived through loop-AP72k
+    env = gym.make("SoftFingerReach-v0")  # the default: perceived through loop-AP120k-bent
     assert env.unwrapped.obs_mode == "perception"
     obs, info = env.reset(seed=4)
-    model = BendingPerception.load("loop-AP72k")
+    model = BendingPerception.load("loop-AP120k-bent")
     assert model.has_uncertainty and model.reads_pressure
     for a in np.random.default_rng(1).uniform(-1, 1, (5, 4)).astype(np.float32):
         obs, _, _, _, info = env.step(a)
         pred = model.predict(env.unwrapped.sim.render_embedded_cnn(), pressure_kpa=info["pressure_kpa"],
-                             mirror_average=True)  # as the envs read loop-AP72k (its metadata)
+                             mirror_average=True)  # as the envs read loop-AP120k-bent (its metadata)
         assert env.observation_space.contains(obs)
         np.testing.assert_allclose(info["perception_uncertainty_mm"], pred.uncertainty_mm, rtol=1e-5)
         np.testing.assert_allclose(obs["uncertainty"], np.minimum(pred.uncertainty_mm / 100.0, MAX_UNCERTAINTY), rtol=1e-5)

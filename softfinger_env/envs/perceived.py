@@ -33,18 +33,22 @@ from perception.runtime import BACKENDS, check_num_threads
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
 
-# loop-AP (loop-A that also reads the measured chamber pressures) on 72,000 loop frames,
-# read with its three mirror images: on the environments' rollouts 0.56 / 0.59 mm mean
-# (nominal / randomised) against loop-AP48k's 0.59 / 0.64 read the same way and
-# loop-A's 1.19 / 1.20 read once (README).
-DEFAULT_PERCEPTION_MODEL = "loop-AP72k"
-# The defaults of earlier versions (0.12.0; 0.13.0-0.14.0): a run or demo recorded with one
-# of them, and not asked for another now, was made under that default, not another config.
-EARLIER_DEFAULT_PERCEPTION_MODELS = ("loop-AP", "loop-AP48k")
+# loop-AP72k (loop-A that also reads the measured chamber pressures, on 72,000 loop
+# frames) fine-tuned on 48,000 more, the frames whose tip lies far off the axis (where
+# the camera loses sight of the tip section) drawn twice as often; read with its three
+# mirror images: on the environments' rollouts 0.54 / 0.59 mm mean
+# (nominal / randomised) against loop-AP72k's 0.56 / 0.59 read the same way, and the
+# closed loop on a 20 % softer finger 94 % against 90 % on 200 seeds (README).
+DEFAULT_PERCEPTION_MODEL = "loop-AP120k-bent"
+# The defaults of earlier versions (0.12.0; 0.13.0-0.14.0; 0.15.0-0.22.0): a run or demo
+# recorded with one of them, and not asked for another now, was made under that default,
+# not another config.
+EARLIER_DEFAULT_PERCEPTION_MODELS = ("loop-AP", "loop-AP48k", "loop-AP72k")
 # None: each model as its metadata says (`BendingPerception.mirror_average_default`).
-# loop-AP72k and loop-AP48k are read with their three mirror images and the four
-# readings averaged (perception.inference.mirror_averaged): on loop-AP72k's rollouts
-# 0.56 / 0.59 mm mean against 0.77 / 0.82 read once, for four CNN readings a frame (README).
+# loop-AP120k-bent, loop-AP72k and loop-AP48k are read with their three mirror images and
+# the four readings averaged (perception.inference.mirror_averaged): on loop-AP120k-bent's
+# rollouts 0.54 / 0.59 mm mean against 0.83 / 0.81 read once, for four CNN readings a
+# frame (README).
 DEFAULT_PERCEPTION_MIRROR_AVERAGE: bool | None = None
 
 
@@ -128,10 +132,10 @@ def check_perception_settings(num_threads: Any, backend: Any, mirror_average: An
 
 
 class Perceiver:
-    """The trained CNN as an observation: `model` is a shipped name ("loop-AP72k", the
-    default, which also reads the measured chamber pressures; "loop-AP48k" and "loop-AP",
-    the same on two thirds and a third of its frames; "loop-A", "default-A",
-    "default-B"), a model.pt or a training run folder; `num_threads` CPU
+    """The trained CNN as an observation: `model` is a shipped name ("loop-AP120k-bent",
+    the default, which also reads the measured chamber pressures; "loop-AP72k", the
+    default before it; "loop-AP48k" and "loop-AP", the same kind on fewer frames;
+    "loop-A", "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX
     Runtime, torch's own setting with torch); `backend`
     runs it on "onnxruntime" (the default: the same network and weights, exported in
@@ -139,9 +143,9 @@ class Perceiver:
     on "torch" (`BendingPerception.forward_full`, torch's threads set for each forward
     and restored after it); `mirror_average` reads each frame and its three mirror images
     and averages them (`perception.inference.mirror_averaged`: on loop-AP72k's rollouts
-    27-28 % less marker error, four CNN readings a frame); None: as the model's metadata
-    says (`BendingPerception.mirror_average_default`: loop-AP72k and loop-AP48k yes, the
-    others no)."""
+    27-28 % less marker error, on loop-AP120k-bent's 27-35 %, four CNN readings a frame);
+    None: as the model's metadata says (`BendingPerception.mirror_average_default`:
+    loop-AP120k-bent, loop-AP72k and loop-AP48k yes, the others no)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
                  backend: str = DEFAULT_PERCEPTION_BACKEND,

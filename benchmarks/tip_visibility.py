@@ -61,10 +61,17 @@ def split_by_sight(tip_err: np.ndarray, in_sight: np.ndarray, seed: int = 0) -> 
     return out
 
 
+def bend_masks(tip_mm: np.ndarray) -> dict[str, np.ndarray]:
+    """Each band of BANDS_MM's frames (N,) bool, by how far the tip (N, 3) mm lies off the axis."""
+    off = np.linalg.norm(tip_mm[:, :2], axis=-1)
+    return {f"{lo}-{hi}": (off >= lo) & (off < hi) for lo, hi in BANDS_MM}
+
+
 def bend_shares(tip_mm: np.ndarray) -> dict[str, float]:
     """The share of frames by how far the tip (N, 3) mm lies off the axis."""
-    off = np.linalg.norm(tip_mm[:, :2], axis=-1)
-    return {f"{lo}-{hi}": round(float(((off >= lo) & (off < hi)).mean()), 3) for lo, hi in BANDS_MM}
+    if len(tip_mm) == 0:
+        raise ValueError("no frames to share out by bend (a dataset without simulator truth?)")
+    return {band: round(float(sel.mean()), 3) for band, sel in bend_masks(tip_mm).items()}
 
 
 def main() -> None:
@@ -77,28 +84,29 @@ def main() -> None:
     ap.add_argument("--data", nargs="*", default=[], help="datasets whose frames' bend distribution to report beside")
     args = ap.parse_args()
     check_rollout_arguments(ap, args)
+    datasets = None  # read first, so that a wrong --data fails before the rollouts
+    if args.data:
+        from perception.dataset import concat_datasets, load_dataset
+
+        gt = concat_datasets([load_dataset(d) for d in args.data]).markers("ground_truth")
+        gt = gt[np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)]
+        if len(gt) == 0:
+            ap.error(f"--data {' '.join(args.data)}: no frame has the simulator's true markers (a recording?)")
+        datasets = {"data": [str(d) for d in args.data], "frames": int(len(gt)), "by_bend_share": bend_shares(gt[:, 2])}
     torch.set_num_threads(1)
     models = {name: BendingPerception.load(name) for name in args.models}
     pose_markers, pose_pressure = poses(args.pose_episodes, 50_000)
     oracle = TipPrior(pose_markers, pose_pressure, use_pressure=True)
     result: dict[str, object] = {"models": args.models, "episodes": args.episodes, "tip_in_sight_px": TIP_IN_SIGHT_PX,
                                  "poses": len(pose_markers), "conditions": {}}
-    if args.data:
-        from perception.dataset import concat_datasets, load_dataset
-
-        ds = concat_datasets([load_dataset(d) for d in args.data])
-        gt = ds.markers("ground_truth")
-        gt = gt[np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)]
-        result["datasets"] = {"data": [str(d) for d in args.data], "frames": int(len(gt)), "by_bend_share": bend_shares(gt[:, 2])}
     for cond in ("nominal", "randomised"):
         fr = rollout_frames(n_episodes=args.episodes, seed=EVAL_SEED, randomize=cond == "randomised")
         true = fr.markers_mm
         in_sight = tip_in_sight(fr.images)
-        off = np.linalg.norm(true[:, 2, :2], axis=-1)
         ores = np.linalg.norm(oracle(true[:, :2], fr.pressure_kpa) - true[:, 2], axis=-1)
         c: dict[str, object] = {"frames": int(len(true)), "share_hidden": round(float((~in_sight).mean()), 3),
                                 "oracle_hidden_tip": _tip(ores[~in_sight]), "models": {}}
-        bands = {f"{lo}-{hi}": (off >= lo) & (off < hi) for lo, hi in BANDS_MM}
+        bands = bend_masks(true[:, 2])
         by_bend: dict[str, dict[str, object]] = {
             name: {"share_of_frames": round(float(sel.mean()), 3), "share_hidden": round(float((~in_sight[sel]).mean()), 3)}
             for name, sel in bands.items() if sel.any()}
@@ -113,6 +121,8 @@ def main() -> None:
                     by_bend[band][f"{name}_tip_mean_mm"] = round(float(e[sel].mean()), 3)
         c["by_bend"] = by_bend
         result["conditions"][cond] = c  # type: ignore[index]
+    if datasets is not None:
+        result["datasets"] = datasets  # last, as before
     text = json.dumps(result, indent=2)
     print(text)
     if args.out is not None:

@@ -89,12 +89,10 @@ class TrainConfig:
     distill_from: str | None = None
     # Draw the training frames whose labelled tip lies at least BENT_TIP_OFF_AXIS_MM off the
     # finger's axis this many times as often as the others (each epoch the same number of
-    # draws, with replacement; 1: every frame once an epoch, as before). Where the tip lies
-    # that far out the camera at the base loses sight of the yellow tip section (no yellow in
-    # the view on about two in three frames at 55-65 mm and on every frame beyond 65 mm, the
-    # environments' rollouts), and the environments' rollouts go there more often than the loop collections
-    # do (38 % of the nominal rollouts' frames and 18 % of the randomised ones' against 19 %
-    # of data_loop_s5..s8's).
+    # draws, with replacement; 1: every frame once an epoch, as before). There the camera
+    # at the base loses sight of the tip section, and the nominal rollouts go there twice
+    # as often as the loop collections (38 % of their frames against 19 % of
+    # data_loop_s5..s8's; the randomised rollouts' 18 %).
     bent_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -328,20 +326,10 @@ def _with_defaults(run_key: Any) -> Any:
 _SOURCE_SHAS = ("init_from_sha256", "distill_from_sha256")
 
 
-def _finished_without_sources(last: Path, run_key: dict[str, Any], epochs: int) -> bool:
-    """Whether `last` holds this run, finished, comparing the run keys without the hashes of
-    the weights it started or learnt from (whose files are gone, so cannot be hashed)."""
-    if not last.exists():
-        return False
-    try:
-        state = torch.load(last, map_location="cpu", weights_only=True)
-    except Exception:  # damaged: not a finished run
-        return False
-    stored = _with_defaults(state.get("run_key"))
-    if not isinstance(stored, dict):
-        return False
-    strip = lambda key: {k: v for k, v in key.items() if k not in _SOURCE_SHAS}  # noqa: E731
-    return strip(stored) == strip(json.loads(json.dumps(run_key))) and int(state.get("epoch", 0)) >= epochs
+def _without_sources(run_key: Any) -> Any:
+    """A run key without the hashes of the weights it started or learnt from: what can
+    still be compared when those files are gone."""
+    return {k: v for k, v in run_key.items() if k not in _SOURCE_SHAS} if isinstance(run_key, dict) else run_key
 
 
 def _save_state(path: Path, state: dict[str, Any]) -> None:
@@ -420,17 +408,21 @@ def train(data: DataArg | Sequence[DataArg], out_dir: str | os.PathLike[str], cf
     log_rows: list[dict[str, float]] = []
     start_epoch = 0
     last = out / "last.pt"
-    if gone is not None:
-        if _finished_without_sources(last, run_key, cfg.epochs) and (out / "model.pt").exists():
-            if progress:
-                print(f"{out}: training already finished ({cfg.epochs} epochs); nothing to do")
-            return out / "model.pt"
-        raise gone
+    state = None
     if last.exists():
         try:
             state = torch.load(last, map_location="cpu", weights_only=True)
         except Exception as exc:  # truncated or not a checkpoint
-            raise ValueError(f"{last} is damaged and cannot resume the run ({exc.__class__.__name__}); delete it to start over") from exc
+            if gone is None:
+                raise ValueError(f"{last} is damaged and cannot resume the run ({exc.__class__.__name__}); delete it to start over") from exc
+    if gone is not None:
+        # Only a finished run of this key (compared without the gone files' hashes) can go
+        # on: it says it is finished below; any other run names the missing file.
+        if not (state is not None and _without_sources(_with_defaults(state.get("run_key"))) == _without_sources(run_key)
+                and int(state.get("epoch", 0)) >= cfg.epochs and (out / "model.pt").exists()):
+            raise gone
+        start_epoch = int(state["epoch"])
+    elif state is not None:
         if _with_defaults(state.get("run_key")) != json.loads(json.dumps(run_key)):
             raise ValueError(f"{last} belongs to another run (config or dataset differ); use a new output folder")
         net.load_state_dict(state["model"])

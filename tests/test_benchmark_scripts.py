@@ -137,6 +137,8 @@ def test_tip_visibility_splits_tip_errors_by_sight_and_swaps_in_in_sight_errors(
     assert tv.split_by_sight(err, np.ones(5, bool))["hidden"] == {"frames": 0}
     tips = np.array([[10.0, 0, 99], [0, 50, 80], [60, 0, 70], [40, 40, 70]])  # 10, 50, 60, 56.6 mm off the axis
     assert tv.bend_shares(tips) == {"0-40": 0.25, "40-55": 0.25, "55-65": 0.5, "65-70": 0.0, "70-100": 0.0}
+    with pytest.raises(ValueError, match="no frames"):
+        tv.bend_shares(np.zeros((0, 3)))
 
 
 def test_label_noise_refuses_by_name_a_dataset_without_truth_pressures_or_max_pressure(monkeypatch):

@@ -75,7 +75,8 @@ def _collect(args: argparse.Namespace) -> int:
     from softfinger_env.sim.config import SensorConfig
 
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
-                        lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode)
+                        lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode,
+                        stiffness_scale=None if args.stiffness is None else tuple(args.stiffness))
     sensor = SensorConfig.realistic() if args.camera == "realistic" else SensorConfig()
     print(f"dataset complete: {collect(args.out, cfg, FingerConfig().replace(embedded_camera={'sensor': sensor}))}")
     return 0
@@ -439,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["paper", "loop"], default="paper",
                    help="paper: the paper's bending processes; loop: what controllers make the finger do, with "
                         "steps, walks, disturbances and every lighting level (default: %(default)s)")
+    p.add_argument("--stiffness", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="loop mode: draw each sequence's stiffness scale from LO-HI instead of 0.7-1.3 "
+                        "(0.7 0.9: the deep bends of softer fingers)")
     p.set_defaults(func=_collect)
 
     p = _command(sub, "train-perception", help="train the multi-task CNN on a dataset (resumes from the run folder)")

@@ -184,6 +184,28 @@ def test_loop_collection_records_the_states_controllers_visit(tmp_path):
         CollectConfig(mode="robot")
 
 
+def test_a_loop_collection_on_softer_fingers_draws_only_their_stiffness_and_keeps_the_rest():
+    from softfinger_env.datagen.collect import loop_sequence_plan
+
+    soft = CollectConfig(mode="loop", stiffness_scale=[0.7, 0.9])
+    assert soft.stiffness_scale == (0.7, 0.9) and soft.to_dict()["stiffness_scale"] == (0.7, 0.9)
+    # Left out of the stored config while None: datasets made before the option compare equal.
+    assert "stiffness_scale" not in CollectConfig(mode="loop").to_dict()
+    drawn = [loop_sequence_plan(k, 9, 100.0, soft.randomization())[3] for k in range(40)]
+    plain = [loop_sequence_plan(k, 9, 100.0)[3] for k in range(40)]
+    s = np.array([d["stiffness_scale"] for d in drawn])
+    assert s.min() >= 0.7 and s.max() <= 0.9 and s.max() - s.min() > 0.15
+    assert np.array([d["stiffness_scale"] for d in plain]).max() > 1.0
+    # Only the stiffness range changed: the other draws come from the same generator.
+    assert [d["tip_payload_g"] for d in drawn] == [d["tip_payload_g"] for d in plain]
+    with pytest.raises(ValueError, match="loop-mode range.*mode='paper'"):
+        CollectConfig(stiffness_scale=(0.7, 0.9))
+    with pytest.raises(ValueError, match=r"stiffness_scale must be a range \(lo, hi\) with .* got \(0.9, 0.7\)"):
+        CollectConfig(mode="loop", stiffness_scale=(0.9, 0.7))
+    with pytest.raises(ValueError, match="must be a range"):
+        CollectConfig(mode="loop", stiffness_scale=0.8)
+
+
 def test_collecting_a_finished_dataset_again_says_so_and_changes_nothing(tmp_path, capsys):
     cfg = CollectConfig(n_samples=8, seed=1)
     root = collect(tmp_path / "d", cfg, progress=False)

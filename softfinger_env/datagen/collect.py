@@ -81,6 +81,13 @@ class CollectConfig:
     save_label_images: bool = False
     mode: str = "paper"
     sequence_s: float = 3.0  # loop mode: length of a sequence
+    # Loop mode: the range each sequence's stiffness scale is drawn from; None keeps
+    # Randomization's (0.7, 1.3). A softer finger bends further under the same command:
+    # a Reach target on the 20 % softer finger has its tip within 40 mm of the base plane
+    # 38 % of the time (200 held-out seeds), a frame of the default collection 4 %, so
+    # (0.7, 0.9) records the deep bends that softer fingers reach. Left out of the stored
+    # config while None, so that datasets made before it still resume and compare equal.
+    stiffness_scale: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -97,6 +104,15 @@ class CollectConfig:
             raise ValueError(f"frame_stride must be an integer >= 1 or None (the mode's default), got {self.frame_stride!r}")
         if not (self.ramp_s > 0 and math.isfinite(self.ramp_s)):
             raise ValueError(f"ramp_s must be > 0, got {self.ramp_s!r}")
+        if self.stiffness_scale is not None:
+            if self.mode != "loop":
+                raise ValueError(f"stiffness_scale is a loop-mode range (the paper's finger is nominal), got it with mode={self.mode!r}")
+            try:
+                lo, hi = (float(v) for v in self.stiffness_scale)
+            except (TypeError, ValueError):
+                raise ValueError(f"stiffness_scale must be a range (lo, hi), got {self.stiffness_scale!r}") from None
+            object.__setattr__(self, "stiffness_scale", (lo, hi))
+            self.randomization()  # checks the range against the finger's
 
     @property
     def stride(self) -> int:
@@ -106,8 +122,18 @@ class CollectConfig:
         return 4 if self.mode == "paper" else 2
 
     def to_dict(self) -> dict[str, Any]:
-        """The config as stored beside a dataset, with the stride resolved."""
-        return {**asdict(self), "frame_stride": self.stride}
+        """The config as stored beside a dataset, with the stride resolved (and without
+        `stiffness_scale` while it is None: see the field)."""
+        d = {**asdict(self), "frame_stride": self.stride}
+        if d["stiffness_scale"] is None:
+            del d["stiffness_scale"]
+        return d
+
+    def randomization(self) -> Randomization:
+        """The disturbances loop-mode sequences are drawn from."""
+        if self.stiffness_scale is None:
+            return Randomization()
+        return Randomization(stiffness_scale=self.stiffness_scale)
 
     def lighting_config(self) -> LightingConfig:
         if self.lighting in VARIED_LIGHTING:
@@ -130,8 +156,10 @@ def sequence_plan(k: int, seed: int, max_kpa: float, ramp_s: float) -> tuple[str
     return kind, path, rng
 
 
-def loop_sequence_plan(k: int, seed: int, max_kpa: float) -> tuple[str, PressurePath, np.random.Generator, dict[str, Any]]:
-    """Kind, pressure path, RNG and disturbances of loop-mode sequence k."""
+def loop_sequence_plan(k: int, seed: int, max_kpa: float, randomization: Randomization | None = None
+                       ) -> tuple[str, PressurePath, np.random.Generator, dict[str, Any]]:
+    """Kind, pressure path, RNG and disturbances (drawn from `randomization`, default
+    `Randomization()`) of loop-mode sequence k."""
     rng = np.random.default_rng([seed, k, 1])  # the trailing 1 keeps loop draws apart from paper ones
     kind = _LOOP_ROTATION[k % len(_LOOP_ROTATION)]
     if kind == "steps":
@@ -141,7 +169,7 @@ def loop_sequence_plan(k: int, seed: int, max_kpa: float) -> tuple[str, Pressure
     else:
         command = rng.uniform(0.0, max_kpa, 4) if rng.random() < 0.3 else net_to_chambers(rng.uniform(-1, 1, 2), max_kpa)
         path = _Hold(command)
-    return kind, path, rng, Randomization().draw(rng)
+    return kind, path, rng, (randomization or Randomization()).draw(rng)
 
 
 class _Hold:
@@ -164,7 +192,7 @@ def iter_sequence(sim: FingerSim, k: int, cfg: CollectConfig, n_frames: int, sta
     """Simulate bending process k and yield its frames, cut at the camera rate."""
     drawn: dict[str, Any] | None = None
     if cfg.mode == "loop":
-        kind, path, rng, drawn = loop_sequence_plan(k, cfg.seed, sim.max_pressure_kpa)
+        kind, path, rng, drawn = loop_sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.randomization())
     else:
         kind, path, rng = sequence_plan(k, cfg.seed, sim.max_pressure_kpa, cfg.ramp_s)
     calibration = LabelCalibration.from_dict(sim.label_calibration())

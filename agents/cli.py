@@ -97,6 +97,15 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_defaults(args: argparse.Namespace) -> None:
+    """--weights left out: the environments' default perception beside the paper-scale models
+    (resolved before the command is recorded, so that command.json names them)."""
+    if args.weights is None:
+        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+        args.weights = [DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"]
+
+
 def _eval(args: argparse.Namespace) -> int:
     if args.mirror_average and not args.rollouts:
         raise ValueError("--mirror-average applies to --rollouts (the environments' frames)")
@@ -376,7 +385,7 @@ def record_command(args: argparse.Namespace, argv: Sequence[str]) -> Path | None
     out = Path(out)
     path = out.with_name(out.name + ".command.json") if args.command == "export-onnx" else out / "command.json"
     entry = {"command": args.command, "argv": list(argv),
-             "options": {k: v for k, v in vars(args).items() if k not in ("func", "command")},
+             "options": {k: v for k, v in vars(args).items() if k not in ("func", "resolve", "command")},
              "started": datetime.datetime.now().isoformat(timespec="seconds"), "versions": _versions()}
     try:
         runs = list(json.loads(path.read_text()).get("runs", [])) if path.is_file() else []
@@ -483,7 +492,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_train)
 
     p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")
-    p.add_argument("--weights", nargs="+", default=["loop-A", "default-A", "default-B"])
+    p.add_argument("--weights", nargs="+", default=None,
+                   help="shipped names, model.pt files or run folders (default: the environments' default perception, "
+                        "default-A and default-B)")
     p.add_argument("--n", type=int, default=600)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
@@ -496,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--rollouts: also measure each model reading every frame with its three mirror images, "
                         "averaged (the envs' perception_mirror_average=True)")
     _out(p, "folder for eval_perception.json (and heat maps with --rollouts)")
-    p.set_defaults(func=_eval)
+    p.set_defaults(func=_eval, resolve=_eval_defaults)
 
     p = _command(sub, "export-onnx", help="export a perception CNN to ONNX")
     p.add_argument("--weights", default="default-B", help="a shipped name, a model.pt or a run folder (default: %(default)s)")
@@ -615,6 +626,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "resolve", None) is not None:
+        args.resolve(args)  # defaults known only at run time (a command's set_defaults(resolve=...))
     created: Path | None = None
     if hasattr(args, "out") and args.out is None:
         folder = default_out(args.command)

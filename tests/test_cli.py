@@ -101,3 +101,18 @@ def test_a_user_error_leaves_no_empty_folder_behind(tmp_path, monkeypatch, capsy
     assert main(["collect", "--n", "-5"]) == 2
     assert "n_samples" in capsys.readouterr().err
     assert list((tmp_path / "runs").iterdir()) == []
+
+
+def test_eval_perception_reads_the_environments_default_perception_unless_told_and_records_it(tmp_path, monkeypatch):
+    import json
+
+    import agents.cli as cli
+    from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+    ran = []
+    monkeypatch.setattr(cli, "_eval", lambda args: ran.append(list(args.weights)) or 0)
+    assert main(["eval-perception", "--out", str(tmp_path / "a")]) == 0
+    assert main(["eval-perception", "--weights", "default-B", "--out", str(tmp_path / "b")]) == 0
+    assert ran == [[DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"], ["default-B"]]
+    recorded = json.loads((tmp_path / "a" / "command.json").read_text())["runs"][0]["options"]
+    assert recorded["weights"] == ran[0] and "resolve" not in recorded

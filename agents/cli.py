@@ -74,6 +74,9 @@ def _collect(args: argparse.Namespace) -> int:
     from softfinger_env import FingerConfig
     from softfinger_env.sim.config import SensorConfig
 
+    if args.stiffness is not None and args.mode != "loop":
+        raise ValueError(f"--stiffness LO HI applies to --mode loop (the paper's finger is nominal), got --stiffness "
+                         f"{args.stiffness[0]:g} {args.stiffness[1]:g} with --mode {args.mode}")
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
                         lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode,
                         stiffness_scale=None if args.stiffness is None else tuple(args.stiffness))
@@ -97,13 +100,21 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _eval_defaults(args: argparse.Namespace) -> None:
-    """--weights left out: the environments' default perception beside the paper-scale models
-    (resolved before the command is recorded, so that command.json names them)."""
-    if args.weights is None:
-        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+FRAME_ONLY_EVAL_WEIGHTS = ("loop-A", "default-A", "default-B")  # eval-perception's default without --rollouts
 
-        args.weights = [DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"]
+
+def _eval_defaults(args: argparse.Namespace) -> None:
+    """--weights left out: with --rollouts the environments' default perception beside the
+    paper-scale models; on fresh frames, which carry no chamber pressures for a model that
+    reads them, loop-A (the frame-only loop model) beside them. Resolved before the command
+    is recorded, so that command.json names them."""
+    if args.weights is None:
+        if args.rollouts:
+            from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+            args.weights = [DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"]
+        else:
+            args.weights = [*FRAME_ONLY_EVAL_WEIGHTS]
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -493,8 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "eval-perception", help="accuracy and latency on freshly simulated frames (JSON, PNG)")
     p.add_argument("--weights", nargs="+", default=None,
-                   help="shipped names, model.pt files or run folders (default: the environments' default perception, "
-                        "default-A and default-B)")
+                   help="shipped names, model.pt files or run folders (default: with --rollouts the environments' "
+                        "default perception, default-A and default-B; without, loop-A, default-A and default-B)")
     p.add_argument("--n", type=int, default=600)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--lighting", default="common", choices=["dark", "a_bit_dark", "common", "bright", "random"])
@@ -626,8 +637,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "resolve", None) is not None:
-        args.resolve(args)  # defaults known only at run time (a command's set_defaults(resolve=...))
     created: Path | None = None
     if hasattr(args, "out") and args.out is None:
         folder = default_out(args.command)
@@ -636,6 +645,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         defaulted = False
     try:
+        if getattr(args, "resolve", None) is not None:
+            args.resolve(args)  # defaults known only at run time (a command's set_defaults(resolve=...))
         out = Path(args.out) if getattr(args, "out", None) else None
         if out is not None:
             folder = out.parent if args.command == "export-onnx" else out

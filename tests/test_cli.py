@@ -107,12 +107,30 @@ def test_eval_perception_reads_the_environments_default_perception_unless_told_a
     import json
 
     import agents.cli as cli
+    from perception.inference import BendingPerception
     from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
 
     ran = []
     monkeypatch.setattr(cli, "_eval", lambda args: ran.append(list(args.weights)) or 0)
-    assert main(["eval-perception", "--out", str(tmp_path / "a")]) == 0
+    assert main(["eval-perception", "--rollouts", "--out", str(tmp_path / "a")]) == 0
+    assert main(["eval-perception", "--out", str(tmp_path / "f")]) == 0
     assert main(["eval-perception", "--weights", "default-B", "--out", str(tmp_path / "b")]) == 0
-    assert ran == [[DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"], ["default-B"]]
+    assert ran == [[DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"], list(cli.FRAME_ONLY_EVAL_WEIGHTS), ["default-B"]]
+    # Fresh frames carry no chamber pressures: their default reads none (_eval refuses those that do).
+    assert not any(BendingPerception.load(w).reads_pressure for w in cli.FRAME_ONLY_EVAL_WEIGHTS)
     recorded = json.loads((tmp_path / "a" / "command.json").read_text())["runs"][0]["options"]
     assert recorded["weights"] == ran[0] and "resolve" not in recorded
+
+
+def test_collect_passes_its_stiffness_range_and_refuses_it_outside_loop_mode(tmp_path, monkeypatch, capsys):
+    import softfinger_env.datagen.collect as collect_mod
+
+    got = []
+    monkeypatch.setattr(collect_mod, "collect", lambda out, cfg, finger: got.append(cfg) or out)
+    assert main(["collect", "--mode", "loop", "--stiffness", "0.7", "0.9", "--n", "10", "--out", str(tmp_path / "d")]) == 0
+    assert got[0].stiffness_scale == (0.7, 0.9) and got[0].mode == "loop"
+    assert main(["collect", "--stiffness", "0.7", "0.9", "--out", str(tmp_path / "p")]) == 2
+    assert "--stiffness LO HI applies to --mode loop" in capsys.readouterr().err and len(got) == 1
+    assert main(["collect", "--mode", "loop", "--stiffness", "0.9", "0.7", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "collect --stiffness LO HI" in err and "got (0.9, 0.7)" in err and "randomize" not in err

@@ -184,20 +184,31 @@ def test_loop_collection_records_the_states_controllers_visit(tmp_path):
         CollectConfig(mode="robot")
 
 
-def test_a_loop_collection_on_softer_fingers_draws_only_their_stiffness_and_keeps_the_rest():
+def test_a_loop_collection_on_softer_fingers_draws_only_their_stiffness_and_keeps_the_rest(tmp_path):
     from softfinger_env.datagen.collect import loop_sequence_plan
 
     soft = CollectConfig(mode="loop", stiffness_scale=[0.7, 0.9])
     assert soft.stiffness_scale == (0.7, 0.9) and soft.to_dict()["stiffness_scale"] == (0.7, 0.9)
     # Left out of the stored config while None: datasets made before the option compare equal.
     assert "stiffness_scale" not in CollectConfig(mode="loop").to_dict()
-    drawn = [loop_sequence_plan(k, 9, 100.0, soft.randomization())[3] for k in range(40)]
-    plain = [loop_sequence_plan(k, 9, 100.0)[3] for k in range(40)]
+    soft_plans = [loop_sequence_plan(k, 9, 100.0, soft.randomization()) for k in range(40)]
+    plain_plans = [loop_sequence_plan(k, 9, 100.0) for k in range(40)]
+    drawn, plain = [p[3] for p in soft_plans], [p[3] for p in plain_plans]
     s = np.array([d["stiffness_scale"] for d in drawn])
     assert s.min() >= 0.7 and s.max() <= 0.9 and s.max() - s.min() > 0.15
     assert np.array([d["stiffness_scale"] for d in plain]).max() > 1.0
     # Only the stiffness range changed: the other draws come from the same generator.
     assert [d["tip_payload_g"] for d in drawn] == [d["tip_payload_g"] for d in plain]
+    assert [p[0] for p in soft_plans] == [p[0] for p in plain_plans]  # the kinds
+    assert [d["push"] for d in drawn] == [d["push"] for d in plain]  # drawn after the stiffness
+    assert [p[2].random() for p in soft_plans] == [p[2].random() for p in plain_plans]  # as many draws
+    # Stored as a JSON list, read back equal: a finished collection is found finished, another range refused.
+    small = replace(soft, n_samples=6, test_fraction=0.0)
+    root = collect(tmp_path / "soft", small, progress=False)
+    assert load_dataset(root).info["collect_config"]["stiffness_scale"] == [0.7, 0.9]
+    assert collect(tmp_path / "soft", small, progress=False) == root
+    with pytest.raises(DatasetError, match="another config"):
+        collect(tmp_path / "soft", replace(small, stiffness_scale=(0.7, 0.8)), progress=False)
     with pytest.raises(ValueError, match="loop-mode range.*mode='paper'"):
         CollectConfig(stiffness_scale=(0.7, 0.9))
     with pytest.raises(ValueError, match=r"stiffness_scale must be a range \(lo, hi\) with .* got \(0.9, 0.7\)"):

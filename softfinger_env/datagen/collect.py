@@ -83,9 +83,9 @@ class CollectConfig:
     sequence_s: float = 3.0  # loop mode: length of a sequence
     # Loop mode: the range each sequence's stiffness scale is drawn from; None keeps
     # Randomization's (0.7, 1.3). A softer finger bends further under the same command:
-    # a Reach target on the 20 % softer finger has its tip within 40 mm of the base plane
-    # 38 % of the time (200 held-out seeds), a frame of the default collection 4 %, so
-    # (0.7, 0.9) records the deep bends that softer fingers reach. Left out of the stored
+    # a Reach target on the 20 % softer finger has its tip less than 40 mm above the base
+    # plane 37.5 % of the time (200 held-out seeds), a frame of the default collection 4.1 %,
+    # one collected at (0.7, 0.9) 6.6 % (benchmarks/results/perception_0.24). Left out of the stored
     # config while None, so that datasets made before it still resume and compare equal.
     stiffness_scale: tuple[float, float] | None = None
 
@@ -112,7 +112,10 @@ class CollectConfig:
             except (TypeError, ValueError):
                 raise ValueError(f"stiffness_scale must be a range (lo, hi), got {self.stiffness_scale!r}") from None
             object.__setattr__(self, "stiffness_scale", (lo, hi))
-            self.randomization()  # checks the range against the finger's
+            try:
+                self.randomization()  # checks the range against the finger's
+            except ValueError as exc:
+                raise ValueError(f"stiffness_scale (collect --stiffness LO HI): {exc}".replace("randomize ", "")) from None
 
     @property
     def stride(self) -> int:

@@ -74,9 +74,6 @@ def _collect(args: argparse.Namespace) -> int:
     from softfinger_env import FingerConfig
     from softfinger_env.sim.config import SensorConfig
 
-    if args.stiffness is not None and args.mode != "loop":
-        raise ValueError(f"--stiffness LO HI applies to --mode loop (the paper's finger is nominal), got --stiffness "
-                         f"{args.stiffness[0]:g} {args.stiffness[1]:g} with --mode {args.mode}")
     cfg = CollectConfig(n_samples=args.n_samples, test_fraction=args.test_fraction, seed=args.seed,
                         lighting=args.lighting, save_label_images=args.save_label_images, mode=args.mode,
                         stiffness_scale=None if args.stiffness is None else tuple(args.stiffness))

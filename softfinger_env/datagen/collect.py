@@ -36,7 +36,7 @@ from perception.files import write_png
 from perception.labels import LabelCalibration, MarkerExtractionError, extract_markers
 
 from ..sim.config import LIGHTING_LEVELS, FingerConfig, LightingConfig, LightingRandomization
-from ..sim.finger import SETTLE_S, FingerSim
+from ..sim.finger import SETTLE_S, STIFFNESS_SCALE_RANGE, FingerSim
 from ..sim.paths import LissajousPath, PressurePath, RampPath, RandomWalkPath, StepPath, net_to_chambers
 from ..sim.randomization import Randomization
 
@@ -106,16 +106,17 @@ class CollectConfig:
             raise ValueError(f"ramp_s must be > 0, got {self.ramp_s!r}")
         if self.stiffness_scale is not None:
             if self.mode != "loop":
-                raise ValueError(f"stiffness_scale is a loop-mode range (the paper's finger is nominal), got it with mode={self.mode!r}")
+                raise ValueError(f"stiffness_scale is a loop-mode range (collect --stiffness LO HI applies to --mode loop; "
+                                 f"the paper's finger is nominal), got {self.stiffness_scale!r} with mode={self.mode!r}")
             try:
                 lo, hi = (float(v) for v in self.stiffness_scale)
             except (TypeError, ValueError):
                 raise ValueError(f"stiffness_scale must be a range (lo, hi), got {self.stiffness_scale!r}") from None
+            low, high = STIFFNESS_SCALE_RANGE  # the finger's, as Randomization checks it
+            if not low <= lo <= hi <= high:  # False for NaN too
+                raise ValueError(f"stiffness_scale must be a range (lo, hi) with {low} <= lo <= hi <= {high} "
+                                 f"(collect --stiffness LO HI), got {(lo, hi)!r}")
             object.__setattr__(self, "stiffness_scale", (lo, hi))
-            try:
-                self.randomization()  # checks the range against the finger's
-            except ValueError as exc:
-                raise ValueError(f"stiffness_scale (collect --stiffness LO HI): {exc}".replace("randomize ", "")) from None
 
     @property
     def stride(self) -> int:

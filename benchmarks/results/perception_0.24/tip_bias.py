@@ -15,7 +15,7 @@ import json
 
 import numpy as np
 
-from agents.perception_eval import rollout_frames
+from agents.perception_eval import forward_batches, rollout_frames
 from perception.files import atomic_write_json
 from perception.inference import BendingPerception
 
@@ -36,9 +36,7 @@ def main() -> None:
     out: dict[str, object] = {"frames": int(len(true)), "randomize": args.randomize, "seed": args.seed, "models": {}}
     for name in args.models:
         model = BendingPerception.load(name)
-        pred = np.concatenate([model.forward_full(model.preprocess(frames.images[i:i + 64]),
-                                                  frames.pressure(slice(i, i + 64), model), True)[1]
-                               for i in range(0, len(true), 64)]).reshape(-1, 3, 3)
+        pred = forward_batches(model, frames.images, frames.pressure(slice(None), model), mirror_average=True)[1]
         err = np.linalg.norm(pred - true, axis=-1)
         bands = {}
         for lo, hi in BANDS_MM:

@@ -92,7 +92,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(method=args.method, label_source=args.labels, epochs=args.epochs, batch_size=args.batch_size,
                       learning_rate=args.lr, seed=args.seed, uncertainty=args.uncertainty,
                       augment=args.augment, mirror=args.mirror, init_from=args.init_from,
-                      distill_from=args.distill_from, bent_weight=args.bent_weight, net=net, loss=loss)
+                      distill_from=args.distill_from, bent_weight=args.bent_weight, prune=args.prune, net=net, loss=loss)
     print(f"weights: {train(args.data, args.out, cfg)}")  # one dataset, or several trained on as one
     return 0
 
@@ -490,6 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "model, its fusion layer starts by ignoring them)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="fine-tune: start from these weights (a shipped name, a model.pt or a run folder) of the same network")
+    p.add_argument("--prune", action="store_true",
+                   help="with --init-from a wider network: start from it narrowed to --channels, each convolution "
+                        "keeping its filters of the largest L1 norm (a cheaper CNN fine-tuned from a trained one)")
     p.add_argument("--distill-from", default=None, metavar="WEIGHTS",
                    help="the marker head learns these weights' mirror-averaged reading of each training frame instead of "
                         "the labels (one reading that learns what four give; the labels still train the direction and "

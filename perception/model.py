@@ -181,6 +181,43 @@ class BendingNet(nn.Module):
         self.marker_spread.copy_(((m - m.mean(dim=0)) ** 2).sum(dim=-1).mean(dim=0).sqrt().float())
 
 
+@torch.no_grad()
+def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> BendingNet:
+    """A narrower copy of `net`: each convolution keeps its `channels[i]` filters of the
+    largest L1 norm (in their original order) and the next layer the input channels that
+    read them; the shared layer keeps the columns of the last convolution's kept filters.
+    Every other weight and buffer is copied unchanged, so pruning to `net`'s own channels
+    gives the same network. A start for fine-tuning a cheaper CNN from a trained one
+    (`TrainConfig.prune`): a filter of small weights contributes little to what the next
+    layer sees (Li et al., "Pruning Filters for Efficient ConvNets", ICLR 2017)."""
+    channels = tuple(channels)
+    old = net.config.channels
+    if len(channels) != len(old) or any(not (isinstance(c, int) and 0 < c <= o) for c, o in zip(channels, old)):
+        raise ValueError(f"prune_channels keeps some of each convolution's filters: expected {len(old)} channel counts, "
+                         f"each from 1 to the network's {old}, got {channels}")
+    pruned = BendingNet(NetConfig(**{**net.config.as_dict(), "channels": channels}))
+    convs = [m for m in net.trunk if isinstance(m, nn.Conv2d)]
+    new_convs = [m for m in pruned.trunk if isinstance(m, nn.Conv2d)]
+    keep_in = torch.arange(net.config.in_channels)
+    for conv, new, c in zip(convs, new_convs, channels):
+        norms = conv.weight.abs().sum(dim=(1, 2, 3))
+        keep = torch.sort(torch.topk(norms, c).indices).values
+        new.weight.copy_(conv.weight[keep][:, keep_in])
+        new.bias.copy_(conv.bias[keep])
+        keep_in = keep
+    # The shared layer reads the last convolution's output flattened channel by channel.
+    first = net.shared[1]
+    spatial = first.in_features // old[-1]
+    cols = (keep_in[:, None] * spatial + torch.arange(spatial)[None, :]).reshape(-1)
+    pruned.shared[1].weight.copy_(first.weight[:, cols])
+    pruned.shared[1].bias.copy_(first.bias)
+    rest = {k: v for k, v in net.state_dict().items() if not (k.startswith("trunk.") or k.startswith("shared."))}
+    missing, unexpected = pruned.load_state_dict(rest, strict=False)
+    if unexpected or any(not (k.startswith("trunk.") or k.startswith("shared.")) for k in missing):
+        raise ValueError(f"prune_channels: the networks' heads differ (missing {missing}, unexpected {unexpected})")
+    return pruned
+
+
 def uncertainty_loss(log_var: torch.Tensor, markers: torch.Tensor, marker_target: torch.Tensor) -> torch.Tensor:
     """Gaussian negative log-likelihood of each marker's squared error under the
     predicted variance, batch mean: log s2 + e2 / s2 (e2 with its gradient stopped, so

@@ -28,7 +28,7 @@ from .checkpoint import CheckpointError, save_weights
 from .dataset import Dataset, concat_datasets, load_dataset
 from .files import atomic_write_bytes, atomic_write_text, save_figure
 from .directions import DIRECTIONS, MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN, mirror_pressure
-from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, uncertainty_loss
+from .model import CHAMBERS, PRESSURE_SCALE_KPA, BendingNet, LossWeights, NetConfig, multitask_loss, prune_channels, uncertainty_loss
 from .labels import MARKER_SCALE_MM
 from .preprocess import Method, preprocessor
 
@@ -94,6 +94,10 @@ class TrainConfig:
     # as often as the loop collections (38 % of their frames against 19 % of
     # data_loop_s5..s8's; the randomised rollouts' 18 %).
     bent_weight: float = 1.0
+    # With init_from: start from those weights' network narrowed to `net.channels`, each
+    # convolution keeping its filters of the largest L1 norm (`perception.model.prune_channels`):
+    # fine-tuning a cheaper CNN from a trained one instead of training it from scratch.
+    prune: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in ("A", "B"):
@@ -118,6 +122,8 @@ class TrainConfig:
             raise ValueError(f"distill_from must be a shipped model name or a path, got {self.distill_from!r}")
         if not (isinstance(self.bent_weight, (int, float)) and math.isfinite(self.bent_weight) and self.bent_weight > 0):
             raise ValueError(f"bent_weight must be a positive finite number, got {self.bent_weight!r}")
+        if self.prune and self.init_from is None:
+            raise ValueError("prune narrows the network of init_from: it needs init_from (the weights to prune)")
         if self.augment and self.method != "A":
             raise ValueError("augment varies the light of raw images: it applies to method A only (method B's input is binary)")
         want = 3 if self.method == "A" else 1
@@ -579,6 +585,11 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
         if unexpected or any(not k.startswith("fusion.") for k in missing):
             raise ValueError(f"init_from {cfg.init_from!r}: cannot add the pressure input (missing {missing}, unexpected {unexpected})")
         net = fused
+    if cfg.prune:
+        try:
+            net = prune_channels(net, cfg.net.channels)
+        except ValueError as exc:
+            raise ValueError(f"prune: cannot narrow init_from {cfg.init_from!r} to the run's channels: {exc}") from exc
     if meta.get("method") != cfg.method or net.config.as_dict() != cfg.net.as_dict() or adaptive != cfg.adaptive_colour:
         raise ValueError(f"init_from {cfg.init_from!r} is a method-{meta.get('method')} network of {net.config.as_dict()} "
                          f"(adaptive_colour {adaptive}); this run trains method {cfg.method} with {cfg.net.as_dict()} "

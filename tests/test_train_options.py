@@ -112,6 +112,74 @@ def test_a_network_of_another_width_trains_saves_and_loads(tmp_path, small_datas
             NetConfig(**bad)
 
 
+def test_pruning_keeps_the_filters_of_largest_norm_and_their_inputs_and_to_the_same_width_changes_nothing():
+    from perception.model import BendingNet, NetConfig, prune_channels
+
+    torch.manual_seed(0)
+    net = BendingNet(NetConfig(channels=(6, 8, 10), hidden=16, uncertainty=True, pressure_input=True)).eval()
+    x, p = torch.rand(3, 3, 115, 224), torch.rand(3, 4)
+    same = prune_channels(net, (6, 8, 10)).eval()
+    for a, b in zip(net.forward_all(x, p), same.forward_all(x, p)):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    # Make filter 4 of the first layer and filters 1, 6 of the second the smallest.
+    with torch.no_grad():
+        net.trunk[0].weight[4] *= 1e-3
+        net.trunk[2].weight[[1, 6]] *= 1e-3
+    small = prune_channels(net, (5, 6, 10)).eval()
+    assert small.config.channels == (5, 6, 10) and small.config.hidden == 16
+    keep1, keep2 = [0, 1, 2, 3, 5], [0, 2, 3, 4, 5, 7]
+    torch.testing.assert_close(small.trunk[0].weight, net.trunk[0].weight[keep1], atol=0, rtol=0)
+    torch.testing.assert_close(small.trunk[2].weight, net.trunk[2].weight[keep2][:, keep1], atol=0, rtol=0)
+    torch.testing.assert_close(small.trunk[2].bias, net.trunk[2].bias[keep2], atol=0, rtol=0)
+    # The second layer's kept outputs are the original's, computed from the kept inputs alone
+    # (the pruned first-layer filter's output, small but not zero, is what is left out).
+    with torch.no_grad():
+        h1 = net.trunk[1](net.trunk[0](x))
+        h1[:, 4] = 0
+        torch.testing.assert_close(small.trunk[:4](x), net.trunk[3](net.trunk[2](h1))[:, keep2], atol=1e-5, rtol=1e-5)
+    # Only the trunk's first layers were narrowed: the same features and heads follow.
+    for a, b in zip(net.forward_all(x, p)[:2], small.forward_all(x, p)[:2]):
+        assert a.shape == b.shape
+    for k in ("marker_head.weight", "fusion.weight", "feature_precision", "marker_spread"):
+        torch.testing.assert_close(small.state_dict()[k], net.state_dict()[k], atol=0, rtol=0)
+    # Narrowing the last convolution takes the shared layer's columns of its kept filters.
+    last = prune_channels(net, (6, 8, 7))
+    keep3 = torch.sort(torch.topk(net.trunk[4].weight.abs().sum(dim=(1, 2, 3)), 7).indices).values
+    spatial = net.shared[1].in_features // 10
+    torch.testing.assert_close(last.shared[1].weight.view(16, 7, spatial), net.shared[1].weight.view(16, 10, spatial)[:, keep3],
+                               atol=0, rtol=0)
+    for bad in ((6, 8), (6, 9, 10), (0, 8, 10)):
+        with pytest.raises(ValueError, match=r"expected 3 channel counts.*\(6, 8, 10\)"):
+            prune_channels(net, bad)
+
+
+def test_fine_tuning_with_prune_starts_from_the_pruned_network_and_needs_weights_to_prune(tmp_path, small_dataset):  # noqa: F811
+    from perception.checkpoint import load_weights
+    from perception.model import NetConfig, prune_channels
+
+    base = train(small_dataset, tmp_path / "base", TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1,
+                                                             net=NetConfig(channels=[8, 16, 16], hidden=32)), progress=False)
+    narrow = NetConfig(channels=[4, 16, 12], hidden=32)
+    # A step far too small to move anything: the run's weights are the pruned network's.
+    cfg = TrainConfig(method="B", epochs=1, batch_size=8, num_threads=1, learning_rate=1e-12, weight_decay=0.0,
+                      init_from=str(base), prune=True, net=narrow)
+    tuned, _ = load_weights(train(small_dataset, tmp_path / "tuned", cfg, progress=False))
+    want = prune_channels(load_weights(base)[0], (4, 16, 12))
+    assert tuned.config.channels == (4, 16, 12)
+    for k, v in want.state_dict().items():
+        if k not in ("feature_mean", "feature_precision", "novelty_scale", "marker_spread"):
+            torch.testing.assert_close(tuned.state_dict()[k], v, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="prune needs init_from|needs init_from"):
+        TrainConfig(method="B", prune=True)
+    with pytest.raises(ValueError, match=r"prune: cannot narrow init_from .*\(8, 16, 16\)"):
+        train(small_dataset, tmp_path / "wider", TrainConfig(method="B", epochs=1, init_from=str(base), prune=True,
+                                                           net=NetConfig(channels=[8, 32, 16], hidden=32)), progress=False)
+    # Without prune a narrower network is refused as before.
+    with pytest.raises(ValueError, match="method-B network"):
+        train(small_dataset, tmp_path / "refused", TrainConfig(method="B", epochs=1, init_from=str(base), net=narrow),
+              progress=False)
+
+
 def test_the_command_line_sets_the_network_and_lambda_and_refuses_a_negative_lambda(tmp_path, small_dataset, capsys):  # noqa: F811
     import json
 

@@ -15,7 +15,7 @@ its outputs; the same information as `obs_mode="perception"`), `freeze=False`
 fine-tunes it with the policy's loss. `mirror_average` reads each image and its three
 mirror images and averages the outputs mapped back, as the perceived observation does
 (`perception.inference.mirror_averaged`; None: as the model's metadata says, which is
-what `obs_mode="perception"` does by default: on for `loop-AP48k`, `loop-AP72k` and `loop-AP120k-bent`),
+what `obs_mode="perception"` does by default: on for `loop-AP48k`, `loop-AP72k`, `loop-AP120k-bent` and `loop-AP120k-slim`),
 for four times the CNN's work.
 
 SB3 hands the extractor images transposed to channels-first and divided by 255,

@@ -31,7 +31,7 @@ from .preprocess import CropScale, preprocessor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED = ("default-A", "default-B", "loop-A", "loop-A2", "loop-AP", "loop-AP48k", "loop-AP72k", "loop-AP120k-bent",
-           "every-level-A")
+           "loop-AP120k-slim", "every-level-A")
 # How far beyond its training pressures a model that reads them accepts a pressure, as a
 # share of that range (2 %: 2 kPa for 0-100 kPa): a sensor's rounding, not a regime change.
 PRESSURE_SLACK = 0.02
@@ -140,7 +140,7 @@ def mirror_averaged(forward: Forward, x: Any, pressure_kpa: Any = None) -> tuple
 def mirror_average_default(metadata: dict[str, Any]) -> bool:
     """Whether a model (its metadata) is read mirror-averaged unless told otherwise
     (`mirror_averaged`): its `mirror_average`, set where that was measured in full
-    (`loop-AP48k`, `loop-AP72k`, `loop-AP120k-bent`: rollouts nominal and randomised, the closed loop); False otherwise."""
+    (`loop-AP48k`, `loop-AP72k`, `loop-AP120k-bent`, `loop-AP120k-slim`: rollouts nominal and randomised, the closed loop); False otherwise."""
     return bool(metadata.get("mirror_average", False))
 
 

@@ -165,6 +165,7 @@ def test_each_model_is_read_as_its_metadata_says_unless_told():
     assert BendingPerception.load("loop-AP48k").mirror_average_default is True
     assert BendingPerception.load("loop-AP72k").mirror_average_default is True
     assert BendingPerception.load("loop-AP120k-bent").mirror_average_default is True
+    assert BendingPerception.load("loop-AP120k-slim").mirror_average_default is True
     assert BendingPerception.load("loop-A").mirror_average_default is False
     assert (Perceiver("loop-AP48k").mirror_average, Perceiver("loop-A").mirror_average) == (True, False)
     assert Perceiver("loop-A", mirror_average=True).mirror_average is True

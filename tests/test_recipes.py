@@ -44,7 +44,7 @@ def test_shipped_weights_were_made_by_their_recipe(name):
 
 
 def test_unknown_models_are_refused(tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A', 'loop-A2', 'loop-AP', 'loop-AP48k', 'loop-AP72k', 'loop-AP120k-bent', 'every-level-A'\], got \['loop-C'\]"):
+    with pytest.raises(ValueError, match=r"models must be among \['default-A', 'default-B', 'loop-A', 'loop-A2', 'loop-AP', 'loop-AP48k', 'loop-AP72k', 'loop-AP120k-bent', 'loop-AP120k-slim', 'every-level-A'\], got \['loop-C'\]"):
         reproduce(tmp_path, ["loop-C"])
     with pytest.raises(SystemExit):
         main(["reproduce-weights", "--out", str(tmp_path), "--models", "loop-C"])

@@ -45,7 +45,7 @@ DEFAULT_PERCEPTION_MODEL = "loop-AP120k-bent"
 # not another config.
 EARLIER_DEFAULT_PERCEPTION_MODELS = ("loop-AP", "loop-AP48k", "loop-AP72k")
 # None: each model as its metadata says (`BendingPerception.mirror_average_default`).
-# loop-AP120k-bent, loop-AP72k and loop-AP48k are read with their three mirror images and
+# loop-AP120k-bent, loop-AP120k-slim, loop-AP72k and loop-AP48k are read with their three mirror images and
 # the four readings averaged (perception.inference.mirror_averaged): on loop-AP120k-bent's
 # rollouts 0.54 / 0.59 mm mean against 0.83 / 0.81 read once, for four CNN readings a
 # frame (README).
@@ -133,7 +133,8 @@ def check_perception_settings(num_threads: Any, backend: Any, mirror_average: An
 
 class Perceiver:
     """The trained CNN as an observation: `model` is a shipped name ("loop-AP120k-bent",
-    the default, which also reads the measured chamber pressures; "loop-AP72k", the
+    the default, which also reads the measured chamber pressures; "loop-AP120k-slim", its
+    network pruned to a third of the work and trained again; "loop-AP72k", the
     default before it; "loop-AP48k" and "loop-AP", the same kind on fewer frames;
     "loop-A", "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX
@@ -145,7 +146,7 @@ class Perceiver:
     and averages them (`perception.inference.mirror_averaged`: on loop-AP72k's rollouts
     27-28 % less marker error, on loop-AP120k-bent's 27-35 %, four CNN readings a frame);
     None: as the model's metadata says (`BendingPerception.mirror_average_default`:
-    loop-AP120k-bent, loop-AP72k and loop-AP48k yes, the others no)."""
+    loop-AP120k-bent, loop-AP120k-slim, loop-AP72k and loop-AP48k yes, the others no)."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
                  backend: str = DEFAULT_PERCEPTION_BACKEND,

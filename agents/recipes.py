@@ -123,12 +123,12 @@ RECIPES: dict[str, Recipe] = {
                                {"method": "A", "epochs": 8, "uncertainty": True, "augment": True,
                                 "learning_rate": 0.001, "init_from": "loop-AP72k", "bent_weight": 2.0,
                                 "net": {"pressure_input": True}}),
-    # loop-AP120k-bent narrowed to half its convolutions' filters but the last (8, 16, 32,
-    # 48, 96 against 16, 32, 64, 64, 96; each keeping its filters of the largest L1 norm,
+    # loop-AP120k-bent narrowed to 8, 16, 32, 48, 96 filters against 16, 32, 64, 64, 96
+    # (each convolution keeping its filters of the largest L1 norm,
     # perception.model.prune_channels), then its recipe again: 8 epochs of the same 43,019
-    # training frames, 14 min here after 5 min of preprocessing. A third of the network's
-    # multiply-adds, for a CNN that reads a frame mirror-averaged in about half the time
-    # (benchmarks/results/perception_0.25).
+    # training frames, 14.8 min here after 5 min of preprocessing. 38 % of the network's
+    # multiply-adds; a frame read mirror-averaged in 0.65-0.91 of the default's CNN time
+    # in one session, 0.01-0.02 mm more mean error (benchmarks/results/perception_0.25).
     "loop-AP120k-slim": Recipe(("data_loop_s5", "data_loop_s6", "data_loop_s7", "data_loop_s8"),
                                {"method": "A", "epochs": 8, "uncertainty": True, "augment": True,
                                 "learning_rate": 0.001, "init_from": "loop-AP120k-bent", "prune": True,

@@ -186,8 +186,10 @@ def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> Be
     """A narrower copy of `net`: each convolution keeps its `channels[i]` filters of the
     largest L1 norm (in their original order) and the next layer the input channels that
     read them; the shared layer keeps the columns of the last convolution's kept filters.
-    Every other weight and buffer is copied unchanged, so pruning to `net`'s own channels
-    gives the same network. A start for fine-tuning a cheaper CNN from a trained one
+    Every other weight and buffer is copied unchanged, except that a narrowed network's
+    novelty model is left unfitted (its features are not those the model was fitted to;
+    training fits it again at the end), so pruning to `net`'s own channels gives the same
+    network. A start for fine-tuning a cheaper CNN from a trained one
     (`TrainConfig.prune`): a filter of small weights contributes little to what the next
     layer sees (Li et al., "Pruning Filters for Efficient ConvNets", ICLR 2017)."""
     channels = tuple(channels)
@@ -198,7 +200,8 @@ def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> Be
     pruned = BendingNet(NetConfig(**{**net.config.as_dict(), "channels": channels}))
     convs = [m for m in net.trunk if isinstance(m, nn.Conv2d)]
     new_convs = [m for m in pruned.trunk if isinstance(m, nn.Conv2d)]
-    keep_in = torch.arange(net.config.in_channels)
+    pruned = pruned.to(net.trunk[0].weight.device)
+    keep_in = torch.arange(net.config.in_channels, device=net.trunk[0].weight.device)
     for conv, new, c in zip(convs, new_convs, channels):
         norms = conv.weight.abs().sum(dim=(1, 2, 3))
         keep = torch.sort(torch.topk(norms, c).indices).values
@@ -208,13 +211,17 @@ def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> Be
     # The shared layer reads the last convolution's output flattened channel by channel.
     first = net.shared[1]
     spatial = first.in_features // old[-1]
-    cols = (keep_in[:, None] * spatial + torch.arange(spatial)[None, :]).reshape(-1)
+    cols = (keep_in[:, None] * spatial + torch.arange(spatial, device=keep_in.device)[None, :]).reshape(-1)
     pruned.shared[1].weight.copy_(first.weight[:, cols])
     pruned.shared[1].bias.copy_(first.bias)
     rest = {k: v for k, v in net.state_dict().items() if not (k.startswith("trunk.") or k.startswith("shared."))}
     missing, unexpected = pruned.load_state_dict(rest, strict=False)
     if unexpected or any(not (k.startswith("trunk.") or k.startswith("shared.")) for k in missing):
         raise ValueError(f"prune_channels: the networks' heads differ (missing {missing}, unexpected {unexpected})")
+    if channels != old and pruned.uncertainty_head is not None:
+        pruned.feature_mean.zero_()
+        pruned.feature_precision.zero_()
+        pruned.novelty_scale.zero_()  # novelty_fitted False: NaN novelty, no excess uncertainty
     return pruned
 
 

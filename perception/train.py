@@ -586,6 +586,9 @@ def _initial_weights(cfg: TrainConfig) -> tuple[BendingNet, str]:
             raise ValueError(f"init_from {cfg.init_from!r}: cannot add the pressure input (missing {missing}, unexpected {unexpected})")
         net = fused
     if cfg.prune:
+        if tuple(cfg.net.channels) == tuple(net.config.channels):
+            raise ValueError(f"prune: the run's channels {list(cfg.net.channels)} are init_from {cfg.init_from!r}'s own, "
+                             "so nothing would be pruned; give narrower ones (--channels)")
         try:
             net = prune_channels(net, cfg.net.channels)
         except ValueError as exc:

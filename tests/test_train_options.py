@@ -118,7 +118,11 @@ def test_pruning_keeps_the_filters_of_largest_norm_and_their_inputs_and_to_the_s
     torch.manual_seed(0)
     net = BendingNet(NetConfig(channels=(6, 8, 10), hidden=16, uncertainty=True, pressure_input=True)).eval()
     x, p = torch.rand(3, 3, 115, 224), torch.rand(3, 4)
+    with torch.no_grad():  # weights and buffers unlike their initial values, so that a copy shows
+        net.fusion.weight.normal_(0, 0.1)
+        net.fit_novelty(torch.rand(40, 16), torch.rand(40, 3, 3))
     same = prune_channels(net, (6, 8, 10)).eval()
+    assert same.novelty_fitted
     for a, b in zip(net.forward_all(x, p), same.forward_all(x, p)):
         torch.testing.assert_close(a, b, atol=0, rtol=0)
     # Make filter 4 of the first layer and filters 1, 6 of the second the smallest.
@@ -137,17 +141,19 @@ def test_pruning_keeps_the_filters_of_largest_norm_and_their_inputs_and_to_the_s
         h1 = net.trunk[1](net.trunk[0](x))
         h1[:, 4] = 0
         torch.testing.assert_close(small.trunk[:4](x), net.trunk[3](net.trunk[2](h1))[:, keep2], atol=1e-5, rtol=1e-5)
-    # Only the trunk's first layers were narrowed: the same features and heads follow.
-    for a, b in zip(net.forward_all(x, p)[:2], small.forward_all(x, p)[:2]):
-        assert a.shape == b.shape
-    for k in ("marker_head.weight", "fusion.weight", "feature_precision", "marker_spread"):
+    # The layers after the trunk are copied; the novelty model, fitted to the wider
+    # network's features, is left unfitted (NaN novelty) until training fits it again.
+    for k in ("shared.1.bias", "fusion.weight", "marker_head.weight", "uncertainty_head.bias", "marker_spread"):
         torch.testing.assert_close(small.state_dict()[k], net.state_dict()[k], atol=0, rtol=0)
+    assert not small.novelty_fitted and float(small.feature_precision.abs().sum()) == 0
+    assert torch.isnan(small.novelty(small.features(x, p))).all()
     # Narrowing the last convolution takes the shared layer's columns of its kept filters.
     last = prune_channels(net, (6, 8, 7))
     keep3 = torch.sort(torch.topk(net.trunk[4].weight.abs().sum(dim=(1, 2, 3)), 7).indices).values
     spatial = net.shared[1].in_features // 10
     torch.testing.assert_close(last.shared[1].weight.view(16, 7, spatial), net.shared[1].weight.view(16, 10, spatial)[:, keep3],
                                atol=0, rtol=0)
+    torch.testing.assert_close(last.trunk[4].weight, net.trunk[4].weight[keep3], atol=0, rtol=0)
     for bad in ((6, 8), (6, 9, 10), (0, 8, 10)):
         with pytest.raises(ValueError, match=r"expected 3 channel counts.*\(6, 8, 10\)"):
             prune_channels(net, bad)
@@ -169,8 +175,11 @@ def test_fine_tuning_with_prune_starts_from_the_pruned_network_and_needs_weights
     for k, v in want.state_dict().items():
         if k not in ("feature_mean", "feature_precision", "novelty_scale", "marker_spread"):
             torch.testing.assert_close(tuned.state_dict()[k], v, atol=1e-6, rtol=0)
-    with pytest.raises(ValueError, match="prune needs init_from|needs init_from"):
+    with pytest.raises(ValueError, match="needs init_from"):
         TrainConfig(method="B", prune=True)
+    with pytest.raises(ValueError, match=r"channels \[8, 16, 16\] are init_from .* own, so nothing would be pruned"):
+        train(small_dataset, tmp_path / "same", TrainConfig(method="B", epochs=1, init_from=str(base), prune=True,
+                                                          net=NetConfig(channels=[8, 16, 16], hidden=32)), progress=False)
     with pytest.raises(ValueError, match=r"prune: cannot narrow init_from .*\(8, 16, 16\)"):
         train(small_dataset, tmp_path / "wider", TrainConfig(method="B", epochs=1, init_from=str(base), prune=True,
                                                            net=NetConfig(channels=[8, 32, 16], hidden=32)), progress=False)

@@ -134,7 +134,7 @@ def check_perception_settings(num_threads: Any, backend: Any, mirror_average: An
 class Perceiver:
     """The trained CNN as an observation: `model` is a shipped name ("loop-AP120k-bent",
     the default, which also reads the measured chamber pressures; "loop-AP120k-slim", its
-    network pruned to a third of the work and trained again; "loop-AP72k", the
+    network pruned to 38 % of the multiply-adds and trained again; "loop-AP72k", the
     default before it; "loop-AP48k" and "loop-AP", the same kind on fewer frames;
     "loop-A", "default-A", "default-B"), a model.pt or a training run folder; `num_threads` CPU
     threads for its forward pass (0: one per CPU the process may run on with ONNX

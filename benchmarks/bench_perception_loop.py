@@ -1,9 +1,12 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-AP72k] [--steps 300] [--repeats 5] [--mirror-average]
+    python benchmarks/bench_perception_loop.py [--model loop-AP120k-bent] [--steps 300] [--repeats 5] [--[no-]mirror-average]
 
-`--mirror-average` measures the perception reading every frame with its three mirror
-images (the envs' `perception_mirror_average=True`: four CNN readings a frame).
+By default the environments' own perception: their default model, read as its metadata
+says (`loop-AP120k-bent`, mirror-averaged). `--mirror-average` reads every frame with its
+three mirror images (the envs' `perception_mirror_average=True`: four CNN readings a
+frame), `--no-mirror-average` once. Until 0.25.0 this script read `loop-AP72k` once
+unless told otherwise; the records before it name what they ran.
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
   CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
@@ -34,7 +37,8 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_BACKEND, Perceiver, make_perceived_vec  # noqa: E402
+from softfinger_env.envs.perceived import (  # noqa: E402
+    DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver, make_perceived_vec, resolve_mirror_average)
 
 from bench_env import env_steps_per_s  # noqa: E402  (benchmarks/ is the script's folder)
 
@@ -104,13 +108,15 @@ def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_averag
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="loop-AP72k")
+    ap.add_argument("--model", default=DEFAULT_PERCEPTION_MODEL, help="default: the environments' (%(default)s)")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--num-envs", type=int, default=8)
-    ap.add_argument("--mirror-average", action="store_true", help="each frame read with its three mirror images")
+    ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
+                    help="each frame read with its three mirror images, or once (default: as the model's metadata says, "
+                         "as the environments read it)")
     args = ap.parse_args()
-    mirror = args.mirror_average
+    mirror = resolve_mirror_average(args.model, args.mirror_average)
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     frames, pressures = _frames(200, seed=0)
 

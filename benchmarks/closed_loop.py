@@ -1,7 +1,7 @@
 """Closed loop through the sensor: Reach success of scripted controllers on ground-truth
 and on perceived markers, nominal and with a softer finger.
 
-    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, loop-AP72k and loop-A
+    python benchmarks/closed_loop.py                       # 50 held-out seeds per cell, the envs' default model and loop-A
     python benchmarks/closed_loop.py --models loop-A runs/my-model --episodes 100
     python benchmarks/closed_loop.py --models loop-AP48k --mirror-average --trust-mm 0   # also each frame with its mirror images
     python benchmarks/closed_loop.py --models loop-AP120k-bent --mirror-average --default-only --stiffness 0.8 \
@@ -30,7 +30,7 @@ import numpy as np
 
 import softfinger_env  # noqa: F401
 from agents.scripted import OpenLoopController, ClosedLoopController, SteadyStateTable
-from softfinger_env.envs.perceived import Perceiver
+from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, Perceiver
 
 SEEDS_FROM = 100_000  # held out: no other benchmark or test uses these Reach seeds
 
@@ -63,7 +63,10 @@ def run(env_kw: dict, ctrl, episodes: int, first_seed: int = SEEDS_FROM) -> dict
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=["loop-AP72k", "loop-A"], help="perception weights to put in the loop")
+    ap.add_argument("--models", nargs="+", default=[DEFAULT_PERCEPTION_MODEL, "loop-A"],
+                    help="perception weights to put in the loop (default: the environments' default model and loop-A, "
+                         "%(default)s; loop-AP72k and "
+                         "loop-A until 0.25.0)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--stiffness", type=float, nargs="+", default=[1.0, 0.8])
     ap.add_argument("--trust-mm", type=float, default=1.0,

@@ -114,7 +114,7 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=8)
     ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                     help="each frame read with its three mirror images, or once (default: as the model's metadata says, "
-                         "as the environments read it)")
+                         "as the environments read it; a training run folder has no such key and is read once)")
     args = ap.parse_args()
     mirror = resolve_mirror_average(args.model, args.mirror_average)
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None

@@ -64,9 +64,9 @@ def run(env_kw: dict, ctrl, episodes: int, first_seed: int = SEEDS_FROM) -> dict
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", nargs="+", default=[DEFAULT_PERCEPTION_MODEL, "loop-A"],
-                    help="perception weights to put in the loop (default: the environments' default model and loop-A, "
-                         "%(default)s; loop-AP72k and "
-                         "loop-A until 0.25.0)")
+                    help=f"perception weights to put in the loop (default: the environments' default model and loop-A, "
+                         f"{DEFAULT_PERCEPTION_MODEL} loop-A; loop-AP72k loop-A until 0.25.0). Each is read once; "
+                         f"--mirror-average adds the mirror-averaged readings")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--stiffness", type=float, nargs="+", default=[1.0, 0.8])
     ap.add_argument("--trust-mm", type=float, default=1.0,
@@ -77,8 +77,8 @@ def main() -> None:
     ap.add_argument("--seed-offset", type=int, default=0,
                     help=f"start at Reach seed {SEEDS_FROM:,} + this (more seeds past the first --episodes without rerunning them)")
     ap.add_argument("--default-only", action="store_true",
-                    help="of the perceived rows, only the environments' default reading (mirror-averaged where --mirror-average, "
-                         "else read once) with the controller's default weights")
+                    help="of the perceived rows, only each model with the controller's default weights, read "
+                         "mirror-averaged where --mirror-average, else once")
     args = ap.parse_args()
     if args.episodes < 1 or args.seed_offset < 0:
         ap.error(f"--episodes must be >= 1 and --seed-offset >= 0, got {args.episodes} and {args.seed_offset}")

@@ -111,7 +111,7 @@ def _eval_defaults(args: argparse.Namespace) -> None:
 
             args.weights = [DEFAULT_PERCEPTION_MODEL, "default-A", "default-B"]
         else:
-            args.weights = [*FRAME_ONLY_EVAL_WEIGHTS]
+            args.weights = list(FRAME_ONLY_EVAL_WEIGHTS)
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -197,11 +197,11 @@ def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> Be
     if len(channels) != len(old) or any(not (isinstance(c, int) and 0 < c <= o) for c, o in zip(channels, old)):
         raise ValueError(f"prune_channels keeps some of each convolution's filters: expected {len(old)} channel counts, "
                          f"each from 1 to the network's {old}, got {channels}")
-    pruned = BendingNet(NetConfig(**{**net.config.as_dict(), "channels": channels}))
+    device = net.trunk[0].weight.device
+    pruned = BendingNet(NetConfig(**{**net.config.as_dict(), "channels": channels})).to(device)
     convs = [m for m in net.trunk if isinstance(m, nn.Conv2d)]
     new_convs = [m for m in pruned.trunk if isinstance(m, nn.Conv2d)]
-    pruned = pruned.to(net.trunk[0].weight.device)
-    keep_in = torch.arange(net.config.in_channels, device=net.trunk[0].weight.device)
+    keep_in = torch.arange(net.config.in_channels, device=device)
     for conv, new, c in zip(convs, new_convs, channels):
         norms = conv.weight.abs().sum(dim=(1, 2, 3))
         keep = torch.sort(torch.topk(norms, c).indices).values
@@ -211,7 +211,7 @@ def prune_channels(net: BendingNet, channels: tuple[int, ...] | list[int]) -> Be
     # The shared layer reads the last convolution's output flattened channel by channel.
     first = net.shared[1]
     spatial = first.in_features // old[-1]
-    cols = (keep_in[:, None] * spatial + torch.arange(spatial, device=keep_in.device)[None, :]).reshape(-1)
+    cols = (keep_in[:, None] * spatial + torch.arange(spatial, device=device)[None, :]).reshape(-1)
     pruned.shared[1].weight.copy_(first.weight[:, cols])
     pruned.shared[1].bias.copy_(first.bias)
     rest = {k: v for k, v in net.state_dict().items() if not (k.startswith("trunk.") or k.startswith("shared."))}

@@ -96,8 +96,8 @@ def test_every_level_a_holds_in_the_light_extremes_with_the_realistic_camera(lev
 # forward are deterministic), loop-AP72k's below loop-AP48k's 0.72. loop-AP120k-bent
 # (0.76 mm) replaced loop-AP72k for the nominal rollouts and the closed loop on the softer
 # finger (README), not for these frames, where it reads worse once: its bound is 5 % above
-# its own. loop-AP120k-slim (0.748 mm) is an opt-in model of a third of the network's work
-# (README): its bound is 5 % above its own.
+# its own. loop-AP120k-slim (0.748 mm) is an opt-in model of 38 % of the network's
+# multiply-adds (README): its bound is 5 % above its own.
 LOOP_TARGETS_MM = {"loop-A": 1.45, "loop-A2": 1.30, "loop-AP": 1.00, "loop-AP48k": 0.78, "loop-AP72k": 0.715,
                    "loop-AP120k-bent": 0.80, "loop-AP120k-slim": 0.785}
 

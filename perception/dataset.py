@@ -38,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from .directions import direction_name
-from .files import atomic_write_text, read_png
+from .files import atomic_write_text, check_format, read_json, read_png
 
 FORMAT = "softfinger-dataset"
 VERSION = 1
@@ -179,14 +179,8 @@ def load_dataset(root: str | os.PathLike[str]) -> Dataset:
             "not a dataset folder"
         )
         raise DatasetError(f"{root}: no dataset.json, so the dataset is incomplete or absent ({hint})")
-    try:
-        info = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{meta_path}: not valid JSON ({exc})") from exc
-    if info.get("format") != FORMAT or info.get("version") != VERSION:
-        raise DatasetError(
-            f"{meta_path}: format {info.get('format')!r} version {info.get('version')!r}; expected {FORMAT!r} version {VERSION}"
-        )
+    info = read_json(meta_path, DatasetError)
+    check_format(info, meta_path, FORMAT, VERSION, DatasetError)
     labels = root / "labels.csv"
     if not labels.exists():
         raise DatasetError(f"{labels} is missing although {meta_path} says the dataset is complete")

@@ -76,6 +76,35 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
+def read_json(path: str | os.PathLike[str], error: type[Exception]) -> Any:
+    """The JSON in `path`, or `error` naming the file and what is wrong with it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON ({exc})") from exc
+
+
+def check_format(meta: dict[str, Any], path: str | os.PathLike[str], fmt: str, version: int, error: type[Exception]) -> None:
+    """Refuse metadata (read from `path`) that is not `fmt` at `version`, naming both."""
+    if meta.get("format") != fmt or meta.get("version") != version:
+        raise error(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; expected {fmt!r} version {version}")
+
+
+def resolve_shipped(name_or_path: str | os.PathLike[str], shipped: tuple[str, ...], folder: Path, file_in_run: str,
+                    error: type[Exception], what: str) -> Path:
+    """The file of a shipped name (`folder`/<name>.pt) or of a path: a file, or a run folder
+    holding `file_in_run`; `error` naming the path and the choices when there is none."""
+    s = str(name_or_path)
+    if s in shipped:
+        return folder / f"{s}.pt"
+    p = Path(s)
+    if p.is_dir():
+        p = p / file_in_run
+    if not p.exists():
+        raise error(f"no {what} at {p}: give one of {shipped}, a {file_in_run}, or a run folder holding one")
+    return p
+
+
 def encode_png(image_rgb: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR))
     if not ok:

@@ -25,6 +25,7 @@ import torch
 
 from .checkpoint import CheckpointError, load_weights
 from .curve import bezier_curve
+from .files import resolve_shipped
 from .directions import DIRECTIONS, MIRROR_LEFT_RIGHT, MIRROR_UP_DOWN, mirror_pressure
 from .model import CHAMBERS, N_CHAMBERS, PRESSURE_SCALE_KPA, BendingNet
 from .preprocess import CropScale, preprocessor
@@ -174,15 +175,7 @@ def plausible(markers_mm: np.ndarray, probabilities: np.ndarray, novelty: np.nda
 
 def resolve_weights(name_or_path: str | os.PathLike[str]) -> Path:
     """The .pt of a shipped name (`SHIPPED`) or of a path (file or run folder)."""
-    s = str(name_or_path)
-    if s in SHIPPED:
-        return WEIGHTS_DIR / f"{s}.pt"
-    p = Path(s)
-    if p.is_dir():
-        p = p / "model.pt"
-    if not p.exists():
-        raise CheckpointError(f"no weights at {p}: give one of {SHIPPED}, a model.pt, or a training run folder")
-    return p
+    return resolve_shipped(name_or_path, SHIPPED, WEIGHTS_DIR, "model.pt", CheckpointError, "weights")
 
 
 class BendingPerception:

@@ -1,0 +1,302 @@
+"""A filter over time on the CNN's markers: what the last steps of an episode show
+corrects what one frame cannot.
+
+    from perception.temporal import MarkerFilter
+    filt = MarkerFilter.load("filter-AP120k-bent")
+    stream = filt.stream(num_envs)            # one history per env
+    stream.reset()                            # at each env's reset (a mask: some of them)
+    markers_mm = stream(cnn_markers_mm, pressure_kpa)   # (N, 3, 3) mm, every step
+
+Why: at large bends the blue section hides the tip from the base camera, so one frame
+and the chamber pressures place the tip only as well as the finger's pressure-to-bend
+map is known. Two things the CNN cannot see in one frame are in the episode's history:
+- how fast the finger moves (the last two steps' change of the markers and pressures):
+  during a pressure step the hidden tip lags or overshoots what the visible part shows;
+- how stiff the finger is (the visible markers' response to the pressures so far): a
+  softer finger bends further for the same pressures, a payload sags it.
+A small network (`FilterNet`) reads those features and the CNN's markers and predicts
+the CNN's error, which the filter adds back. It is trained on the CNN's own readings of
+environment rollouts (`agents.marker_filter`), so it corrects the CNN it was trained on
+and no other: its metadata names that model's weights (sha256) and read mode, and
+`check_base` refuses another.
+
+A frame whose CNN output is not finite passes unchanged (still non-finite, so the
+plausibility check flags it) and leaves the history as it was.
+
+The shipped `filter-AP120k-bent` (`softfinger train-filter`'s defaults) takes the
+default CNN's rollout mean from 0.538 / 0.585 to 0.432 / 0.539 mm and its tip p95 from
+2.28 / 3.40 to 1.98 / 2.94 mm (nominal / randomised, eval-perception's 2,440 frames a
+condition; README "A marker filter over time"), for 0.15 ms of numpy a step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .files import atomic_write_bytes, atomic_write_text, check_format, read_json, resolve_shipped
+from .labels import MARKER_SCALE_MM
+from .model import N_CHAMBERS, PRESSURE_SCALE_KPA
+
+FILTER_FORMAT = "softfinger-marker-filter"
+FILTER_VERSION = 1
+LAGS = (1, 2)  # steps back whose change the features hold
+# The visible markers' response to the pressures is a running least-squares slope of
+# their lateral offset (x, y) on the net command (x: right - left, y: down - up), both
+# as fractions of their scales. Its denominator starts at this many (command fraction)^2
+# so that the first frames of an episode, with little pressure yet, give a slope near 0
+# rather than noise; its log is a feature too (how much the slope can be trusted).
+STIFFNESS_PRIOR = 0.05
+RESPONSE_MARKERS = (0, 1)  # the 40 and 70 mm markers: the ones the base camera sees well
+N_FEATURES = 9 + N_CHAMBERS + len(LAGS) * (9 + N_CHAMBERS) + len(RESPONSE_MARKERS) + 1
+SHIPPED_FILTERS = ("filter-AP120k-bent",)
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+class FilterError(ValueError):
+    """A filter file is missing, malformed, or does not fit the CNN it is asked to correct."""
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The sha256 of a file's bytes (hex)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class FilterNet(nn.Module):
+    """(N, N_FEATURES) features -> (N, 9) the CNN's marker error, in units of MARKER_SCALE_MM.
+    The features are standardised inside (`feature_mean`, `feature_std`, fitted on the
+    training features)."""
+
+    def __init__(self, hidden: int = 128) -> None:
+        super().__init__()
+        if not (isinstance(hidden, int) and hidden > 0):
+            raise ValueError(f"hidden must be a positive integer, got {hidden!r}")
+        self.hidden = hidden
+        self.register_buffer("feature_mean", torch.zeros(N_FEATURES))
+        self.register_buffer("feature_std", torch.ones(N_FEATURES))
+        self.mlp = nn.Sequential(nn.Linear(N_FEATURES, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 9))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+
+class FilterStream:
+    """The filter's history for `n` envs stepped together (n = 1 for one env). Call it
+    once per step with every env's CNN markers and pressures; `reset` at an env's reset."""
+
+    def __init__(self, weights: Sequence[tuple[np.ndarray, np.ndarray]], mean: np.ndarray, std: np.ndarray, n: int) -> None:
+        if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0):
+            raise ValueError(f"a filter stream needs a positive number of envs, got {n!r}")
+        self.n = int(n)
+        self._layers = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in weights]
+        self._mean, self._std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+        depth = max(LAGS)
+        # The last `depth` steps' markers (units of l) and pressures (units of the scale),
+        # newest first; `fresh`: no step seen since the reset.
+        self._markers = np.zeros((self.n, depth, 9))
+        self._pressure = np.zeros((self.n, depth, N_CHAMBERS))
+        self._num = np.zeros((self.n, len(RESPONSE_MARKERS)))
+        self._den = np.full(self.n, STIFFNESS_PRIOR)
+        self._fresh = np.ones(self.n, dtype=bool)
+
+    def reset(self, mask: Any = None) -> None:
+        """Forget the history of every env (`mask` None) or of those where `mask` (n,) is True."""
+        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(-1)
+        if m.shape != (self.n,):
+            raise ValueError(f"reset mask must have one entry per env ({self.n}), got shape {np.shape(mask)}")
+        self._markers[m] = 0.0
+        self._pressure[m] = 0.0
+        self._num[m] = 0.0
+        self._den[m] = STIFFNESS_PRIOR
+        self._fresh[m] = True
+
+    def features(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, active: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """This step's features (n, N_FEATURES) and which rows take part (n,): the
+        `active` ones (None: all) whose inputs are finite. Only those rows' history advances."""
+        m = np.asarray(markers_mm, dtype=np.float64).reshape(self.n, 9) / MARKER_SCALE_MM
+        p = np.asarray(pressure_kpa, dtype=np.float64).reshape(self.n, N_CHAMBERS) / PRESSURE_SCALE_KPA
+        ok = np.isfinite(m).all(axis=1) & np.isfinite(p).all(axis=1)
+        if active is not None:
+            ok &= np.asarray(active, dtype=bool).reshape(self.n)
+        # A fresh history reads as standing still at this step (no change yet).
+        for arr, now in ((self._markers, m), (self._pressure, p)):
+            arr[self._fresh & ok] = now[self._fresh & ok][:, None, :]
+        m, p = np.where(ok[:, None], m, 0.0), np.where(ok[:, None], p, 0.0)  # what is left out adds nothing
+        net = np.stack([p[:, 3] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)  # chambers up, down, left, right
+        lateral = m.reshape(self.n, 3, 3)[:, list(RESPONSE_MARKERS), :2]
+        num = np.where(ok[:, None], self._num + (lateral * net[:, None, :]).sum(axis=2), self._num)
+        den = np.where(ok, self._den + (net * net).sum(axis=1), self._den)
+        parts = [m, p]
+        for lag in LAGS:
+            parts += [m - self._markers[:, lag - 1], p - self._pressure[:, lag - 1]]
+        parts += [num / den[:, None], np.log(den)[:, None]]
+        feats = np.concatenate(parts, axis=1)
+        # Advance the finite rows' history.
+        self._markers[ok] = np.concatenate([m[ok][:, None], self._markers[ok][:, :-1]], axis=1)
+        self._pressure[ok] = np.concatenate([p[ok][:, None], self._pressure[ok][:, :-1]], axis=1)
+        self._num, self._den = num, den
+        self._fresh &= ~ok
+        return feats, ok
+
+    def __call__(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, active: Any = None) -> np.ndarray:
+        """The filtered markers (n, 3, 3) mm of this step's CNN markers (n, 3, 3) mm and
+        measured pressures (n, 4) kPa. Rows with a non-finite input, and rows not `active`
+        ((n,) bool; None: all), pass unchanged and leave their history as it was."""
+        markers_mm = np.asarray(markers_mm, dtype=np.float64)
+        if markers_mm.shape != (self.n, 3, 3) or np.shape(pressure_kpa) != (self.n, N_CHAMBERS):
+            raise ValueError(f"expected markers ({self.n}, 3, 3) mm and pressures ({self.n}, {N_CHAMBERS}) kPa, "
+                             f"got {markers_mm.shape} and {np.shape(pressure_kpa)}")
+        feats, ok = self.features(markers_mm, pressure_kpa, active)
+        h = (feats[ok] - self._mean) / self._std
+        for i, (w, b) in enumerate(self._layers):
+            h = h @ w.T + b
+            if i < len(self._layers) - 1:
+                h = np.maximum(h, 0.0)
+        out = markers_mm.copy()
+        out[ok] += h.reshape(-1, 3, 3) * MARKER_SCALE_MM
+        return out
+
+
+class MarkerFilter:
+    """A trained `FilterNet` and its metadata: which CNN (weights sha256, read mode) it corrects."""
+
+    def __init__(self, net: FilterNet, metadata: dict[str, Any]) -> None:
+        self.net = net.eval()
+        self.metadata = metadata
+
+    @property
+    def base_sha256(self) -> str:
+        return str(self.metadata["base_model_sha256"])
+
+    @property
+    def mirror_average(self) -> bool:
+        return bool(self.metadata["mirror_average"])
+
+    def check_base(self, model_path: str | os.PathLike[str], mirror_average: bool, who: str) -> None:
+        """Refuse to correct a CNN other than the one this filter was trained on (its
+        weights' sha256 and read mode, mirror-averaged or once), naming both."""
+        sha = file_sha256(model_path)
+        if sha != self.base_sha256 or bool(mirror_average) != self.mirror_average:
+            raise FilterError(
+                f"{who}: this marker filter corrects {self.metadata.get('base_model')!r} read "
+                f"{'mirror-averaged' if self.mirror_average else 'once'} (weights sha256 {self.base_sha256[:12]}...), "
+                f"not {str(model_path)!r} read {'mirror-averaged' if mirror_average else 'once'} (sha256 {sha[:12]}...): "
+                "train a filter for that model (softfinger train-filter) or use its own"
+            )
+
+    def stream(self, n: int = 1) -> FilterStream:
+        """A fresh history for `n` envs."""
+        linears = [m for m in self.net.mlp if isinstance(m, nn.Linear)]
+        weights = [(lin.weight.detach().double().numpy(), lin.bias.detach().double().numpy()) for lin in linears]
+        return FilterStream(weights, self.net.feature_mean.double().numpy(), self.net.feature_std.double().numpy(), n)
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write `path` (.pt state_dict) and its .json metadata, each atomically."""
+        path = Path(path)
+        state = self.net.state_dict()
+        bad = [k for k, v in state.items() if not bool(torch.isfinite(v).all())]
+        if bad:
+            raise FilterError(f"refusing to save {path}: {bad} hold NaN or infinite values (training diverged)")
+        buf = io.BytesIO()
+        torch.save({k: v.detach().cpu().contiguous() for k, v in state.items()}, buf)
+        atomic_write_bytes(path, buf.getvalue())
+        atomic_write_text(path.with_suffix(".json"), json.dumps(self.metadata, indent=2))
+        return path
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike[str]) -> MarkerFilter:
+        """A shipped filter (`SHIPPED_FILTERS`), a filter .pt, or a `train-filter` run folder."""
+        path = resolve_filter(name_or_path)
+        meta_path = path.with_suffix(".json")
+        if not meta_path.exists():
+            raise FilterError(f"filter metadata {meta_path} is missing (a filter is a .pt with its .json beside it)")
+        meta = read_json(meta_path, FilterError)
+        check_format(meta, meta_path, FILTER_FORMAT, FILTER_VERSION, FilterError)
+        missing = [k for k in ("base_model_sha256", "mirror_average", "hidden") if k not in meta]
+        if missing:
+            raise FilterError(f"{meta_path} lacks {missing}")
+        net = FilterNet(int(meta["hidden"]))
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            net.load_state_dict(state)
+        except Exception as exc:
+            raise FilterError(f"{path} is not a marker filter's state_dict for hidden={meta['hidden']}: {exc}") from exc
+        return cls(net, meta)
+
+
+def resolve_filter(name_or_path: str | os.PathLike[str]) -> Path:
+    """The .pt of a shipped filter name or of a path (a .pt, or a run folder holding filter.pt)."""
+    return resolve_shipped(name_or_path, SHIPPED_FILTERS, WEIGHTS_DIR, "filter.pt", FilterError, "marker filter")
+
+
+@dataclass
+class Episode:
+    """One episode as the filter learns from it: the CNN's markers, the measured
+    pressures and the true markers at every step, in order."""
+
+    cnn_markers_mm: np.ndarray  # (T, 3, 3)
+    pressure_kpa: np.ndarray  # (T, 4)
+    true_markers_mm: np.ndarray  # (T, 3, 3)
+
+
+def sequence_features(seq: Episode) -> np.ndarray:
+    """The features (T, N_FEATURES) the filter sees along one episode: the same
+    `FilterStream.features` that runs in the environments."""
+    stream = FilterStream([], np.zeros(N_FEATURES), np.ones(N_FEATURES), 1)
+    rows = [stream.features(m[None], p[None])[0][0] for m, p in zip(seq.cnn_markers_mm, seq.pressure_kpa)]
+    return np.stack(rows)
+
+
+def fit_filter(sequences: Sequence[Episode], metadata: dict[str, Any], hidden: int = 128, epochs: int = 300,
+               batch_size: int = 256, lr: float = 1e-3, weight_decay: float = 1e-5, seed: int = 0,
+               progress: Any = None) -> MarkerFilter:
+    """Train a filter on episodes of one CNN (`metadata` must name it: `base_model`,
+    `base_model_sha256`, `mirror_average`): squared error of the corrected markers (units
+    of l), Adam. Rows whose CNN output is not finite are left out (the filter passes them
+    unchanged). The same seed and sequences give the same filter."""
+    if not sequences:
+        raise ValueError("fit_filter needs at least one episode")
+    missing = [k for k in ("base_model", "base_model_sha256", "mirror_average") if k not in metadata]
+    if missing:
+        raise ValueError(f"fit_filter's metadata must name the CNN it corrects: missing {missing}")
+    x = np.concatenate([sequence_features(s) for s in sequences])
+    y = np.concatenate([((s.true_markers_mm - s.cnn_markers_mm) / MARKER_SCALE_MM).reshape(-1, 9) for s in sequences])
+    keep = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
+    x, y = x[keep], y[keep]
+    gen = torch.Generator().manual_seed(int(seed))
+    torch.manual_seed(int(seed))
+    net = FilterNet(hidden)
+    with torch.no_grad():
+        net.feature_mean.copy_(torch.from_numpy(x.mean(axis=0)))
+        net.feature_std.copy_(torch.from_numpy(x.std(axis=0) + 1e-6))
+    xt, yt = torch.from_numpy(x).float(), torch.from_numpy(y).float()
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+    for _ in range(int(epochs)):
+        perm = torch.randperm(len(xt), generator=gen)
+        for b in range(0, len(xt), batch_size):
+            i = perm[b : b + batch_size]
+            loss = ((net(xt[i]) - yt[i]) ** 2).sum(dim=1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if progress is not None:
+            progress(float(loss.detach()))
+    meta = {"format": FILTER_FORMAT, "version": FILTER_VERSION, "hidden": hidden, "lags": list(LAGS),
+            "stiffness_prior": STIFFNESS_PRIOR, "response_markers": list(RESPONSE_MARKERS), "n_features": N_FEATURES,
+            "fit": {"frames": int(len(x)), "episodes": len(sequences), "epochs": int(epochs), "batch_size": batch_size,
+                    "lr": lr, "weight_decay": weight_decay, "seed": int(seed)}, **metadata}
+    return MarkerFilter(net.eval(), meta)
+
+
+__all__ = ["FILTER_FORMAT", "FILTER_VERSION", "FilterError", "FilterNet", "FilterStream", "MarkerFilter", "N_FEATURES",
+           "SHIPPED_FILTERS", "Episode", "file_sha256", "fit_filter", "resolve_filter", "sequence_features"]

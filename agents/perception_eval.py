@@ -186,6 +186,55 @@ def _policy_actions(policy: str, env: Any, rng: np.random.Generator, steps: int)
         raise ValueError(f"rollout policy must be one of {ROLLOUT_POLICIES}, got {policy!r}")
 
 
+def iter_episodes(
+    n_episodes: int = 4,
+    seed: int = EVAL_SEED,
+    randomize: bool = False,
+    lighting: str = "common",
+    policies: tuple[str, ...] = ROLLOUT_POLICIES,
+) -> Iterator[dict[str, Any]]:
+    """Rollout episodes, one dict each: `policy`, `seed`, and per frame (the reset frame
+    first, then every step's) `images` (T, 115, 224, 3) uint8, `markers_mm` (T, 3, 3),
+    `pressure_kpa` (T, 4), `net_command` (T, 2), `lighting` (T,). Episode `ep` of the
+    `p_i`-th policy is seeded `seed + 1000 * p_i + ep`."""
+    import gymnasium as gym
+
+    import softfinger_env  # noqa: F401
+
+    if not (isinstance(n_episodes, int) and n_episodes > 0):
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
+    for p_i, policy in enumerate(policies):
+        env_id, kw = ("SoftFingerTrack-v0", {"trajectory": "random_walk"}) if policy == "random_walk" else ("SoftFingerReach-v0", {})
+        env = gym.make(env_id, obs_mode="image", lighting=lighting, randomize=randomize, **kw)
+        steps = env.spec.max_episode_steps
+        max_kpa = env.unwrapped.max_kpa
+        try:
+            for ep in range(n_episodes):
+                ep_seed = seed + 1000 * p_i + ep
+                obs, info = env.reset(seed=ep_seed)
+                rng = np.random.default_rng(ep_seed)
+                rows = [(obs, info)]
+                for action in _policy_actions(policy, env, rng, steps):
+                    obs, _, terminated, truncated, info = env.step(action)
+                    rows.append((obs, info))
+                    if terminated or truncated:
+                        break
+                pressure = np.array([i["pressure_kpa"] for _, i in rows], dtype=np.float64)
+                frac = pressure / max_kpa
+                yield {
+                    "policy": policy,
+                    "seed": ep_seed,
+                    "images": np.stack([o["image"] for o, _ in rows]),
+                    "markers_mm": np.array([i["markers_true_mm"] for _, i in rows]),
+                    "pressure_kpa": pressure,
+                    "net_command": np.stack([frac[:, 3] - frac[:, 2], frac[:, 1] - frac[:, 0]], axis=1),
+                    "lighting": np.array([i["randomization"]["lighting"]["level"] if "randomization" in i else lighting
+                                          for _, i in rows]),
+                }
+        finally:
+            env.close()
+
+
 def rollout_frames(
     n_episodes: int = 4,
     seed: int = EVAL_SEED,
@@ -196,46 +245,23 @@ def rollout_frames(
     progress: bool = False,
 ) -> RolloutFrames:
     """Frames of `n_episodes` rollouts per policy (Reach for random steps and feedforward,
-    Track's random walk), every `frame_stride`-th step, nominal or randomised."""
-    import gymnasium as gym
-
-    import softfinger_env  # noqa: F401
-
-    if not (isinstance(n_episodes, int) and n_episodes > 0 and isinstance(frame_stride, int) and frame_stride > 0):
-        raise ValueError(f"n_episodes and frame_stride must be positive integers, got {n_episodes!r}, {frame_stride!r}")
-    images, markers, nets, names, lights, pressures = [], [], [], [], [], []
-    bar = None
+    Track's random walk), every `frame_stride`-th step (steps 0, stride, ...; not the
+    reset frame), nominal or randomised (`iter_episodes`)."""
+    if not (isinstance(frame_stride, int) and frame_stride > 0):
+        raise ValueError(f"frame_stride must be a positive integer, got {frame_stride!r}")
+    eps = iter_episodes(n_episodes, seed, randomize, lighting, policies)
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_episodes * len(policies), unit="episode", desc="rollouts")
-    for p_i, policy in enumerate(policies):
-        env_id, kw = ("SoftFingerTrack-v0", {"trajectory": "random_walk"}) if policy == "random_walk" else ("SoftFingerReach-v0", {})
-        env = gym.make(env_id, obs_mode="image", lighting=lighting, randomize=randomize, **kw)
-        steps = env.spec.max_episode_steps
-        for ep in range(n_episodes):
-            ep_seed = seed + 1000 * p_i + ep
-            obs, info = env.reset(seed=ep_seed)
-            rng = np.random.default_rng(ep_seed)
-            for t, action in enumerate(_policy_actions(policy, env, rng, steps)):
-                obs, _, terminated, truncated, info = env.step(action)
-                if t % frame_stride == 0:
-                    p = info["pressure_kpa"] / env.unwrapped.max_kpa
-                    images.append(obs["image"])
-                    markers.append(info["markers_true_mm"])
-                    nets.append((p[3] - p[2], p[1] - p[0]))
-                    pressures.append(info["pressure_kpa"])
-                    names.append(policy)
-                    lights.append(info["randomization"]["lighting"]["level"] if "randomization" in info else lighting)
-                if terminated or truncated:
-                    break
-            if bar is not None:
-                bar.update(1)
-        env.close()
-    if bar is not None:
-        bar.close()
-    return RolloutFrames(np.stack(images), np.array(markers), np.array(nets), np.array(names), np.array(lights),
-                         np.array(pressures, dtype=np.float64))
+        eps = tqdm(eps, total=n_episodes * len(policies), unit="episode", desc="rollouts")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("images", "markers_mm", "net_command", "policy", "lighting", "pressure_kpa")}
+    for e in eps:
+        sel = slice(1, None, frame_stride)  # step t is row t + 1
+        for k in ("images", "markers_mm", "net_command", "lighting", "pressure_kpa"):
+            parts[k].append(e[k][sel])
+        parts["policy"].append(np.array([e["policy"]] * len(e["images"][sel])))
+    return RolloutFrames(*(np.concatenate(parts[k]) for k in ("images", "markers_mm", "net_command", "policy", "lighting")),
+                         pressure_kpa=np.concatenate(parts["pressure_kpa"]))
 
 
 def _stats(err: np.ndarray) -> dict[str, Any]:
@@ -267,15 +293,9 @@ def forward_batches(model: BendingPerception, images: np.ndarray, pressure_kpa: 
     return probs, markers, unc, nov
 
 
-def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64,
-                      mirror_average: bool = False) -> dict[str, Any]:
-    """Marker errors on rollout frames: overall, per policy, per lighting level, and the
-    tip error's mean over a grid of the command square (HEATMAP_BINS per axis).
-    `mirror_average`: each frame read with its mirror images, averaged."""
-    probs, markers, predicted, nov = forward_batches(model, frames.images, frames.pressure(slice(None), model), batch_size,
-                                                     mirror_average)
-    err = np.linalg.norm(markers - frames.markers_mm, axis=-1)
-    flagged = ~plausible(markers, probs, nov, frames.images)
+def rollout_report(err: np.ndarray, frames: RolloutFrames) -> dict[str, Any]:
+    """Marker errors (N, 3) mm on rollout frames: overall, per policy, per lighting level,
+    and the tip error's mean over a grid of the command square (HEATMAP_BINS per axis)."""
     edges = np.linspace(-1.0, 1.0, HEATMAP_BINS + 1)
     ix = np.clip(np.digitize(frames.net_command[:, 0], edges) - 1, 0, HEATMAP_BINS - 1)
     iy = np.clip(np.digitize(frames.net_command[:, 1], edges) - 1, 0, HEATMAP_BINS - 1)
@@ -288,7 +308,6 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
             if sel.any():
                 grid[y, x] = float(err[sel, 2].mean())
     return {
-        "method": model.method,
         "overall": _stats(err),
         "per_policy": {p: _stats(err[frames.policy == p]) for p in dict.fromkeys(frames.policy.tolist())},
         "per_lighting": {lv: _stats(err[frames.lighting == lv]) for lv in dict.fromkeys(frames.lighting.tolist())},
@@ -300,6 +319,21 @@ def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_siz
             "frames": count.tolist(),
             "worst_cell_mm": float(np.nanmax(grid)) if np.isfinite(grid).any() else None,
         },
+    }
+
+
+def evaluate_rollouts(model: BendingPerception, frames: RolloutFrames, batch_size: int = 64,
+                      mirror_average: bool = False) -> dict[str, Any]:
+    """Marker errors on rollout frames: overall, per policy, per lighting level, and the
+    tip error's mean over a grid of the command square (HEATMAP_BINS per axis).
+    `mirror_average`: each frame read with its mirror images, averaged."""
+    probs, markers, predicted, nov = forward_batches(model, frames.images, frames.pressure(slice(None), model), batch_size,
+                                                     mirror_average)
+    err = np.linalg.norm(markers - frames.markers_mm, axis=-1)
+    flagged = ~plausible(markers, probs, nov, frames.images)
+    return {
+        "method": model.method,
+        **rollout_report(err, frames),
         "implausible_frames": int(flagged.sum()),
         **({"uncertainty": {**uncertainty_vs_error(predicted, err), **_novelty_stats(nov)}}
            if model.has_uncertainty else {}),

@@ -97,6 +97,26 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _filter_defaults(args: argparse.Namespace) -> None:
+    if args.weights is None:
+        from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL
+
+        args.weights = DEFAULT_PERCEPTION_MODEL
+
+
+def _train_filter(args: argparse.Namespace) -> int:
+    from agents.marker_filter import FilterConfig, train_filter
+
+    cfg = FilterConfig(weights=args.weights, mirror_average=args.mirror_average, episodes_randomised=args.episodes_randomised,
+                       episodes_nominal=args.episodes_nominal, hidden=args.hidden, epochs=args.epochs, seed=args.seed)
+    already = (Path(args.out) / "filter.pt").is_file()
+    path = train_filter(args.out, cfg, progress=not getattr(args, "no_progress", False))
+    if already:
+        print(f"{args.out}: this filter is already trained; nothing to do")
+    print(f"filter: {path}")
+    return 0
+
+
 FRAME_ONLY_EVAL_WEIGHTS = ("loop-A", "default-A", "default-B")  # eval-perception's default without --rollouts
 
 
@@ -124,6 +144,8 @@ def _eval(args: argparse.Namespace) -> int:
     from perception.inference import BendingPerception
 
     out: dict[str, object] = {}
+    if args.filter and not args.rollouts:
+        raise ValueError("--filter applies to --rollouts (a filter over time needs whole episodes)")
     if args.rollouts:
         # The distribution controllers make: env rollouts, nominal or randomised.
         frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True)
@@ -141,6 +163,23 @@ def _eval(args: argparse.Namespace) -> int:
             if args.out:
                 png = (Path(args.out) / f"heatmap_{Path(str(w)).name}{'_mirror' if mirror else ''}_"
                        f"{'randomised' if args.randomize else 'nominal'}.png")
+                plot_heatmap(out[key], png)
+                out[key]["heatmap_png"] = str(png)
+        for f in args.filter or []:
+            # The same episodes again, every step from the reset frame on, as the filter runs
+            # in the environments; its figures are on the same frames as the models' above.
+            from agents.marker_filter import evaluate_filter
+            from perception.temporal import MarkerFilter
+
+            filt = MarkerFilter.load(f)
+            res = evaluate_filter(filt, args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting,
+                                  progress=True)
+            read = "mirror-averaged" if filt.mirror_average else "read once"
+            key = f"{filt.metadata['base_model']}, {read}, filtered by {Path(str(f)).name}"
+            out[key] = {"method": "A", **res["filtered"], "cnn_alone": res["cnn"]["overall"],
+                        "rollouts": {**res["rollouts"], "lighting": args.lighting, "filter": str(f)}}
+            if args.out:
+                png = Path(args.out) / f"heatmap_filter_{Path(str(f)).name}_{'randomised' if args.randomize else 'nominal'}.png"
                 plot_heatmap(out[key], png)
                 out[key]["heatmap_png"] = str(png)
     else:
@@ -333,6 +372,7 @@ EXAMPLES: dict[str, str] = {
     "train-perception": "softfinger train-perception --data data/default --method B --out runs/default-B",
     "eval-perception": "softfinger eval-perception --weights loop-A default-B --n 600 --out runs/eval\n"
                        "  softfinger eval-perception --rollouts --randomize --weights loop-A --out runs/eval-rollouts",
+    "train-filter": "softfinger train-filter --out runs/filter",
     "export-onnx": "softfinger export-onnx --weights default-B --out default-B.onnx",
     "import-recording": "softfinger import-recording --embedded emb.mp4 --outer outer.mp4 --calibration cal.json "
                         "--out data/real",
@@ -517,8 +557,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror-average", action="store_true",
                    help="--rollouts: also measure each model reading every frame with its three mirror images, "
                         "averaged (the envs' perception_mirror_average=True)")
+    p.add_argument("--filter", nargs="+", default=None, metavar="FILTER",
+                   help="--rollouts: also measure each marker filter (a shipped name, filter.pt or train-filter folder) "
+                        "on its own CNN, run over every step of the same episodes")
     _out(p, "folder for eval_perception.json (and heat maps with --rollouts)")
     p.set_defaults(func=_eval, resolve=_eval_defaults)
+
+    p = _command(sub, "train-filter", help="train the marker filter over time on a CNN's readings of rollouts (resumes)")
+    p.add_argument("--weights", default=None,
+                   help="the CNN the filter corrects: a shipped name, model.pt or run folder (default: the environments' "
+                        "loop-AP120k-bent)")
+    p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
+                   help="read each frame with its three mirror images, or once (default: as the model's metadata says, "
+                        "as the environments read it)")
+    p.add_argument("--episodes-randomised", type=int, default=120, metavar="N",
+                   help="randomised episodes per rollout policy (default: %(default)s)")
+    p.add_argument("--episodes-nominal", type=int, default=40, metavar="N",
+                   help="nominal episodes per rollout policy (default: %(default)s)")
+    p.add_argument("--hidden", type=int, default=128, help="units in each of the filter's two hidden layers (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=100, help="(default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="the fit's seed (the episodes' seeds are fixed; default: %(default)s)")
+    _out(p, "run folder: episodes/ (the CNN's readings, one .npz an episode), filter.pt + filter.json (the same --out resumes)")
+    p.set_defaults(func=_train_filter, resolve=_filter_defaults)
 
     p = _command(sub, "export-onnx", help="export a perception CNN to ONNX")
     p.add_argument("--weights", default="default-B", help="a shipped name, a model.pt or a run folder (default: %(default)s)")

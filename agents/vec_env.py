@@ -29,38 +29,63 @@ class VecPerceived(VecEnvWrapper):
 
     def __init__(self, venv: VecEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
-        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
+                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+                 perception_filter: str | os.PathLike[str] | None = None) -> None:
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average,
+                                   perception_filter)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
         self.perceiver.set_sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
-
-    def _perceive(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return self.perceiver.perceive_batch(obs)
 
     def _unc(self, unc: np.ndarray, i: int) -> np.ndarray | None:
         return unc[i] if self.perceiver.has_uncertainty else None
 
     def reset(self) -> dict[str, np.ndarray]:
-        obs, *_ = self._perceive(self.venv.reset())
+        obs, *_ = self.perceiver.perceive_batch(self.venv.reset(), reset=np.ones(self.num_envs, dtype=bool))
         return obs
 
     def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
         obs, rewards, dones, infos = self.venv.step_wait()
-        obs, markers, probs, unc, ok = self._perceive(obs)
-        for i, info in enumerate(infos):
-            if "markers_true_mm" in info and not dones[i]:
-                info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i), bool(ok[i])))
+        p = self.perceiver
+        markers, probs, unc, ok, pressure = p.read_batch(obs)
         # After an episode ends, obs is the next episode's first; the info belongs to the
         # last step, whose frame is terminal_observation["image"]: perceive those together.
         ended = [i for i in range(len(infos)) if dones[i] and "terminal_observation" in infos[i]]
+        last: tuple[Any, ...] | None = None
         if ended:
-            last = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
-            last_obs, last_markers, last_probs, last_unc, last_ok = self._perceive(last)
+            frames = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
+            last = (frames, *p.read_batch(frames))
+        cnn = markers.copy()
+        if p.marker_filter is not None:
+            # This step of every env's history: the last frame of an ended episode, the
+            # next frame of the others; then the ended ones start afresh on their new first frame.
+            step_m, step_p, step_probs, step_ok = markers.copy(), pressure.copy(), probs.copy(), ok.copy()
+            if last is not None:
+                _, l_markers, l_probs, _, l_ok, l_pressure = last
+                step_m[ended], step_p[ended], step_probs[ended], step_ok[ended] = l_markers, l_pressure, l_probs, l_ok
+            step_m, step_ok = p.filter_step(step_m, step_p, step_probs, step_ok)
+            if last is not None:
+                last = (last[0], step_m[ended], last[2], last[3], step_ok[ended], last[5], last[1])
+            new = np.zeros(self.num_envs, dtype=bool)
+            new[[i for i in range(self.num_envs) if dones[i]]] = True
+            p.reset_filter(new)
+            first_m, first_ok = p.filter_step(markers, pressure, probs, ok, active=new)
+            markers = np.where(new[:, None, None], first_m, step_m)
+            ok = np.where(new, first_ok, step_ok)
+        obs = p.perceived(obs, markers, probs, unc)
+        filt = p.marker_filter is not None
+        for i, info in enumerate(infos):
+            if "markers_true_mm" in info and not dones[i]:
+                info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i), bool(ok[i]),
+                                           cnn[i] if filt else None))
+        if last is not None:
+            frames, l_markers, l_probs, l_unc, l_ok = last[:5]
+            l_cnn = last[6] if filt else None
+            last_obs = p.perceived(frames, l_markers, l_probs, l_unc)
             for j, i in enumerate(ended):
                 infos[i]["terminal_observation"] = {k: v[j] for k, v in last_obs.items()}
                 if "markers_true_mm" in infos[i]:
-                    infos[i].update(Perceiver.info(last_markers[j], last_probs[j], infos[i]["markers_true_mm"],
-                                                   self._unc(last_unc, j), bool(last_ok[j])))
+                    infos[i].update(Perceiver.info(l_markers[j], l_probs[j], infos[i]["markers_true_mm"],
+                                                   self._unc(l_unc, j), bool(l_ok[j]), None if l_cnn is None else l_cnn[j]))
         return obs, rewards, dones, infos
 
 
@@ -73,6 +98,7 @@ def make_perceived_sb3_vec(
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
     perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+    perception_filter: str | os.PathLike[str] | None = None,
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,
@@ -94,7 +120,8 @@ def make_perceived_sb3_vec(
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,
                         env_kwargs=env_kwargs, vec_env_kwargs=vec_env_kwargs, wrapper_class=wrapper_class)
     try:
-        return VecPerceived(venv, perception_model, perception_threads, perception_backend, perception_mirror_average)
+        return VecPerceived(venv, perception_model, perception_threads, perception_backend, perception_mirror_average,
+                            perception_filter)
     except Exception:
         venv.close()  # its workers, made here, must not outlive a refusal
         raise

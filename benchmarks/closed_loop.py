@@ -6,6 +6,8 @@ and on perceived markers, nominal and with a softer finger.
     python benchmarks/closed_loop.py --models loop-AP48k --mirror-average --trust-mm 0   # also each frame with its mirror images
     python benchmarks/closed_loop.py --models loop-AP120k-bent --mirror-average --default-only --stiffness 0.8 \
         --episodes 150 --seed-offset 50   # the default reading alone, on the 150 seeds after the first 50
+    python benchmarks/closed_loop.py --models loop-AP120k-bent --mirror-average --default-only \
+        --filter filter-AP120k-bent   # its markers through the marker filter over time (perception.temporal)
 
 Controllers (agents/scripted.py): the steady-state lookup table alone (feedforward, no
 feedback), the table plus an integral term on the observed markers (by default each
@@ -76,6 +78,9 @@ def main() -> None:
                     help="also put each model in the loop reading every frame with its mirror images (perception_mirror_average=True)")
     ap.add_argument("--seed-offset", type=int, default=0,
                     help=f"start at Reach seed {SEEDS_FROM:,} + this (more seeds past the first --episodes without rerunning them)")
+    ap.add_argument("--filter", default=None, metavar="FILTER",
+                    help="put every perceived reading through this marker filter (perception_filter: a shipped name, "
+                         "filter.pt or train-filter folder; it must have been trained on the model, read that way)")
     ap.add_argument("--default-only", action="store_true",
                     help="of the perceived rows, only each model with the controller's default weights, read "
                          "mirror-averaged where --mirror-average, else once")
@@ -99,10 +104,12 @@ def main() -> None:
         }
         for m in args.models:
             # Each frame read once here; --mirror-average adds the mirror-averaged rows.
-            kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k, "perception_mirror_average": False}
+            kw = {"obs_mode": "perception", "perception_model": m, "stiffness_scale": k, "perception_mirror_average": False,
+                  "perception_filter": args.filter}
             if args.default_only:
                 mirror = bool(args.mirror_average)
-                name = f"lookup + integral, perceived ({m}{', mirror-averaged' if mirror else ''})"
+                name = (f"lookup + integral, perceived ({m}{', mirror-averaged' if mirror else ''}"
+                        f"{f', filtered by {args.filter}' if args.filter else ''})")
                 results[cond][name] = run({**kw, "perception_mirror_average": mirror}, ClosedLoopController(table), args.episodes, first)
                 continue
             # The controller's default weighs each marker by the CNN's predicted error

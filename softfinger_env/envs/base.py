@@ -92,15 +92,20 @@ def _perception_spaces(env: SoftFingerEnv) -> dict[str, spaces.Space]:
 def _perception_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray]:
     p = env._perceiver
     assert p is not None
-    markers, probs, unc, ok = p(env.sim.render_embedded_cnn()[None], gt.pressure_kpa[None])
-    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None, bool(ok[0]))
+    pressure = gt.pressure_kpa[None]
+    markers, probs, unc, ok = p(env.sim.render_embedded_cnn()[None], pressure if p.reads_pressure else None)
+    cnn = None
+    if p.marker_filter is not None:  # one step of the episode's history (reset() started it afresh)
+        cnn = markers[0]
+        markers, ok = p.filter_step(markers, pressure, probs, ok)
+    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None, bool(ok[0]), cnn)
     return p.observation(markers[0], probs[0], unc[0])
 
 
 def _perception_info(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, Any]:
     assert env._perceived is not None
-    markers, probs, unc, ok = env._perceived
-    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc, ok)
+    markers, probs, unc, ok, cnn = env._perceived
+    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc, ok, cnn)
 
 
 # Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
@@ -247,6 +252,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
     | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) or the frame is unreadable (blank, or for a model with the uncertainty head a novelty above 1.5) (`"perception"` only) |
     | `perception_uncertainty_mm` | (3,) the CNN's predicted RMS error of each marker (`"perception"` with a model that has an uncertainty head) |
+    | `markers_cnn_mm` | (3, 3) the CNN's markers before the marker filter (`"perception"` with `perception_filter`; `markers_pred_mm` and the observation hold the filtered ones) |
     | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 
     `env.unwrapped.render_embedded()` returns the current 640x480 embedded image in
@@ -274,6 +280,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `perception_threads` | 1 | CPU threads for that CNN's forward pass (0: one per CPU the process may run on with ONNX Runtime; torch's own setting with torch). One thread because environments usually run several to a machine (vector envs, one per worker): a thread per core in every worker oversubscribes the cores (torch's spinning threads then slow each forward many times over); a single frame gains little from a second thread |
     | `perception_backend` | `"onnxruntime"` | where that CNN runs: `"onnxruntime"` (the same network and weights exported in memory; a frame with its preprocessing in about 0.7 of torch's time on one thread, `benchmarks/bench_perception_loop.py`) or `"torch"` (`BendingPerception.forward_full`; torch's thread count set for each forward and restored after it) |
     | `perception_mirror_average` | None | True: read each frame and its three mirror images (the finger is symmetric about both bending planes) and average the four readings mapped back (`perception.inference.mirror_averaged`; on `loop-AP72k`'s rollouts 27-28 % less marker error, for four CNN readings a frame); False: read each frame once; None: as the model's metadata says (`loop-AP120k-bent`, the default model, `loop-AP120k-slim`, `loop-AP72k` and `loop-AP48k`: mirror-averaged; the other shipped models: once) |
+    | `perception_filter` | None | a marker filter over time (`perception.temporal`: a shipped name, `"filter-AP120k-bent"` for the default model read mirror-averaged, a filter.pt or a `softfinger train-filter` folder): each step the CNN's markers are corrected from the episode's history (the last two steps' change of markers and pressures, the visible markers' running response to the pressures); the history restarts at `reset`. It must have been trained on `perception_model` read that way (refused otherwise). None: the CNN's markers as they are |
     | `randomize` | False | per-episode domain randomisation from the episode's seed: True (`Randomization()`: payload 0-50 g, stiffness 0.7-1.3, a push with probability 0.5, every lighting level with LED, ambient, colour and noise drawn; `nominal_probability` 0: the share of episodes on the nominal finger), a dict of ranges or a `Randomization`; overrides `tip_payload_g`, `stiffness_scale` and `push`, and also `lighting` and `camera_noise_std` (its own noise range) unless its `lighting_levels` is None; drawn values in `info["randomization"]` |
     """
 
@@ -300,6 +307,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         perception_threads: int = 1,
         perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
         perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+        perception_filter: str | os.PathLike[str] | None = None,
         randomize: bool | Mapping[str, Any] | Randomization | None = False,
     ) -> None:
         if obs_mode not in OBS_MODES:
@@ -337,9 +345,10 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._drawn: dict[str, Any] | None = None
         # The CNN is loaded only where it is used; before the simulators, so that a model
         # that cannot read this finger's pressures is refused before any GL context exists.
-        self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
+        self._perceiver = (Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average,
+                                     perception_filter)
                            if obs_mode == "perception" else None)
-        if self._perceiver is not None and self._perceiver.reads_pressure:
+        if self._perceiver is not None and self._perceiver.needs_pressure:
             self._perceiver.set_max_kpa(self.finger_config.chambers.max_pressure_kpa, type(self).__name__)
 
         self.sim = FingerSim(self.finger_config)
@@ -362,7 +371,7 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
-        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool] | None = None
+        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool, np.ndarray | None] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({
@@ -403,6 +412,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self._prev_action = -np.ones(4)  # zero pressure; _start_at may change both
         self.target = self._reset_target(options or {})
         gt = self.sim.ground_truth(BACKBONE_STATIONS)
+        if self._perceiver is not None:
+            self._perceiver.reset_filter()  # a new episode: the marker filter's history starts here
         obs = self._observation(gt)
         self._last_gt, self._last_obs, self._diverged = gt, obs, False
         return obs, self._info(gt, self._errors(gt), {})

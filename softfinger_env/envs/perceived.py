@@ -66,7 +66,7 @@ def resolve_mirror_average(model: str | os.PathLike[str], mirror_average: bool |
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
 PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible",
-                        "perception_uncertainty_mm")
+                        "perception_uncertainty_mm", "markers_cnn_mm")
 # A predicted error of l (100 mm) or more says only "do not trust this frame": the
 # observation's uncertainty entry is clipped there, so its space is bounded.
 MAX_UNCERTAINTY = 1.0
@@ -117,7 +117,8 @@ def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
 
 # The env keywords that configure the perception: a vector wrapper runs it for its
 # sub-envs, which render, so they are not passed to them.
-PERCEPTION_KWARGS = ("perception_model", "perception_threads", "perception_backend", "perception_mirror_average")
+PERCEPTION_KWARGS = ("perception_model", "perception_threads", "perception_backend", "perception_mirror_average",
+                     "perception_filter")
 
 
 def check_perception_settings(num_threads: Any, backend: Any, mirror_average: Any = None) -> None:
@@ -146,11 +147,16 @@ class Perceiver:
     and averages them (`perception.inference.mirror_averaged`: on loop-AP72k's rollouts
     27-28 % less marker error, on loop-AP120k-bent's 27-35 %, four CNN readings a frame);
     None: as the model's metadata says (`BendingPerception.mirror_average_default`:
-    loop-AP120k-bent, loop-AP120k-slim, loop-AP72k and loop-AP48k yes, the others no)."""
+    loop-AP120k-bent, loop-AP120k-slim, loop-AP72k and loop-AP48k yes, the others no);
+    `marker_filter` (the envs' `perception_filter`) corrects the markers from each env's
+    history (`perception.temporal`: "filter-AP120k-bent" for the default model read
+    mirror-averaged, a filter.pt or a train-filter folder; refused for another model or
+    read mode), one step per env per call of `filter_step`, restarted by `reset_filter`."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
                  backend: str = DEFAULT_PERCEPTION_BACKEND,
-                 mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
+                 mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+                 marker_filter: str | os.PathLike[str] | None = None) -> None:
         from perception.inference import resolve_weights
 
         check_perception_settings(num_threads, backend, mirror_average)
@@ -163,6 +169,15 @@ class Perceiver:
         self.has_uncertainty = bool(self.model.has_uncertainty)
         self.reads_pressure = bool(self.model.reads_pressure)
         self.mirror_average = self.model.mirror_average_default if mirror_average is None else bool(mirror_average)
+        # The marker filter over time (`perception.temporal`): None, or a filter trained on
+        # this model read this way (refused otherwise), with one history per env.
+        self.marker_filter = None
+        self._stream: Any = None
+        if marker_filter is not None:
+            from perception.temporal import MarkerFilter
+
+            self.marker_filter = MarkerFilter.load(marker_filter)
+            self.marker_filter.check_base(self.path, self.mirror_average, f"perception_filter {str(marker_filter)!r}")
         # The envs' maximum pressure (kPa), which the observation's `pressure` is a fraction
         # of: `perceive_batch` turns it back into kPa for a model that reads pressures. The
         # vector wrappers set it from their sub-envs.
@@ -178,9 +193,36 @@ class Perceiver:
 
     def set_sub_env_max_kpa(self, values: Any, who: str) -> None:
         """`set_max_kpa` from a vector env's sub-envs (`get_attr("max_kpa")`), for a model
-        that reads pressures (they must then agree: `sub_env_max_kpa`); nothing otherwise."""
-        if self.reads_pressure:
+        that reads pressures or a marker filter (they must then agree: `sub_env_max_kpa`);
+        nothing otherwise."""
+        if self.needs_pressure:
             self.set_max_kpa(sub_env_max_kpa(values, who), who)
+
+    @property
+    def needs_pressure(self) -> bool:
+        """Whether the measured pressures must come with each frame (the model reads them, or the filter does)."""
+        return self.reads_pressure or self.marker_filter is not None
+
+    def reset_filter(self, mask: Any = None) -> None:
+        """Start the marker filter's history afresh for every env (`mask` None) or the
+        masked ones; nothing without a filter (or before its first step)."""
+        if self._stream is not None:
+            self._stream.reset(mask)
+
+    def filter_step(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, probs: np.ndarray, plausible_: np.ndarray,
+                    active: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """One step of the marker filter over a batch (the same envs, in the same order,
+        every step; `active` (N,) bool: the rows that step now, None: all): the filtered
+        markers (N, 3, 3) mm and the plausibility flags, now also judged on them. Without
+        a filter, the markers and flags as given."""
+        if self.marker_filter is None:
+            return markers_mm, plausible_
+        from perception.inference import plausible
+
+        if self._stream is None or self._stream.n != len(markers_mm):
+            self._stream = self.marker_filter.stream(len(markers_mm))
+        out = self._stream(markers_mm, pressure_kpa, active)
+        return out, plausible_ & plausible(out, probs)
 
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
@@ -227,18 +269,34 @@ class Perceiver:
         keep = {k: v for k, v in rendered.spaces.items() if k != "image"}
         return spaces.Dict({**keep, **self.spaces()})
 
-    def perceive_batch(self, obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def perceive_batch(self, obs: dict[str, np.ndarray], reset: Any = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A batch of rendered observations, perceived: (observations, markers (N, 3, 3) mm,
-        probabilities (N, 4), predicted errors (N, 3) mm, plausible (N,))."""
+        probabilities (N, 4), predicted errors (N, 3) mm, plausible (N,)). With a marker
+        filter these are one step of every env's history (`reset`: (N,) True where an
+        episode starts with this frame, None: none does) and the markers are filtered."""
+        markers, probs, unc, ok, pressure = self.read_batch(obs)
+        if self.marker_filter is not None:
+            self.reset_filter(reset)
+            markers, ok = self.filter_step(markers, pressure, probs, ok)
+        return self.perceived(obs, markers, probs, unc), markers, probs, unc, ok
+
+    def read_batch(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The CNN's reading of a batch of rendered observations, before any filter:
+        markers (N, 3, 3) mm, probabilities, predicted errors, plausible, and the measured
+        pressures (N, 4) kPa (None where neither the model nor a filter reads them)."""
         pressure = None
-        if self.reads_pressure:
+        if self.needs_pressure:
             if self.max_kpa is None:
                 raise RuntimeError("Perceiver.max_kpa is unset: the wrapper must say what the observation's pressure is a fraction of")
             pressure = np.asarray(obs["pressure"], dtype=np.float64) * self.max_kpa
-        markers, probs, unc, ok = self(obs["image"], pressure)
+        markers, probs, unc, ok = self(obs["image"], pressure if self.reads_pressure else None)
+        return markers, probs, unc, ok, pressure
+
+    def perceived(self, obs: dict[str, np.ndarray], markers: np.ndarray, probs: np.ndarray, unc: np.ndarray) -> dict[str, np.ndarray]:
+        """Rendered observations with `image` replaced by these perception entries."""
         out = {k: v for k, v in obs.items() if k != "image"}
         out.update(self.observation(markers, probs, unc))
-        return out, markers, probs, unc, ok
+        return out
 
     def observation(self, markers_mm: np.ndarray, probs: np.ndarray, uncertainty_mm: np.ndarray) -> dict[str, np.ndarray]:
         """Observation entries of one prediction ((3, 3), (4,), (3,)) or a batch ((N, 3, 3), (N, 4), (N, 3))."""
@@ -259,9 +317,11 @@ class Perceiver:
 
     @staticmethod
     def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray,
-             uncertainty_mm: np.ndarray | None = None, plausible_: bool | None = None) -> dict[str, Any]:
+             uncertainty_mm: np.ndarray | None = None, plausible_: bool | None = None,
+             cnn_markers_mm: np.ndarray | None = None) -> dict[str, Any]:
         """Info entries of one prediction, measured against the true markers (3, 3) mm.
-        `plausible_`: the flag `__call__` gave (None: judged from the markers alone)."""
+        `plausible_`: the flag `__call__` gave (None: judged from the markers alone);
+        `cnn_markers_mm`: with a marker filter, the CNN's markers before it."""
         from perception.inference import plausible
 
         if plausible_ is None:
@@ -274,6 +334,8 @@ class Perceiver:
         }
         if uncertainty_mm is not None:  # a model with the uncertainty head: always present
             out["perception_uncertainty_mm"] = np.array(uncertainty_mm, dtype=np.float64)
+        if cnn_markers_mm is not None:
+            out["markers_cnn_mm"] = np.array(cnn_markers_mm, dtype=np.float64)
         return out
 
 
@@ -296,7 +358,8 @@ class PerceivedVectorEnv(VectorWrapper):
 
     def __init__(self, env: VectorEnv, perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
                  perception_threads: int = 0, perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE) -> None:
+                 perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+                 perception_filter: str | os.PathLike[str] | None = None) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
@@ -304,14 +367,23 @@ class PerceivedVectorEnv(VectorWrapper):
                 f"PerceivedVectorEnv supports Gymnasium's default autoreset mode NEXT_STEP, got {mode!r}: "
                 "build the vector env without autoreset_mode"
             )
-        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average)
+        self.perceiver = Perceiver(perception_model, perception_threads, perception_backend, perception_mirror_average,
+                                   perception_filter)
         self.single_observation_space = self.perceiver.perceived_space(env.single_observation_space, "PerceivedVectorEnv")
+        # Sub-envs whose episode ended on the last step: in NEXT_STEP autoreset their next
+        # frame is a new episode's first, where the marker filter's history starts afresh.
+        self._ended = np.zeros(self.num_envs, dtype=bool)
         self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
-    def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        out, markers, probs, unc, ok = self.perceiver.perceive_batch(obs)
+    def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any], reset: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        markers, probs, unc, ok, pressure = self.perceiver.read_batch(obs)
         info = dict(info)
+        if self.perceiver.marker_filter is not None:
+            info["markers_cnn_mm"] = markers
+            self.perceiver.reset_filter(reset)
+            markers, ok = self.perceiver.filter_step(markers, pressure, probs, ok)
+        out = self.perceiver.perceived(obs, markers, probs, unc)
         if self.perceiver.has_uncertainty:
             info["perception_uncertainty_mm"] = unc
         true = info.get("markers_true_mm")
@@ -339,11 +411,13 @@ class PerceivedVectorEnv(VectorWrapper):
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         obs, info = self._call(self.env.reset, seed=seed, options=options)
-        return self._perceive(obs, info)
+        self._ended[:] = False
+        return self._perceive(obs, info, np.ones(self.num_envs, dtype=bool))
 
     def step(self, actions: np.ndarray):
         obs, reward, terminated, truncated, info = self._call(self.env.step, actions)
-        obs, info = self._perceive(obs, info)
+        obs, info = self._perceive(obs, info, self._ended)
+        self._ended = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
         return obs, reward, terminated, truncated, info
 
     def close(self, **kwargs: Any) -> None:
@@ -362,6 +436,7 @@ def make_perceived_vec(
     perception_threads: int = 0,
     perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
     perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
+    perception_filter: str | os.PathLike[str] | None = None,
     vector_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> PerceivedVectorEnv:
@@ -378,7 +453,8 @@ def make_perceived_vec(
     venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
                         vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
     try:
-        return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend, perception_mirror_average)
+        return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend, perception_mirror_average,
+                                  perception_filter)
     except Exception:
         venv.close()  # its workers, made here, must not outlive a refusal
         raise

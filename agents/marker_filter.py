@@ -1,0 +1,205 @@
+"""Train and measure the marker filter (`perception.temporal`) on the CNN's readings of
+environment rollouts.
+
+    softfinger train-filter --out runs/filter                  # for the environments' default CNN
+    softfinger eval-perception --rollouts --filter runs/filter --out runs/eval-filter
+
+The episodes are those of `eval-perception --rollouts` (random steps, random walks,
+feedforward reaches: `agents.perception_eval.iter_episodes`), nominal and randomised,
+every step from the reset frame on, each read by the CNN as the environments read it
+(`mirror_average` as the model's metadata says unless told). Training seeds start at
+70,000 (randomised) and 80,000 (nominal), far from eval-perception's 10,000.
+
+Each episode's readings are written to `<out>/episodes/` as it is collected (one .npz
+each, atomically), so an interrupted run resumes where it stopped; the filter is
+`<out>/filter.pt` and `filter.json`; a finished run started again says so and does
+nothing.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from perception.files import atomic_write_bytes, atomic_write_json, remove_stale_temporaries
+from perception.inference import BendingPerception, mirror_average_default, resolve_weights
+from perception.temporal import Episode, MarkerFilter, file_sha256, fit_filter
+
+from .perception_eval import EVAL_SEED, ROLLOUT_POLICIES, forward_batches, iter_episodes
+
+SEED_RANDOMISED = 70_000
+SEED_NOMINAL = 80_000
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """What `train_filter` collects and how it fits (the shipped filter's: these defaults)."""
+
+    weights: str = "loop-AP120k-bent"  # the CNN the filter corrects (a shipped name, model.pt or run folder)
+    mirror_average: bool | None = None  # None: as the model's metadata says (as the environments read it)
+    episodes_randomised: int = 120  # per rollout policy
+    episodes_nominal: int = 40  # per rollout policy
+    hidden: int = 128
+    epochs: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("episodes_randomised", "episodes_nominal", "hidden", "epochs"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name.startswith("episodes") else 1)):
+                raise ValueError(f"{name} must be an integer >= {0 if name.startswith('episodes') else 1}, got {v!r}")
+        if self.episodes_randomised + self.episodes_nominal == 0:
+            raise ValueError("a filter needs episodes: episodes_randomised and episodes_nominal are both 0")
+
+
+def read_episode(model: BendingPerception, episode: dict[str, Any], mirror_average: bool) -> Episode:
+    """One rollout episode (`iter_episodes`) read by the CNN, as the filter learns from it."""
+    _, markers, _, _ = forward_batches(model, episode["images"], episode["pressure_kpa"] if model.reads_pressure else None,
+                                       mirror_average=mirror_average)
+    return Episode(markers.astype(np.float64), episode["pressure_kpa"], episode["markers_mm"])
+
+
+def _save_episode(path: Path, ep: Episode, policy: str, seed: int) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, cnn_markers_mm=ep.cnn_markers_mm, pressure_kpa=ep.pressure_kpa, true_markers_mm=ep.true_markers_mm,
+             policy=np.array(policy), seed=np.array(seed))
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_episode(path: Path) -> Episode:
+    with np.load(path) as z:
+        return Episode(z["cnn_markers_mm"], z["pressure_kpa"], z["true_markers_mm"])
+
+
+def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: bool = False) -> list[Episode]:
+    """The training episodes of `cfg`, read by its CNN: from `<out>/episodes/` where
+    already collected (under the same CNN: the folder's `base.json` names it), collected
+    and written there otherwise."""
+    folder = Path(out) / "episodes"
+    folder.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(folder)
+    weights = resolve_weights(cfg.weights)
+    model = BendingPerception.load(weights)
+    mirror = mirror_average_default(model.metadata) if cfg.mirror_average is None else bool(cfg.mirror_average)
+    base = {"base_model": str(cfg.weights), "base_model_sha256": file_sha256(weights), "mirror_average": mirror}
+    base_path = folder / "base.json"
+    if base_path.exists():
+        import json
+
+        if json.loads(base_path.read_text()) != base:
+            raise ValueError(f"{folder} holds episodes read by another CNN or read mode ({base_path.read_text().strip()}), "
+                             f"not {base}: give a new --out")
+    else:
+        atomic_write_json(base_path, base)
+    plan = [(True, SEED_RANDOMISED, cfg.episodes_randomised), (False, SEED_NOMINAL, cfg.episodes_nominal)]
+    total = sum(n for _, _, n in plan) * len(ROLLOUT_POLICIES)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="episode", desc="filter episodes")
+    episodes: list[Episode] = []
+    for randomize, seed, n in plan:
+        if n == 0:
+            continue
+        tag = "randomised" if randomize else "nominal"
+        for p_i, policy in enumerate(ROLLOUT_POLICIES):
+            todo = [ep for ep in range(n) if not (folder / f"{tag}-{policy}-{ep:04d}.npz").exists()]
+            if todo:
+                # Episode ep of the p_i-th policy has seed + 1000 * p_i + ep, as in iter_episodes
+                # over all policies: collect from the first missing one on, in order.
+                start = todo[0]
+                for ep, e in enumerate(iter_episodes(n - start, seed + 1000 * p_i + start, randomize, policies=(policy,)),
+                                       start=start):
+                    path = folder / f"{tag}-{policy}-{ep:04d}.npz"
+                    if not path.exists():
+                        _save_episode(path, read_episode(model, e, mirror), policy, int(e["seed"]))
+                    if bar is not None:
+                        bar.update(1)
+            elif bar is not None:
+                bar.update(n)
+            episodes += [_load_episode(folder / f"{tag}-{policy}-{ep:04d}.npz") for ep in range(n)]
+    if bar is not None:
+        bar.close()
+    return episodes
+
+
+def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, progress: bool = False) -> Path:
+    """Collect (or resume collecting) `cfg`'s episodes and fit the filter: `<out>/filter.pt`
+    and `filter.json`. A folder that already holds a filter trained with `cfg` is left as
+    it is (its path is returned); one trained with another configuration is refused."""
+    cfg = cfg or FilterConfig()
+    out = Path(out)
+    path = out / "filter.pt"
+    if path.exists():
+        done = MarkerFilter.load(path)
+        if done.metadata.get("config") != asdict(cfg):
+            raise ValueError(f"{out} holds a filter trained with {done.metadata.get('config')}, not {asdict(cfg)}: "
+                             "give a new --out")
+        return path
+    episodes = collect_episodes(out, cfg, progress)
+    import json
+
+    base = json.loads((out / "episodes" / "base.json").read_text())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs, unit="epoch", desc="fit")
+    filt = fit_filter(episodes, {**base, "config": asdict(cfg)}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
+                      progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2e}"))))
+    if bar is not None:
+        bar.close()
+    return filt.save(path)
+
+
+def filtered_markers(filt: MarkerFilter, episodes: list[Episode]) -> list[np.ndarray]:
+    """Each episode's markers (T, 3, 3) mm after the filter, run from its reset frame on."""
+    out = []
+    for ep in episodes:
+        stream = filt.stream(1)
+        out.append(np.stack([stream(m[None], p[None])[0] for m, p in zip(ep.cnn_markers_mm, ep.pressure_kpa)]))
+    return out
+
+
+def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_SEED, randomize: bool = False,
+                    lighting: str = "common", frame_stride: int = 2, progress: bool = False) -> dict[str, Any]:
+    """eval-perception's rollout figures (`evaluate_rollouts`: overall, per policy, per
+    light, the heat map) of the filter's CNN alone and with the filter, on the same
+    frames as `eval-perception --rollouts` (every `frame_stride`-th step of the same
+    episodes). The filter runs on every step from the reset frame, as in the environments."""
+    from .perception_eval import RolloutFrames, rollout_report
+
+    model = BendingPerception.load(filt.metadata["base_model"])
+    filt.check_base(resolve_weights(filt.metadata["base_model"]), filt.mirror_average, "evaluate_filter")
+    eps = iter_episodes(n_episodes, seed, randomize, lighting)
+    if progress:
+        from tqdm import tqdm
+
+        eps = tqdm(eps, total=n_episodes * len(ROLLOUT_POLICIES), unit="episode", desc="rollouts")
+    raw, filtered, frames = [], [], []
+    for e in eps:
+        ep = read_episode(model, e, filt.mirror_average)
+        sel = slice(1, None, frame_stride)  # step t is row t + 1, as rollout_frames takes them
+        raw.append(ep.cnn_markers_mm[sel])
+        filtered.append(filtered_markers(filt, [ep])[0][sel])
+        frames.append(RolloutFrames(np.empty((len(raw[-1]), 0)), e["markers_mm"][sel], e["net_command"][sel],
+                                    np.array([e["policy"]] * len(raw[-1])), e["lighting"][sel]))
+    cat = RolloutFrames(np.concatenate([f.images for f in frames]), np.concatenate([f.markers_mm for f in frames]),
+                        np.concatenate([f.net_command for f in frames]), np.concatenate([f.policy for f in frames]),
+                        np.concatenate([f.lighting for f in frames]))
+    return {
+        "cnn": rollout_report(np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1), cat),
+        "filtered": rollout_report(np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1), cat),
+        "rollouts": {"episodes_per_policy": n_episodes, "seed": seed, "randomize": randomize, "frames": len(cat.markers_mm),
+                     "mirror_average": filt.mirror_average, "base_model": filt.metadata["base_model"]},
+    }
+
+
+__all__ = ["FilterConfig", "SEED_NOMINAL", "SEED_RANDOMISED", "collect_episodes", "evaluate_filter", "filtered_markers",
+           "read_episode", "train_filter"]

@@ -175,11 +175,16 @@ def _eval(args: argparse.Namespace) -> int:
             res = evaluate_filter(filt, args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting,
                                   progress=True)
             read = "mirror-averaged" if filt.mirror_average else "read once"
-            key = f"{filt.metadata['base_model']}, {read}, filtered by {Path(str(f)).name}"
-            out[key] = {"method": "A", **res["filtered"], "cnn_alone": res["cnn"]["overall"],
+            # A filter.pt is named by its folder; a name met twice gets its position added.
+            label = Path(str(f)).parent.name if Path(str(f)).name == "filter.pt" else Path(str(f)).name
+            key = f"{filt.metadata['base_model']}, {read}, filtered by {label}"
+            if key in out:
+                label = f"{label}-{args.filter.index(f) + 1}"
+                key = f"{filt.metadata['base_model']}, {read}, filtered by {label}"
+            out[key] = {"method": res["method"], **res["filtered"], "cnn_alone": res["cnn"]["overall"],
                         "rollouts": {**res["rollouts"], "lighting": args.lighting, "filter": str(f)}}
             if args.out:
-                png = Path(args.out) / f"heatmap_filter_{Path(str(f)).name}_{'randomised' if args.randomize else 'nominal'}.png"
+                png = Path(args.out) / f"heatmap_filter_{label}_{'randomised' if args.randomize else 'nominal'}.png"
                 plot_heatmap(out[key], png)
                 out[key]["heatmap_png"] = str(png)
     else:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from perception.files import atomic_write_bytes, atomic_write_json, remove_stale_temporaries
-from perception.inference import BendingPerception, mirror_average_default, resolve_weights
+from perception.inference import SHIPPED, BendingPerception, mirror_average_default, resolve_weights
 from perception.temporal import Episode, MarkerFilter, file_sha256, fit_filter
 
 from .perception_eval import EVAL_SEED, ROLLOUT_POLICIES, forward_batches, iter_episodes
@@ -53,6 +53,9 @@ class FilterConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name.startswith("episodes") else 1)):
                 raise ValueError(f"{name} must be an integer >= {0 if name.startswith('episodes') else 1}, got {v!r}")
+        if max(self.episodes_randomised, self.episodes_nominal) > 1000:
+            raise ValueError(f"at most 1000 episodes per policy (episode seeds are seed + 1000 * policy + episode), got "
+                             f"{self.episodes_randomised} randomised and {self.episodes_nominal} nominal")
         if self.episodes_randomised + self.episodes_nominal == 0:
             raise ValueError("a filter needs episodes: episodes_randomised and episodes_nominal are both 0")
 
@@ -86,7 +89,9 @@ def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: b
     weights = resolve_weights(cfg.weights)
     model = BendingPerception.load(weights)
     mirror = mirror_average_default(model.metadata) if cfg.mirror_average is None else bool(cfg.mirror_average)
-    base = {"base_model": str(cfg.weights), "base_model_sha256": file_sha256(weights), "mirror_average": mirror}
+    # A shipped name as it is; a path made absolute, so that the filter's metadata finds it from anywhere.
+    name = str(cfg.weights) if str(cfg.weights) in SHIPPED else str(Path(weights).resolve())
+    base = {"base_model": name, "base_model_sha256": file_sha256(weights), "mirror_average": mirror}
     base_path = folder / "base.json"
     if base_path.exists():
         import json
@@ -194,6 +199,7 @@ def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_S
                         np.concatenate([f.net_command for f in frames]), np.concatenate([f.policy for f in frames]),
                         np.concatenate([f.lighting for f in frames]))
     return {
+        "method": model.method,
         "cnn": rollout_report(np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1), cat),
         "filtered": rollout_report(np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1), cat),
         "rollouts": {"episodes_per_policy": n_episodes, "seed": seed, "randomize": randomize, "frames": len(cat.markers_mm),

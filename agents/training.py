@@ -229,6 +229,7 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
                                       perception_threads=1,
                                       perception_backend=kwargs.get("perception_backend", DEFAULT_PERCEPTION_BACKEND),
                                       perception_mirror_average=kwargs.get("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE),
+                                      perception_filter=kwargs.get("perception_filter"),
                                       env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
         return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,

@@ -209,8 +209,9 @@ class MarkerFilter:
             raise FilterError(f"refusing to save {path}: {bad} hold NaN or infinite values (training diverged)")
         buf = io.BytesIO()
         torch.save({k: v.detach().cpu().contiguous() for k, v in state.items()}, buf)
-        atomic_write_bytes(path, buf.getvalue())
+        # The metadata first: a .pt is only ever there with its .json (train-filter keys on the .pt).
         atomic_write_text(path.with_suffix(".json"), json.dumps(self.metadata, indent=2))
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
     @classmethod
@@ -249,12 +250,13 @@ class Episode:
     true_markers_mm: np.ndarray  # (T, 3, 3)
 
 
-def sequence_features(seq: Episode) -> np.ndarray:
-    """The features (T, N_FEATURES) the filter sees along one episode: the same
-    `FilterStream.features` that runs in the environments."""
+def sequence_features(seq: Episode) -> tuple[np.ndarray, np.ndarray]:
+    """The features (T, N_FEATURES) the filter sees along one episode, and which steps
+    take part (T,) (finite inputs): the same `FilterStream.features` that runs in the
+    environments."""
     stream = FilterStream([], np.zeros(N_FEATURES), np.ones(N_FEATURES), 1)
-    rows = [stream.features(m[None], p[None])[0][0] for m, p in zip(seq.cnn_markers_mm, seq.pressure_kpa)]
-    return np.stack(rows)
+    rows = [stream.features(m[None], p[None]) for m, p in zip(seq.cnn_markers_mm, seq.pressure_kpa)]
+    return np.stack([f[0] for f, _ in rows]), np.array([bool(ok[0]) for _, ok in rows])
 
 
 def fit_filter(sequences: Sequence[Episode], metadata: dict[str, Any], hidden: int = 128, epochs: int = 300,
@@ -269,9 +271,10 @@ def fit_filter(sequences: Sequence[Episode], metadata: dict[str, Any], hidden: i
     missing = [k for k in ("base_model", "base_model_sha256", "mirror_average") if k not in metadata]
     if missing:
         raise ValueError(f"fit_filter's metadata must name the CNN it corrects: missing {missing}")
-    x = np.concatenate([sequence_features(s) for s in sequences])
+    feats = [sequence_features(s) for s in sequences]
+    x, taking = np.concatenate([f for f, _ in feats]), np.concatenate([ok for _, ok in feats])
     y = np.concatenate([((s.true_markers_mm - s.cnn_markers_mm) / MARKER_SCALE_MM).reshape(-1, 9) for s in sequences])
-    keep = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
+    keep = taking & np.isfinite(y).all(axis=1)
     x, y = x[keep], y[keep]
     gen = torch.Generator().manual_seed(int(seed))
     torch.manual_seed(int(seed))

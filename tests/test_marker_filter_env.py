@@ -69,48 +69,87 @@ def test_one_env_filters_the_cnns_markers_over_its_episode_and_restarts_at_reset
     assert min(moved) > 0.05 and max(moved) - min(moved) > 0.05
 
 
+def _single(path, seed, max_steps, actions_by_episode):
+    """A single env's markers_pred_mm (and observations' markers), episode after episode:
+    reset (seeded the first time), then that episode's actions."""
+    env = gym.make("SoftFingerReach-v0", perception_filter=path, max_episode_steps=max_steps)
+    out = []
+    for k, acts in enumerate(actions_by_episode):
+        obs, info = env.reset(seed=seed if k == 0 else None)
+        ep = [(info["markers_pred_mm"], obs["markers"])]
+        for a in acts:
+            obs, _, te, tr, info = env.step(a)
+            ep.append((info["markers_pred_mm"], obs["markers"]))
+        out.append(ep)
+    env.close()
+    return out
+
+
+# Two sub-envs whose episodes end on different steps (5 and 7), so that a reset of one
+# env's history that touched the other, or a missed one, shows in the other's markers.
+LENGTHS = (5, 7)
+
+
 def test_gymnasium_vector_env_keeps_each_envs_history_across_autoreset(filter_path):
-    venv = make_perceived_vec("SoftFingerReach-v0", num_envs=2, vectorization_mode="sync", perception_filter=filter_path,
-                              max_episode_steps=5)
+    from gymnasium.vector import SyncVectorEnv
+
+    from softfinger_env.envs.perceived import PerceivedVectorEnv
+
+    subs = SyncVectorEnv([lambda n=n: gym.make("SoftFingerReach-v0", obs_mode="image", max_episode_steps=n)
+                          for n in LENGTHS])
+    venv = PerceivedVectorEnv(subs, perception_filter=filter_path)
+    acts = np.concatenate([ACTIONS, ACTIONS[::-1]])[:11]
     obs, info = venv.reset(seed=[4, 9])
-    rows = [info["markers_pred_mm"][0]]
-    for a in ACTIONS[:10]:
+    rows = [[(info["markers_pred_mm"][i], obs["markers"][i])] for i in range(2)]
+    for a in acts:
         obs, _, te, tr, info = venv.step(np.stack([a, -a]))
-        rows.append(info["markers_pred_mm"][0])
-        np.testing.assert_allclose(obs["markers"][0], np.clip(rows[-1].ravel() / 100.0, -1.2, 1.2), atol=1e-6)
+        for i in range(2):
+            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i]))
+    with pytest.raises(ValueError, match="reset_mask"):
+        venv.reset(options={"reset_mask": np.array([True, False])})
     venv.close()
-    # NEXT_STEP autoreset: steps 1-5, then step 6 is the next episode's reset frame
-    single = _episodes(filter_path, seed=4, n_steps=9, max_steps=5)
-    want = [i["markers_pred_mm"] for i in single[0][0]] + [i["markers_pred_mm"] for i in single[1][0]]
-    # after the reset frame the vector env consumed one action for the reset: steps shift by one
-    np.testing.assert_allclose(np.array(rows[:7]), np.array(want[:7]), atol=1e-5)
+    for i, (n, seed, sign) in enumerate(zip(LENGTHS, (4, 9), (1, -1))):
+        # NEXT_STEP autoreset: steps 1..n, then step n + 1 is the next episode's reset
+        # frame (its action unused), then that episode's steps.
+        want = _single(filter_path, seed, n, [sign * acts[:n], sign * acts[n + 1:]])
+        flat = want[0] + want[1]
+        assert len(flat) == len(rows[i]) == 12
+        for (vm, vo), (sm, so) in zip(rows[i], flat):
+            np.testing.assert_allclose(vm, sm, atol=1e-5)
+            np.testing.assert_allclose(vo, so, atol=1e-6)
 
 
 def test_sb3_vec_env_filters_terminal_observations_with_the_old_history_and_restarts(filter_path):
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from agents.vec_env import make_perceived_sb3_vec
+    from agents.vec_env import VecPerceived
 
-    venv = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=2, seed=4, vec_env_cls=DummyVecEnv,
-                                  perception_filter=filter_path, env_kwargs={"max_episode_steps": 5})
+    subs = DummyVecEnv([lambda n=n: gym.make("SoftFingerReach-v0", obs_mode="image", max_episode_steps=n) for n in LENGTHS])
+    subs.seed(4)  # env i: seed 4 + i at the first reset
+    venv = VecPerceived(subs, perception_filter=filter_path)
+    acts = np.concatenate([ACTIONS, ACTIONS[::-1]])[:10]
     first = venv.reset()
-    infos_all = []
-    for a in ACTIONS[:7]:
+    steps = []
+    for a in acts:
         obs, _, dones, infos = venv.step(np.stack([a, -a]))
-        infos_all.append((obs, dones, infos))
+        steps.append((obs, dones, infos))
     venv.close()
-    # make_vec_env seeds env i with seed + i; SB3 resets an ended env inside the step
-    single = _episodes(filter_path, seed=4, n_steps=7, max_steps=5)
-    (ep1, ep1_obs), (ep2, ep2_obs) = single
-    np.testing.assert_allclose(first["markers"][0], ep1_obs[0]["markers"], atol=1e-5)
-    for t in range(4):
-        np.testing.assert_allclose(infos_all[t][2][0]["markers_pred_mm"], ep1[t + 1]["markers_pred_mm"], atol=1e-5)
-    obs5, dones5, infos5 = infos_all[4]
-    assert dones5[0]
-    np.testing.assert_allclose(infos5[0]["markers_pred_mm"], ep1[5]["markers_pred_mm"], atol=1e-5)
-    np.testing.assert_allclose(infos5[0]["terminal_observation"]["markers"], ep1_obs[5]["markers"], atol=1e-5)
-    np.testing.assert_allclose(obs5["markers"][0], ep2_obs[0]["markers"], atol=1e-5)  # the new episode, fresh history
-    np.testing.assert_allclose(infos_all[5][2][0]["markers_pred_mm"], ep2[1]["markers_pred_mm"], atol=1e-5)
+    for i, (n, sign) in enumerate(zip(LENGTHS, (1, -1))):
+        # SB3 resets an ended env inside the step: its action was the episode's last.
+        (ep1, ep2) = _single(filter_path, 4 + i, n, [sign * acts[:n], sign * acts[n:]])
+        np.testing.assert_allclose(first["markers"][i], ep1[0][1], atol=1e-6)
+        for t, (obs, dones, infos) in enumerate(steps):
+            if t + 1 < n:
+                assert not dones[i]
+                np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep1[t + 1][0], atol=1e-5)
+                np.testing.assert_allclose(obs["markers"][i], ep1[t + 1][1], atol=1e-6)
+            elif t + 1 == n:
+                assert dones[i]
+                np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep1[n][0], atol=1e-5)
+                np.testing.assert_allclose(infos[i]["terminal_observation"]["markers"], ep1[n][1], atol=1e-6)
+                np.testing.assert_allclose(obs["markers"][i], ep2[0][1], atol=1e-6)  # fresh history
+            else:
+                np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep2[t + 1 - n][0], atol=1e-5)
 
 
 def test_a_filter_for_another_cnn_or_read_mode_is_refused(filter_path):
@@ -160,3 +199,42 @@ def test_the_shipped_filter_is_for_the_default_cnn_and_lowers_its_error_on_held_
     # their tip p95 is no lower (2.28 -> 2.36 mm), so only the mean is held here. On 30
     # episodes a condition (README) the tip p95 falls too.
     assert filtered["mean_mm"] < 0.9 * cnn["mean_mm"], (cnn, filtered)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_train_agents_envs_keep_the_filter_of_their_env_kwargs(filter_path, n_envs):
+    # One env goes through gym.make, several through VecPerceived: neither may drop it.
+    from agents.training import make_train_env, resolve_config
+
+    cfg = resolve_config("sac", obs_mode="perception", n_envs=n_envs, n_timesteps=10,
+                         env_kwargs={"perception_filter": str(filter_path)})
+    env = make_train_env(cfg)
+    try:
+        obs = env.reset()
+        infos = env.step(np.zeros((n_envs, 4), np.float32))[3]
+        assert all("markers_cnn_mm" in i for i in infos)  # present only with a filter
+        assert obs["markers"].shape == (n_envs, 9)
+    finally:
+        env.close()
+
+
+def test_perceive_batch_steps_each_history_unless_told_to_reset(filter_path):
+    from softfinger_env.envs.perceived import Perceiver
+
+    env = gym.make("SoftFingerReach-v0", obs_mode="image")
+    env.reset(seed=1)
+    frames = [env.step(a)[0] for a in ACTIONS[:3]]
+    p = Perceiver(BASE, marker_filter=filter_path)
+    p.set_max_kpa(env.unwrapped.max_kpa, "test")
+    env.close()
+
+    def batch(o):
+        return {k: np.asarray(v)[None] for k, v in o.items()}
+
+    outs = [p.perceive_batch(batch(o))[1][0] for o in frames]
+    stream = MarkerFilter.load(filter_path).stream(1)
+    want = [stream(r[0], r[4])[0] for r in (p.read_batch(batch(o)) for o in frames)]
+    np.testing.assert_allclose(np.array(outs), np.array(want), atol=1e-9)
+    np.testing.assert_allclose(p.perceive_batch(batch(frames[0]), reset=np.array([True]))[1][0], outs[0], atol=1e-9)
+    with pytest.raises(ValueError, match="one history per env: it has 1, this batch has 2"):
+        p.perceive_batch({k: np.concatenate([v, v]) for k, v in batch(frames[0]).items()})

@@ -114,7 +114,12 @@ def test_sequence_features_are_the_streams():
     m, p = _walk(5)
     ep = Episode(m[:, 0], p[:, 0], m[:, 0])
     stream = _filter(None).stream(1)
-    np.testing.assert_allclose(sequence_features(ep), np.stack([stream.features(m[t], p[t])[0][0] for t in range(5)]))
+    feats, ok = sequence_features(ep)
+    np.testing.assert_allclose(feats, np.stack([stream.features(m[t], p[t])[0][0] for t in range(5)]))
+    assert ok.all()
+    p2 = p.copy()
+    p2[2, 0, 1] = np.nan  # a step with a non-finite pressure takes no part
+    assert sequence_features(Episode(m[:, 0], p2[:, 0], m[:, 0]))[1].tolist() == [True, True, False, True, True]
 
 
 def test_save_load_round_trip_and_refusals(tmp_path):

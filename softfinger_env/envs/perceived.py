@@ -219,8 +219,11 @@ class Perceiver:
             return markers_mm, plausible_
         from perception.inference import plausible
 
-        if self._stream is None or self._stream.n != len(markers_mm):
+        if self._stream is None:
             self._stream = self.marker_filter.stream(len(markers_mm))
+        elif self._stream.n != len(markers_mm):
+            raise ValueError(f"the marker filter keeps one history per env: it has {self._stream.n}, this batch has "
+                             f"{len(markers_mm)} (the same envs, in the same order, every step)")
         out = self._stream(markers_mm, pressure_kpa, active)
         return out, plausible_ & plausible(out, probs)
 
@@ -276,7 +279,8 @@ class Perceiver:
         episode starts with this frame, None: none does) and the markers are filtered."""
         markers, probs, unc, ok, pressure = self.read_batch(obs)
         if self.marker_filter is not None:
-            self.reset_filter(reset)
+            if reset is not None:
+                self.reset_filter(reset)
             markers, ok = self.filter_step(markers, pressure, probs, ok)
         return self.perceived(obs, markers, probs, unc), markers, probs, unc, ok
 
@@ -410,6 +414,9 @@ class PerceivedVectorEnv(VectorWrapper):
             raise RuntimeError(f"{self._dead_workers()} of the vector env died; close it and make a new one") from exc
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if self.perceiver.marker_filter is not None and options and "reset_mask" in options:
+            raise ValueError("PerceivedVectorEnv with a perception_filter resets its sub-envs together: a partial reset "
+                             "(options['reset_mask']) would need each env's last filtered reading kept; reset them all")
         obs, info = self._call(self.env.reset, seed=seed, options=options)
         self._ended[:] = False
         return self._perceive(obs, info, np.ones(self.num_envs, dtype=bool))

@@ -91,7 +91,13 @@ def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: b
     mirror = mirror_average_default(model.metadata) if cfg.mirror_average is None else bool(cfg.mirror_average)
     # A shipped name as it is; a path made absolute, so that the filter's metadata finds it from anywhere.
     name = str(cfg.weights) if str(cfg.weights) in SHIPPED else str(Path(weights).resolve())
-    base = {"base_model": name, "base_model_sha256": file_sha256(weights), "mirror_average": mirror}
+    import gymnasium as gym
+
+    probe = gym.make("SoftFingerReach-v0", obs_mode="state")  # the rate iter_episodes' envs step at (their default)
+    control_dt_s = float(probe.unwrapped.control_dt_s)
+    probe.close()
+    base = {"base_model": name, "base_model_sha256": file_sha256(weights), "mirror_average": mirror,
+            "control_dt_s": control_dt_s}
     base_path = folder / "base.json"
     if base_path.exists():
         import json

@@ -35,6 +35,7 @@ class VecPerceived(VecEnvWrapper):
                                    perception_filter)
         super().__init__(venv, observation_space=self.perceiver.perceived_space(venv.observation_space, "VecPerceived"))
         self.perceiver.set_sub_env_max_kpa(venv.get_attr("max_kpa"), "VecPerceived")
+        self.perceiver.check_sub_env_rates(venv.get_attr("control_dt_s"), "VecPerceived")
 
     def _unc(self, unc: np.ndarray, i: int) -> np.ndarray | None:
         return unc[i] if self.perceiver.has_uncertainty else None

@@ -194,6 +194,15 @@ class MarkerFilter:
                 "train a filter for that model (softfinger train-filter) or use its own"
             )
 
+    def check_rate(self, control_dt_s: float, who: str) -> None:
+        """Refuse an env stepped at another control period than the filter's episodes
+        (its features are changes over one and two steps; metadata `control_dt_s`, s)."""
+        want = self.metadata.get("control_dt_s")
+        if want is not None and abs(float(control_dt_s) - float(want)) > 1e-9:
+            raise FilterError(f"{who}: this marker filter was trained on episodes stepped every {float(want) * 1e3:g} ms "
+                              f"(control_hz {1.0 / float(want):.4g}); this env steps every {float(control_dt_s) * 1e3:g} ms: "
+                              "its step-to-step changes would mean something else; train a filter at this rate")
+
     def stream(self, n: int = 1) -> FilterStream:
         """A fresh history for `n` envs."""
         linears = [m for m in self.net.mlp if isinstance(m, nn.Linear)]

@@ -160,6 +160,13 @@ def test_a_filter_for_another_cnn_or_read_mode_is_refused(filter_path):
                            perception_mirror_average=False)
     with pytest.raises(FilterError, match="no marker filter at"):
         gym.make("SoftFingerReach-v0", perception_filter="no-such-filter")
+    # its features are changes over one and two control steps: another rate is refused
+    with pytest.raises(FilterError, match=r"stepped every 33 ms .* this env steps every 67 ms"):
+        gym.make("SoftFingerReach-v0", perception_filter="filter-AP120k-bent", control_hz=15.0)
+    with pytest.raises(FilterError, match="PerceivedVectorEnv: .*every 67 ms"):
+        make_perceived_vec("SoftFingerReach-v0", 1, vectorization_mode="sync", perception_filter="filter-AP120k-bent",
+                           control_hz=15.0)
+    gym.make("SoftFingerReach-v0", perception_filter="filter-AP120k-bent").close()  # its own rate
 
 
 @pytest.mark.slow

@@ -364,6 +364,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
                 f"(within 5 %); the nearest rate is {1.0 / self.control_dt_s:.4g} Hz, the highest "
                 f"{1.0 / self.sim.timestep_s:.4g} Hz"
             )
+        if self._perceiver is not None and self._perceiver.marker_filter is not None:
+            self._perceiver.marker_filter.check_rate(self.control_dt_s, type(self).__name__)
         max_w, max_h = int(self.sim.model.vis.global_.offwidth), int(self.sim.model.vis.global_.offheight)
         if not (len(self.render_size) == 2 and 1 <= self.render_size[0] <= max_w and 1 <= self.render_size[1] <= max_h):
             raise ValueError(f"render_size must be (width, height) within the off-screen buffer {max_w}x{max_h}, got {render_size!r}")

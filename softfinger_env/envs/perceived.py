@@ -191,6 +191,13 @@ class Perceiver:
         self.model.check_max_kpa(max_kpa, who, repr(self.name))
         self.max_kpa = float(max_kpa)
 
+    def check_sub_env_rates(self, control_dt_s: Any, who: str) -> None:
+        """With a marker filter, refuse sub-envs stepped at another control period than its
+        episodes (`get_attr("control_dt_s")`); nothing otherwise."""
+        if self.marker_filter is not None:
+            for dt in control_dt_s:
+                self.marker_filter.check_rate(float(dt), who)
+
     def set_sub_env_max_kpa(self, values: Any, who: str) -> None:
         """`set_max_kpa` from a vector env's sub-envs (`get_attr("max_kpa")`), for a model
         that reads pressures or a marker filter (they must then agree: `sub_env_max_kpa`);
@@ -378,6 +385,7 @@ class PerceivedVectorEnv(VectorWrapper):
         # frame is a new episode's first, where the marker filter's history starts afresh.
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
+        self.perceiver.check_sub_env_rates(env.get_attr("control_dt_s"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
     def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any], reset: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

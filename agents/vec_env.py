@@ -51,36 +51,31 @@ class VecPerceived(VecEnvWrapper):
         # After an episode ends, obs is the next episode's first; the info belongs to the
         # last step, whose frame is terminal_observation["image"]: perceive those together.
         ended = [i for i in range(len(infos)) if dones[i] and "terminal_observation" in infos[i]]
-        last: tuple[Any, ...] | None = None
         if ended:
             frames = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
-            last = (frames, *p.read_batch(frames))
-        cnn = markers.copy()
+            l_markers, l_probs, l_unc, l_ok, l_pressure = p.read_batch(frames)
+        cnn = l_cnn = None
         if p.marker_filter is not None:
+            cnn, l_cnn = markers, (l_markers if ended else None)
             # This step of every env's history: the last frame of an ended episode, the
             # next frame of the others; then the ended ones start afresh on their new first frame.
             step_m, step_p, step_probs, step_ok = markers.copy(), pressure.copy(), probs.copy(), ok.copy()
-            if last is not None:
-                _, l_markers, l_probs, _, l_ok, l_pressure = last
+            if ended:
                 step_m[ended], step_p[ended], step_probs[ended], step_ok[ended] = l_markers, l_pressure, l_probs, l_ok
             step_m, step_ok = p.filter_step(step_m, step_p, step_probs, step_ok)
-            if last is not None:
-                last = (last[0], step_m[ended], last[2], last[3], step_ok[ended], last[5], last[1])
-            new = np.zeros(self.num_envs, dtype=bool)
-            new[[i for i in range(self.num_envs) if dones[i]]] = True
+            if ended:
+                l_markers, l_ok = step_m[ended], step_ok[ended]
+            new = np.asarray(dones, dtype=bool)
             p.reset_filter(new)
             first_m, first_ok = p.filter_step(markers, pressure, probs, ok, active=new)
             markers = np.where(new[:, None, None], first_m, step_m)
             ok = np.where(new, first_ok, step_ok)
         obs = p.perceived(obs, markers, probs, unc)
-        filt = p.marker_filter is not None
         for i, info in enumerate(infos):
             if "markers_true_mm" in info and not dones[i]:
                 info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i), bool(ok[i]),
-                                           cnn[i] if filt else None))
-        if last is not None:
-            frames, l_markers, l_probs, l_unc, l_ok = last[:5]
-            l_cnn = last[6] if filt else None
+                                           None if cnn is None else cnn[i]))
+        if ended:
             last_obs = p.perceived(frames, l_markers, l_probs, l_unc)
             for j, i in enumerate(ended):
                 infos[i]["terminal_observation"] = {k: v[j] for k, v in last_obs.items()}

@@ -37,7 +37,8 @@ def _demo(args: argparse.Namespace) -> int:
 
     controller = {"sac": "sac-reach-perception"}.get(args.controller, args.controller)
     cfg = DemoConfig(controller=controller, weights=args.weights, segments=tuple(args.segments), seconds=args.seconds,
-                     seed=args.seed, gif_seconds=0.0 if args.no_gif else 8.0, table=args.table)
+                     seed=args.seed, gif_seconds=0.0 if args.no_gif else 8.0, table=args.table,
+                     perception_filter=args.filter)
     already = (Path(args.out) / "summary.json").is_file()
     result = run_demo(args.out, cfg, progress=not args.no_progress)
     if already:
@@ -461,6 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None,
                    help="the perception model in the loop (default: the environments' loop-AP120k-bent; for a trained policy, "
                         "the model it was trained on)")
+    p.add_argument("--filter", default=None, metavar="FILTER",
+                   help="a marker filter over time on the CNN's readings (a shipped name such as filter-AP120k-bent, a "
+                        "filter.pt or train-filter folder; default: none, or for a trained policy the one it was trained with)")
     p.add_argument("--segments", nargs="+", default=["star", "circle"],
                    help="Track trajectories, one episode each (default: star circle)")
     p.add_argument("--seconds", type=float, default=None, help="length of each segment (default: the episode's 10 s)")

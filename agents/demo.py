@@ -59,7 +59,10 @@ class DemoConfig:
     `loop-AP120k-bent`, or for a trained policy the model it was trained on). `segments`: Track trajectories in
     order, each one episode (10 s) unless `seconds` shortens them. `seed`: the first
     episode's seed (the next adds 1). `gif_seconds`: the GIF's length, taken from the start
-    of each segment in equal parts; `gif_fps` its frame rate, at half the video's size."""
+    of each segment in equal parts; `gif_fps` its frame rate, at half the video's size.
+    `perception_filter`: a marker filter over time on the CNN's readings (a shipped name
+    such as "filter-AP120k-bent", a filter.pt or train-filter folder; None: none, or for a
+    trained policy the one it was trained with)."""
 
     controller: str = "closed-loop"
     weights: str | None = None
@@ -73,6 +76,7 @@ class DemoConfig:
     # Each frame read with its mirror images (None: as the perception model's metadata
     # says, or for a trained policy as it was trained); run_demo records the bool.
     mirror_average: bool | None = None
+    perception_filter: str | None = None
 
     def __post_init__(self) -> None:
         from softfinger_env.envs.track import TRAJECTORIES
@@ -86,6 +90,8 @@ class DemoConfig:
             raise ValueError(f"seconds must be a positive number of seconds per segment (or None: 10 s), got {self.seconds!r}")
         if self.mirror_average is not None and not isinstance(self.mirror_average, bool):
             raise ValueError(f"mirror_average must be True, False or None (the model's own default), got {self.mirror_average!r}")
+        if self.perception_filter is not None and not isinstance(self.perception_filter, str):
+            raise ValueError(f"perception_filter must be a filter's name or path (str) or None, got {self.perception_filter!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if not (isinstance(self.fps, int) and 1 <= self.fps <= 120):
@@ -288,7 +294,8 @@ def _summarise(rows: list[dict[str, Any]], cfg: DemoConfig, label: str, wall_s: 
         if legs:
             entry["legs"] = [{"leg": leg, **stats([r for r in sel if r["leg"] == leg])} for leg in legs]
         segments.append(entry)
-    return {"controller": cfg.controller, "controller_label": label, "perception": cfg.weights,
+    perception = cfg.weights if cfg.perception_filter is None else f"{cfg.weights} + filter {cfg.perception_filter}"
+    return {"controller": cfg.controller, "controller_label": label, "perception": perception,
             "env_id": ENV_ID, "seeds": [cfg.seed + k for k in range(len(cfg.segments))],
             "all": stats(rows), "segments": segments, "wall_s": wall_s, "config": cfg.to_dict()}
 
@@ -380,6 +387,8 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         from .training import resolve_agent, trained_env_kwargs
 
         trained = trained_env_kwargs(resolve_agent(cfg.controller)[1]) if cfg.controller not in SCRIPTED else {}
+        if cfg.perception_filter is None and trained.get("perception_filter") is not None:
+            cfg = dataclasses.replace(cfg, perception_filter=str(trained["perception_filter"]))
         if cfg.weights is None:
             cfg = dataclasses.replace(cfg, weights=trained.get("perception_model", DEFAULT_PERCEPTION_MODEL))
         if cfg.mirror_average is None:
@@ -389,7 +398,8 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     done = out / "summary.json"
     if done.is_file():
         prev = json.loads(done.read_text())
-        if prev.get("config") != cfg.to_dict() and not _under_earlier_default(prev.get("config") or {}, cfg, asked, out):
+        prev_cfg = {"perception_filter": None, **(prev.get("config") or {})}  # demos before 0.27.0 had no filter
+        if prev_cfg != cfg.to_dict() and not _under_earlier_default(prev_cfg, cfg, asked, out):
             raise ValueError(f"{out} holds a demo of another config ({prev.get('config')}); choose another --out")
         return DemoResult(out, prev, {k: out / v for k, v in prev.get("files", {}).items()})
     started = time.perf_counter()
@@ -397,6 +407,11 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     from perception.inference import resolve_weights
 
     resolve_weights(cfg.weights)
+    if cfg.perception_filter is not None:
+        from perception.temporal import MarkerFilter
+
+        MarkerFilter.load(cfg.perception_filter).check_base(resolve_weights(cfg.weights), bool(cfg.mirror_average),
+                                                            f"--filter {cfg.perception_filter!r}")
     if cfg.controller not in SCRIPTED:  # an SB3 policy: load it and check it fits the demo first
         controller, label = make_controller(cfg.controller)
         # The policy sees the env it was trained on, less the randomisation.
@@ -412,13 +427,15 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
             raise ValueError(f"{cfg.controller} was trained on the perception model {model_of!r}, not {cfg.weights!r}; "
                              f"use --weights {model_of}")
         env_kwargs: dict[str, Any] = {**trained, "obs_mode": "perception", "perception_model": cfg.weights,
-                                      "perception_mirror_average": cfg.mirror_average}
+                                      "perception_mirror_average": cfg.mirror_average,
+                                      "perception_filter": cfg.perception_filter}
         from .evaluation import wrapper_from_spec
 
         wrap = wrapper_from_spec(meta.get("env_wrapper"))
     else:
         env_kwargs, wrap = {"obs_mode": "perception", "perception_model": cfg.weights,
-                            "perception_mirror_average": cfg.mirror_average}, None
+                            "perception_mirror_average": cfg.mirror_average,
+                            "perception_filter": cfg.perception_filter}, None
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
     if cfg.controller in SCRIPTED:
@@ -438,7 +455,8 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     for seg, n in zip(cfg.segments, steps):
         starts.append((t0, seg))
         t0 += n * dt
-    composer = Composer(f"softfinger | {label}", cfg.weights, t0, starts)
+    composer = Composer(f"softfinger | {label}", cfg.weights if cfg.perception_filter is None
+                        else f"{cfg.weights} + {Path(cfg.perception_filter).name}", t0, starts)
     hist: dict[str, Any] = {"t": [], "tip_err": [], "sensor_err": [], "tip_target": [], "tip_true": [], "tip_pred": [],
                             "dt": dt}
     rows: list[dict[str, Any]] = []

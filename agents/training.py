@@ -41,7 +41,7 @@ import yaml
 
 from perception.files import atomic_write_bytes, atomic_write_json, atomic_write_text, remove_stale_temporaries
 
-from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL,
+from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL,
                                           EARLIER_DEFAULT_PERCEPTION_MODELS, resolve_mirror_average)
 
 from .evaluation import TRAINING_EVAL_SEEDS_FROM, make_env, run_episodes, summarize, wrapper_from_spec
@@ -224,12 +224,10 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
     if kwargs.get("obs_mode", "perception") == "perception" and cfg["n_envs"] > 1:
         from .vec_env import make_perceived_sb3_vec
 
+        # The perception keywords in kwargs configure the wrapper (make_perceived_sb3_vec takes
+        # them from env_kwargs); its CNN runs on one thread unless the config says otherwise.
         return make_perceived_sb3_vec(cfg["env_id"], cfg["n_envs"], seed=seed,
-                                      perception_model=kwargs.get("perception_model", DEFAULT_PERCEPTION_MODEL),
-                                      perception_threads=1,
-                                      perception_backend=kwargs.get("perception_backend", DEFAULT_PERCEPTION_BACKEND),
-                                      perception_mirror_average=kwargs.get("perception_mirror_average", DEFAULT_PERCEPTION_MIRROR_AVERAGE),
-                                      perception_filter=kwargs.get("perception_filter"),
+                                      perception_threads=kwargs.get("perception_threads", 1),
                                       env_kwargs=kwargs, wrapper_class=wrap)
     if cfg["n_envs"] == 1:
         return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,

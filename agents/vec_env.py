@@ -85,6 +85,12 @@ class VecPerceived(VecEnvWrapper):
         return obs, rewards, dones, infos
 
 
+# make_perceived_sb3_vec's perception defaults, to tell a named argument left as it is from one given.
+_DEFAULTS = {"perception_model": DEFAULT_PERCEPTION_MODEL, "perception_threads": 0,
+             "perception_backend": DEFAULT_PERCEPTION_BACKEND,
+             "perception_mirror_average": DEFAULT_PERCEPTION_MIRROR_AVERAGE, "perception_filter": None}
+
+
 def make_perceived_sb3_vec(
     env_id: str,
     n_envs: int,
@@ -103,7 +109,22 @@ def make_perceived_sb3_vec(
     Subprocess workers start by "forkserver" (a fork of a process that has rendered would
     inherit its GL context) and import softfinger_env through the "module:id" form.
     `wrapper_class` wraps each worker's env (SB3's make_vec_env keyword; it must keep the
-    `image` entry, which is perceived here)."""
+    `image` entry, which is perceived here).
+
+    Perception keywords inside `env_kwargs` (as `gym.make` takes them) configure the
+    wrapper, as the named arguments do; one given both ways with two values is refused."""
+    given = {"perception_model": perception_model, "perception_threads": perception_threads,
+             "perception_backend": perception_backend, "perception_mirror_average": perception_mirror_average,
+             "perception_filter": perception_filter}
+    for key in PERCEPTION_KWARGS:
+        if key in (env_kwargs or {}):
+            value, default = (env_kwargs or {})[key], _DEFAULTS[key]
+            if given[key] != default and given[key] != value:
+                raise ValueError(f"make_perceived_sb3_vec got {key}={given[key]!r} and env_kwargs[{key!r}]={value!r}: "
+                                 "give it once")
+            given[key] = value
+    (perception_model, perception_threads, perception_backend, perception_mirror_average,
+     perception_filter) = (given[k] for k in given)
     env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in PERCEPTION_KWARGS}
     if env_kwargs.get("obs_mode", "image") not in ("image", "perception"):
         raise ValueError(f"make_perceived_sb3_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")

@@ -231,3 +231,41 @@ def test_a_policy_with_a_two_dimensional_action_runs_the_demo(tmp_path):
     assert len(rows) == 6 and json.loads(res.files["summary_json"].read_text())["perception"] == "loop-AP72k"
     errors = [float(r["tip_error_mm"]) for r in rows]
     assert all(np.isfinite(errors)) and max(errors) < 20.0, errors  # a circle starting near rest, held near it
+
+
+def test_the_demo_runs_the_marker_filter_it_is_given(tmp_path, table_path):
+    # The sensor column is the filtered reading: a replay in an env with that filter gives it.
+    cfg = DemoConfig(seconds=0.3, segments=("circle",), gif_seconds=0, table=table_path,
+                     perception_filter="filter-AP120k-bent")
+    result = run_demo(tmp_path / "f", cfg, progress=False)
+    rows = list(csv.DictReader(result.files["steps"].open()))
+    ctrl, _ = make_controller("closed-loop", table_path)
+    got = {}
+    for filt in ("filter-AP120k-bent", None):
+        env = gym.make("SoftFingerTrack-v0", trajectory="circle", perception_filter=filt)
+        obs, _ = env.reset(seed=cfg.seed)
+        state, start, errs = None, np.ones(1, bool), []
+        for _ in rows:
+            a, state = ctrl.predict(obs, state=state, episode_start=start, deterministic=True)
+            start = np.zeros(1, bool)
+            obs, _, _, _, info = env.step(np.asarray(a, np.float32).reshape(4))
+            errs.append(np.linalg.norm(info["markers_pred_mm"][2] - info["markers_true_mm"][2]))
+        env.close()
+        got[filt] = np.array(errs)
+    np.testing.assert_allclose([float(r["sensor_tip_error_mm"]) for r in rows], got["filter-AP120k-bent"], rtol=1e-6)
+    assert np.abs(got["filter-AP120k-bent"] - got[None]).max() > 0.01  # the filter changes the reading
+    assert result.summary["perception"] == "loop-AP120k-bent + filter filter-AP120k-bent"
+    # A demo finished before demos took a filter (no such key in its config) is still finished.
+    summary = json.loads((result.out / "summary.json").read_text())
+    no_filter = tmp_path / "old"
+    old = run_demo(no_filter, dataclasses.replace(cfg, perception_filter=None), progress=False)
+    summary = json.loads((no_filter / "summary.json").read_text())
+    del summary["config"]["perception_filter"]
+    (no_filter / "summary.json").write_text(json.dumps(summary))
+    assert run_demo(no_filter, dataclasses.replace(cfg, perception_filter=None), progress=False).summary == summary
+    assert old.summary["perception"] == "loop-AP120k-bent"
+    with pytest.raises(ValueError, match="another config"):
+        run_demo(no_filter, cfg, progress=False)
+    with pytest.raises(ValueError, match="no marker filter at no-such-filter"):
+        run_demo(tmp_path / "bad", dataclasses.replace(cfg, perception_filter="no-such-filter"), progress=False)
+    assert not (tmp_path / "bad").exists()

@@ -245,3 +245,58 @@ def test_perceive_batch_steps_each_history_unless_told_to_reset(filter_path):
     np.testing.assert_allclose(p.perceive_batch(batch(frames[0]), reset=np.array([True]))[1][0], outs[0], atol=1e-9)
     with pytest.raises(ValueError, match="one history per env: it has 1, this batch has 2"):
         p.perceive_batch({k: np.concatenate([v, v]) for k, v in batch(frames[0]).items()})
+
+
+def test_sb3_vec_takes_perception_keywords_given_in_env_kwargs(filter_path):
+    # As gym.make takes them: inside env_kwargs they configure the wrapper (they used to be
+    # dropped silently, running the default CNN unfiltered); given twice with two values, refused.
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.vec_env import make_perceived_sb3_vec
+
+    venv = make_perceived_sb3_vec("SoftFingerReach-v0", 1, seed=3, vec_env_cls=DummyVecEnv,
+                                  env_kwargs={"perception_filter": str(filter_path), "perception_threads": 1})
+    try:
+        p = venv.perceiver
+        assert p.marker_filter is not None and p.num_threads == 1
+        venv.reset()
+        assert "markers_cnn_mm" in venv.step(np.zeros((1, 4), np.float32))[3][0]
+    finally:
+        venv.close()
+    venv = make_perceived_sb3_vec("SoftFingerReach-v0", 1, vec_env_cls=DummyVecEnv, perception_model="loop-AP120k-slim",
+                                  env_kwargs={"perception_model": "loop-AP120k-slim",  # the same value twice is fine
+                                              "perception_mirror_average": False})
+    p = venv.perceiver
+    assert p.name == "loop-AP120k-slim" and p.mirror_average is False and p.marker_filter is None
+    venv.close()
+    with pytest.raises(ValueError, match=r"perception_model='loop-AP120k-slim' and env_kwargs\['perception_model'\]='loop-AP'"):
+        make_perceived_sb3_vec("SoftFingerReach-v0", 1, vec_env_cls=DummyVecEnv, perception_model="loop-AP120k-slim",
+                               env_kwargs={"perception_model": "loop-AP"})
+
+
+def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
+    # train-filter reads episodes with torch (read_episode) from info's pressures; the env
+    # reads with ONNX Runtime from the observation's. Along one randomised episode both
+    # paths, then the filter over them, must give the same markers.
+    from agents.marker_filter import filtered_markers, read_episode
+    from perception.inference import BendingPerception
+
+    actions = np.random.default_rng(4).uniform(-1, 1, (40, 4)).astype(np.float32)
+    img = gym.make("SoftFingerReach-v0", obs_mode="image", randomize=True)
+    env = gym.make("SoftFingerReach-v0", perception_filter="filter-AP120k-bent", randomize=True)
+    (o, i), (_, j) = img.reset(seed=21), env.reset(seed=21)
+    rows, env_rows = [(o, i)], [j]
+    for a in actions:
+        rows.append(img.step(a)[::4])
+        env_rows.append(env.step(a)[4])
+    img.close()
+    env.close()
+    episode = {"images": np.stack([o["image"] for o, _ in rows]),
+               "pressure_kpa": np.array([i["pressure_kpa"] for _, i in rows], dtype=np.float64),
+               "markers_mm": np.array([i["markers_true_mm"] for _, i in rows])}
+    ep = read_episode(BendingPerception.load(BASE), episode, mirror_average=True)
+    np.testing.assert_allclose(ep.cnn_markers_mm, [j["markers_cnn_mm"] for j in env_rows], atol=1e-3)  # measured 1.5e-5
+    offline = filtered_markers(MarkerFilter.load("filter-AP120k-bent"), [ep])[0]
+    online = np.array([j["markers_pred_mm"] for j in env_rows])
+    np.testing.assert_allclose(online, offline, atol=1e-3)
+    assert np.abs(online - ep.cnn_markers_mm).max() > 0.1  # the filter did correct them

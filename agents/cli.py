@@ -148,8 +148,16 @@ def _eval(args: argparse.Namespace) -> int:
     if args.filter and not args.rollouts:
         raise ValueError("--filter applies to --rollouts (a filter over time needs whole episodes)")
     if args.rollouts:
-        # The distribution controllers make: env rollouts, nominal or randomised.
-        frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True)
+        # The distribution controllers make: env rollouts, nominal or randomised. Each filter
+        # over time reads the same episodes whole, every step from the reset frame on, as it
+        # runs in the environments, in the same pass; its figures are on the same frames.
+        from agents.marker_filter import EpisodeReader, filter_report
+        from perception.temporal import MarkerFilter
+
+        filters = [(f, MarkerFilter.load(f)) for f in args.filter or []]
+        readers = [EpisodeReader(filt) for _, filt in filters]  # refuses a filter and CNN that do not belong together
+        frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True,
+                                on_episode=(lambda e: [r(e) for r in readers]) if readers else None)
         # With --mirror-average each model is measured twice on the same frames: as it is
         # and reading each frame with its mirror images ("<model>, mirror-averaged").
         for w, mirror in [(w, m) for w in args.weights for m in ((False, True) if args.mirror_average else (False,))]:
@@ -166,15 +174,8 @@ def _eval(args: argparse.Namespace) -> int:
                        f"{'randomised' if args.randomize else 'nominal'}.png")
                 plot_heatmap(out[key], png)
                 out[key]["heatmap_png"] = str(png)
-        for f in args.filter or []:
-            # The same episodes again, every step from the reset frame on, as the filter runs
-            # in the environments; its figures are on the same frames as the models' above.
-            from agents.marker_filter import evaluate_filter
-            from perception.temporal import MarkerFilter
-
-            filt = MarkerFilter.load(f)
-            res = evaluate_filter(filt, args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting,
-                                  progress=True)
+        for (f, filt), reader in zip(filters, readers):
+            res = filter_report(filt, reader.episodes)
             read = "mirror-averaged" if filt.mirror_average else "read once"
             # A filter.pt is named by its folder; a name met twice gets its position added.
             label = Path(str(f)).parent.name if Path(str(f)).name == "filter.pt" else Path(str(f)).name
@@ -182,8 +183,10 @@ def _eval(args: argparse.Namespace) -> int:
             if key in out:
                 label = f"{label}-{args.filter.index(f) + 1}"
                 key = f"{filt.metadata['base_model']}, {read}, filtered by {label}"
-            out[key] = {"method": res["method"], **res["filtered"], "cnn_alone": res["cnn"]["overall"],
-                        "rollouts": {**res["rollouts"], "lighting": args.lighting, "filter": str(f)}}
+            out[key] = {"method": reader.model.method, **res["filtered"], "cnn_alone": res["cnn"]["overall"],
+                        "rollouts": {"episodes_per_policy": args.episodes, "seed": args.seed, "randomize": args.randomize,
+                                     "frames": res["frames"], "mirror_average": filt.mirror_average,
+                                     "base_model": filt.metadata["base_model"], "lighting": args.lighting, "filter": str(f)}}
             if args.out:
                 png = Path(args.out) / f"heatmap_filter_{label}_{'randomised' if args.randomize else 'nominal'}.png"
                 plot_heatmap(out[key], png)

@@ -178,40 +178,68 @@ def filtered_markers(filt: MarkerFilter, episodes: list[Episode]) -> list[np.nda
     return out
 
 
-def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_SEED, randomize: bool = False,
-                    lighting: str = "common", frame_stride: int = 2, progress: bool = False) -> dict[str, Any]:
-    """eval-perception's rollout figures (`evaluate_rollouts`: overall, per policy, per
-    light, the heat map) of the filter's CNN alone and with the filter, on the same
-    frames as `eval-perception --rollouts` (every `frame_stride`-th step of the same
-    episodes). The filter runs on every step from the reset frame, as in the environments."""
+class EpisodeReader:
+    """Reads each rollout episode (`iter_episodes`) it is called with by a filter's CNN, as
+    the filter reads in the environments; `episodes` holds the readings with the frames'
+    policy, net command and light, for `filter_report`."""
+
+    def __init__(self, filt: MarkerFilter) -> None:
+        self.model = BendingPerception.load(filt.metadata["base_model"])
+        filt.check_base(resolve_weights(filt.metadata["base_model"]), filt.mirror_average, "evaluate_filter")
+        self.mirror_average = filt.mirror_average
+        self.episodes: list[tuple[Episode, dict[str, Any]]] = []
+
+    def __call__(self, e: dict[str, Any]) -> None:
+        self.episodes.append((read_episode(self.model, e, self.mirror_average),
+                              {"policy": e["policy"], "net_command": e["net_command"], "lighting": e["lighting"]}))
+
+
+def filter_report(filt: MarkerFilter, episodes: list[tuple[Episode, dict[str, Any]]], frame_stride: int = 2) -> dict[str, Any]:
+    """eval-perception's rollout figures (`rollout_report`: overall, per policy, per light,
+    the heat map) of the CNN alone and with the filter on episodes read by an `EpisodeReader`,
+    on every `frame_stride`-th step (the frames `rollout_frames` takes). The filter runs on
+    every step from the reset frame, as in the environments."""
     from .perception_eval import RolloutFrames, rollout_report
 
-    model = BendingPerception.load(filt.metadata["base_model"])
-    filt.check_base(resolve_weights(filt.metadata["base_model"]), filt.mirror_average, "evaluate_filter")
+    sel = slice(1, None, frame_stride)  # step t is row t + 1, as rollout_frames takes them
+    raw, filtered, frames = [], [], []
+    for ep, meta in episodes:
+        raw.append(ep.cnn_markers_mm[sel])
+        filtered.append(filtered_markers(filt, [ep])[0][sel])
+        frames.append(RolloutFrames(np.empty((len(raw[-1]), 0)), ep.true_markers_mm[sel], meta["net_command"][sel],
+                                    np.array([meta["policy"]] * len(raw[-1])), meta["lighting"][sel]))
+    cat = RolloutFrames(*(np.concatenate([getattr(f, k) for f in frames])
+                          for k in ("images", "markers_mm", "net_command", "policy", "lighting")))
+    return {
+        "cnn": rollout_report(np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1), cat),
+        "filtered": rollout_report(np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1), cat),
+        "frames": len(cat.markers_mm),
+    }
+
+
+def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_SEED, randomize: bool = False,
+                    lighting: str = "common", frame_stride: int = 2, progress: bool = False) -> dict[str, Any]:
+    """eval-perception's rollout figures of the filter's CNN alone and with the filter
+    (`filter_report`), on the same frames as `eval-perception --rollouts` (every
+    `frame_stride`-th step of the same episodes)."""
+    read = EpisodeReader(filt)
     eps = iter_episodes(n_episodes, seed, randomize, lighting)
     if progress:
         from tqdm import tqdm
 
         eps = tqdm(eps, total=n_episodes * len(ROLLOUT_POLICIES), unit="episode", desc="rollouts")
-    raw, filtered, frames = [], [], []
     for e in eps:
-        ep = read_episode(model, e, filt.mirror_average)
-        sel = slice(1, None, frame_stride)  # step t is row t + 1, as rollout_frames takes them
-        raw.append(ep.cnn_markers_mm[sel])
-        filtered.append(filtered_markers(filt, [ep])[0][sel])
-        frames.append(RolloutFrames(np.empty((len(raw[-1]), 0)), e["markers_mm"][sel], e["net_command"][sel],
-                                    np.array([e["policy"]] * len(raw[-1])), e["lighting"][sel]))
-    cat = RolloutFrames(np.concatenate([f.images for f in frames]), np.concatenate([f.markers_mm for f in frames]),
-                        np.concatenate([f.net_command for f in frames]), np.concatenate([f.policy for f in frames]),
-                        np.concatenate([f.lighting for f in frames]))
+        read(e)
+    rep = filter_report(filt, read.episodes, frame_stride)
     return {
-        "method": model.method,
-        "cnn": rollout_report(np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1), cat),
-        "filtered": rollout_report(np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1), cat),
-        "rollouts": {"episodes_per_policy": n_episodes, "seed": seed, "randomize": randomize, "frames": len(cat.markers_mm),
+        "method": read.model.method,
+        "cnn": rep["cnn"],
+        "filtered": rep["filtered"],
+        "rollouts": {"episodes_per_policy": n_episodes, "seed": seed, "randomize": randomize, "frames": rep["frames"],
                      "mirror_average": filt.mirror_average, "base_model": filt.metadata["base_model"]},
     }
 
 
-__all__ = ["FilterConfig", "SEED_NOMINAL", "SEED_RANDOMISED", "collect_episodes", "evaluate_filter", "filtered_markers",
+__all__ = ["FilterConfig", "SEED_NOMINAL", "SEED_RANDOMISED", "EpisodeReader", "collect_episodes", "evaluate_filter",
+           "filter_report", "filtered_markers",
            "read_episode", "train_filter"]

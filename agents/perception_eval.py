@@ -5,7 +5,7 @@ from __future__ import annotations
 import statistics
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -243,10 +243,12 @@ def rollout_frames(
     policies: tuple[str, ...] = ROLLOUT_POLICIES,
     frame_stride: int = 2,
     progress: bool = False,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> RolloutFrames:
     """Frames of `n_episodes` rollouts per policy (Reach for random steps and feedforward,
     Track's random walk), every `frame_stride`-th step (steps 0, stride, ...; not the
-    reset frame), nominal or randomised (`iter_episodes`)."""
+    reset frame), nominal or randomised (`iter_episodes`). `on_episode` is given each
+    whole episode as it is made (a filter over time reads them in the same pass)."""
     if not (isinstance(frame_stride, int) and frame_stride > 0):
         raise ValueError(f"frame_stride must be a positive integer, got {frame_stride!r}")
     eps = iter_episodes(n_episodes, seed, randomize, lighting, policies)
@@ -256,6 +258,8 @@ def rollout_frames(
         eps = tqdm(eps, total=n_episodes * len(policies), unit="episode", desc="rollouts")
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("images", "markers_mm", "net_command", "policy", "lighting", "pressure_kpa")}
     for e in eps:
+        if on_episode is not None:
+            on_episode(e)
         sel = slice(1, None, frame_stride)  # step t is row t + 1
         for k in ("images", "markers_mm", "net_command", "lighting", "pressure_kpa"):
             parts[k].append(e[k][sel])

@@ -300,3 +300,31 @@ def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
     online = np.array([j["markers_pred_mm"] for j in env_rows])
     np.testing.assert_allclose(online, offline, atol=1e-3)
     assert np.abs(online - ep.cnn_markers_mm).max() > 0.1  # the filter did correct them
+
+
+@pytest.mark.slow
+def test_eval_perception_measures_a_filter_in_the_same_pass_as_the_models(tmp_path, filter_path):
+    # One pass of the episodes feeds the per-frame models and the filter: its figures are
+    # evaluate_filter's, which renders the episodes on its own, and its CNN-alone figures
+    # are the model's own entry, on the same frames.
+    import json
+
+    from agents.cli import main
+    from agents.marker_filter import evaluate_filter
+
+    assert main(["eval-perception", "--rollouts", "--episodes", "1", "--seed", "10000", "--weights", BASE,
+                 "--mirror-average", "--filter", str(filter_path), "--out", str(tmp_path / "e")]) == 0
+    got = json.loads((tmp_path / "e" / "eval_perception.json").read_text())
+    entry = got[f"{BASE}, mirror-averaged, filtered by {filter_path.parent.name}"]  # a filter.pt goes by its folder
+    want = evaluate_filter(MarkerFilter.load(filter_path), n_episodes=1, seed=10_000)
+    for part in ("overall", "per_policy", "per_lighting", "heatmap"):
+        assert entry[part] == json.loads(json.dumps(want["filtered"][part]))  # the same episodes, the same numbers
+
+    def flat(d, pre=""):
+        return {k: v for key, val in d.items() for k, v in (flat(val, f"{pre}{key}/").items() if isinstance(val, dict)
+                                                             else [(pre + key, val)])}
+
+    # The per-frame path reads its frames in other batches: float rounding apart.
+    assert flat(entry["cnn_alone"]) == pytest.approx(flat(got[f"{BASE}, mirror-averaged"]["overall"]), rel=1e-5)
+    assert entry["rollouts"]["frames"] == want["rollouts"]["frames"] == got[BASE]["rollouts"]["frames"]
+    assert entry["overall"]["mean_mm"] != pytest.approx(entry["cnn_alone"]["mean_mm"], rel=1e-3)  # the filter acts

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import pickle
+import sys
 import time
 from pathlib import Path
 
@@ -126,7 +127,7 @@ def main() -> None:
                     mkw, ClosedLoopController(table), args.episodes, first)
                 results[cond][f"lookup + integral, equal marker weights, perceived ({m}, mirror-averaged)"] = run(
                     mkw, ClosedLoopController(table, uncertainty_floor_mm=None), args.episodes, first)
-        print(json.dumps({cond: results[cond]}), flush=True)
+        print(json.dumps({cond: results[cond]}), file=sys.stderr, flush=True)  # progress; stdout holds one JSON document
     print(json.dumps({"episodes": args.episodes, "seeds_from": first, "results": results}, indent=1))
 
 

@@ -582,9 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="read each frame with its three mirror images, or once (default: as the model's metadata says, "
                         "as the environments read it)")
-    p.add_argument("--episodes-randomised", type=int, default=120, metavar="N",
+    p.add_argument("--episodes-randomised", type=int, default=360, metavar="N",
                    help="randomised episodes per rollout policy (default: %(default)s)")
-    p.add_argument("--episodes-nominal", type=int, default=40, metavar="N",
+    p.add_argument("--episodes-nominal", type=int, default=80, metavar="N",
                    help="nominal episodes per rollout policy (default: %(default)s)")
     p.add_argument("--hidden", type=int, default=128, help="units in each of the filter's two hidden layers (default: %(default)s)")
     p.add_argument("--epochs", type=int, default=100, help="(default: %(default)s)")

@@ -38,12 +38,14 @@ SEED_NOMINAL = 80_000
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """What `train_filter` collects and how it fits (the shipped filter's: these defaults)."""
+    """What `train_filter` collects and how it fits. These defaults are the shipped
+    `filter-AP120k-bent-1320`'s; `filter-AP120k-bent` (0.26.0) is the same with 120
+    randomised and 40 nominal episodes a policy (its episodes are the first of these)."""
 
     weights: str = "loop-AP120k-bent"  # the CNN the filter corrects (a shipped name, model.pt or run folder)
     mirror_average: bool | None = None  # None: as the model's metadata says (as the environments read it)
-    episodes_randomised: int = 120  # per rollout policy
-    episodes_nominal: int = 40  # per rollout policy
+    episodes_randomised: int = 360  # per rollout policy
+    episodes_nominal: int = 80  # per rollout policy
     hidden: int = 128
     epochs: int = 100
     seed: int = 0

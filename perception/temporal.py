@@ -27,6 +27,9 @@ The shipped `filter-AP120k-bent` (`softfinger train-filter`'s defaults) takes th
 default CNN's rollout mean from 0.538 / 0.585 to 0.432 / 0.539 mm and its tip p95 from
 2.28 / 3.40 to 1.98 / 2.94 mm (nominal / randomised, eval-perception's 2,440 frames a
 condition; README "A marker filter over time"), for 0.15 ms of numpy a step.
+`filter-AP120k-bent-1320` (today's train-filter defaults: three times the randomised
+episodes) gives 0.429 / 0.537 mm and 1.81 / 3.00 mm on the same frames, and a nominal
+worst heat-map cell of 2.46 mm against 3.93.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ LAGS = (1, 2)  # steps back whose change the features hold
 STIFFNESS_PRIOR = 0.05
 RESPONSE_MARKERS = (0, 1)  # the 40 and 70 mm markers: the ones the base camera sees well
 N_FEATURES = 9 + N_CHAMBERS + len(LAGS) * (9 + N_CHAMBERS) + len(RESPONSE_MARKERS) + 1
-SHIPPED_FILTERS = ("filter-AP120k-bent",)
+SHIPPED_FILTERS = ("filter-AP120k-bent", "filter-AP120k-bent-1320")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 

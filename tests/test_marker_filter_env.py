@@ -192,20 +192,37 @@ def test_train_filter_resumes_an_interrupted_collection_and_says_when_done(tmp_p
 
 
 @pytest.mark.slow
-def test_the_shipped_filter_is_for_the_default_cnn_and_lowers_its_error_on_held_out_episodes():
+@pytest.mark.parametrize("name", ["filter-AP120k-bent", "filter-AP120k-bent-1320"])
+def test_the_shipped_filters_are_for_the_default_cnn_and_lower_its_error_on_held_out_episodes(name):
     from agents.marker_filter import evaluate_filter
     from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, resolve_mirror_average
 
-    filt = MarkerFilter.load("filter-AP120k-bent")
+    filt = MarkerFilter.load(name)
     # A default CNN trained again needs its filter trained again (softfinger train-filter).
     filt.check_base(resolve_weights(DEFAULT_PERCEPTION_MODEL), resolve_mirror_average(DEFAULT_PERCEPTION_MODEL, None), "test")
     res = evaluate_filter(filt, n_episodes=2, seed=10_000)  # eval-perception's episodes, 2 a policy
     cnn, filtered = res["cnn"]["overall"], res["filtered"]["overall"]
     assert res["rollouts"]["frames"] == cnn["n"] == filtered["n"] > 400
-    # Measured on these 6 episodes (488 frames): mean 0.550 -> 0.436 mm (0.79 of the CNN's);
-    # their tip p95 is no lower (2.28 -> 2.36 mm), so only the mean is held here. On 30
-    # episodes a condition (README) the tip p95 falls too.
+    # Measured on these 6 episodes (488 frames): mean 0.550 -> 0.436 mm (0.79 of the CNN's)
+    # for filter-AP120k-bent; their tip p95 is no lower (2.28 -> 2.36 mm), so only the mean
+    # is held here. On 30 episodes a condition (README) the tip p95 falls too.
     assert filtered["mean_mm"] < 0.9 * cnn["mean_mm"], (cnn, filtered)
+    assert filt.metadata["config"]["episodes_randomised"] >= 120 and filt.metadata["fit"]["episodes"] >= 480
+
+
+def test_train_filters_defaults_are_the_newest_shipped_filters_recipe():
+    # `softfinger train-filter --out DIR` remakes filter-AP120k-bent-1320 (its config recorded in its metadata).
+    from dataclasses import asdict
+
+    from agents.cli import build_parser
+    from agents.marker_filter import FilterConfig
+
+    meta = MarkerFilter.load("filter-AP120k-bent-1320").metadata
+    assert meta["config"] == asdict(FilterConfig())
+    args = build_parser().parse_args(["train-filter", "--out", "x"])
+    assert (args.episodes_randomised, args.episodes_nominal, args.hidden, args.epochs, args.seed) == (
+        FilterConfig.episodes_randomised, FilterConfig.episodes_nominal, FilterConfig.hidden, FilterConfig.epochs,
+        FilterConfig.seed)
 
 
 @pytest.mark.parametrize("n_envs", [1, 2])

@@ -466,8 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the perception model in the loop (default: the environments' loop-AP120k-bent; for a trained policy, "
                         "the model it was trained on)")
     p.add_argument("--filter", default=None, metavar="FILTER",
-                   help="a marker filter over time on the CNN's readings (a shipped name such as filter-AP120k-bent, a "
-                        "filter.pt or train-filter folder; default: none, or for a trained policy the one it was trained with)")
+                   help="a marker filter over time on the CNN's readings (a shipped name: filter-AP120k-bent-1320 or "
+                        "filter-AP120k-bent, a filter.pt or train-filter folder; default: none, or for a trained policy the one it was trained with)")
     p.add_argument("--segments", nargs="+", default=["star", "circle"],
                    help="Track trajectories, one episode each (default: star circle)")
     p.add_argument("--seconds", type=float, default=None, help="length of each segment (default: the episode's 10 s)")

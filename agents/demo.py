@@ -61,8 +61,8 @@ class DemoConfig:
     episode's seed (the next adds 1). `gif_seconds`: the GIF's length, taken from the start
     of each segment in equal parts; `gif_fps` its frame rate, at half the video's size.
     `perception_filter`: a marker filter over time on the CNN's readings (a shipped name
-    such as "filter-AP120k-bent", a filter.pt or train-filter folder; None: none, or for a
-    trained policy the one it was trained with)."""
+    such as "filter-AP120k-bent-1320", a filter.pt or train-filter folder; None: none, or
+    for a trained policy the one it was trained with, and no other)."""
 
     controller: str = "closed-loop"
     weights: str | None = None
@@ -374,21 +374,42 @@ def _under_earlier_default(prev: dict[str, Any], cfg: DemoConfig, asked: DemoCon
     return True
 
 
+def _same_filter(a: str | None, b: str | None) -> bool:
+    """Whether two filter names or paths are the same filter file (None: none)."""
+    if a is None or b is None:
+        return a is b
+    from perception.temporal import resolve_filter
+
+    return a == b or resolve_filter(a).resolve() == resolve_filter(b).resolve()
+
+
+def _filter_label(name: str) -> str:
+    """A filter as the video names it: a shipped name, a .pt by its file or, a run's filter.pt, by its folder."""
+    p = Path(name)
+    return p.parent.name if p.name == "filter.pt" else p.stem if p.suffix == ".pt" else p.name
+
+
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
     cfg = config or DemoConfig()
     asked = cfg  # what the caller named, before today's defaults fill it in
+    from .training import resolve_agent, trained_env_kwargs
+
+    # A trained policy's env keywords (its metadata, without loading the policy).
+    trained = trained_env_kwargs(resolve_agent(cfg.controller)[1]) if cfg.controller not in SCRIPTED else {}
+    trained_filter = None if trained.get("perception_filter") is None else str(trained["perception_filter"])
+    if cfg.controller not in SCRIPTED:
+        # The filter a policy was trained with is part of its sensor, as its model is.
+        if cfg.perception_filter is None:
+            cfg = dataclasses.replace(cfg, perception_filter=trained_filter)
+        elif not _same_filter(cfg.perception_filter, trained_filter):
+            raise ValueError(f"{cfg.controller} was trained with perception_filter {trained_filter!r}, not "
+                             f"{cfg.perception_filter!r}; leave --filter out to run its own")
     if cfg.weights is None or cfg.mirror_average is None:
-        # The env's default model and its mirror setting, or those a trained policy was
-        # trained on (its metadata, without loading the policy).
+        # The env's default model and its mirror setting, or those a trained policy was trained on.
         from softfinger_env.envs.perceived import DEFAULT_PERCEPTION_MODEL, resolve_mirror_average
 
-        from .training import resolve_agent, trained_env_kwargs
-
-        trained = trained_env_kwargs(resolve_agent(cfg.controller)[1]) if cfg.controller not in SCRIPTED else {}
-        if cfg.perception_filter is None and trained.get("perception_filter") is not None:
-            cfg = dataclasses.replace(cfg, perception_filter=str(trained["perception_filter"]))
         if cfg.weights is None:
             cfg = dataclasses.replace(cfg, weights=trained.get("perception_model", DEFAULT_PERCEPTION_MODEL))
         if cfg.mirror_average is None:
@@ -398,7 +419,9 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     done = out / "summary.json"
     if done.is_file():
         prev = json.loads(done.read_text())
-        prev_cfg = {"perception_filter": None, **(prev.get("config") or {})}  # demos before 0.27.0 had no filter
+        # A demo before 0.27.0 recorded no filter: it ran a trained policy's own (from its
+        # env keywords), a scripted loop none.
+        prev_cfg = {"perception_filter": trained_filter, **(prev.get("config") or {})}
         if prev_cfg != cfg.to_dict() and not _under_earlier_default(prev_cfg, cfg, asked, out):
             raise ValueError(f"{out} holds a demo of another config ({prev.get('config')}); choose another --out")
         return DemoResult(out, prev, {k: out / v for k, v in prev.get("files", {}).items()})
@@ -456,7 +479,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         starts.append((t0, seg))
         t0 += n * dt
     composer = Composer(f"softfinger | {label}", cfg.weights if cfg.perception_filter is None
-                        else f"{cfg.weights} + {Path(cfg.perception_filter).name}", t0, starts)
+                        else f"{cfg.weights} + {_filter_label(cfg.perception_filter)}", t0, starts)
     hist: dict[str, Any] = {"t": [], "tip_err": [], "sensor_err": [], "tip_target": [], "tip_true": [], "tip_pred": [],
                             "dt": dt}
     rows: list[dict[str, Any]] = []

@@ -152,8 +152,13 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
     if path.exists():
         done = MarkerFilter.load(path)
         if done.metadata.get("config") != asdict(cfg):
-            raise ValueError(f"{out} holds a filter trained with {done.metadata.get('config')}, not {asdict(cfg)}: "
-                             "give a new --out")
+            theirs = done.metadata.get("config") or {}
+            flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in theirs.items()
+                             if k in ("episodes_randomised", "episodes_nominal", "hidden", "epochs", "seed")
+                             and v != asdict(cfg).get(k))
+            raise ValueError(f"{out} holds a filter trained with {theirs}, not {asdict(cfg)}: give a new --out"
+                             + (f", or {flags} for the one it holds (train-filter's defaults changed in 0.27.0)"
+                                if flags else ""))
         return path
     episodes = collect_episodes(out, cfg, progress)
     import json

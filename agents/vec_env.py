@@ -14,6 +14,7 @@ each `terminal_observation`).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -85,10 +86,33 @@ class VecPerceived(VecEnvWrapper):
         return obs, rewards, dones, infos
 
 
-# make_perceived_sb3_vec's perception defaults, to tell a named argument left as it is from one given.
-_DEFAULTS = {"perception_model": DEFAULT_PERCEPTION_MODEL, "perception_threads": 0,
-             "perception_backend": DEFAULT_PERCEPTION_BACKEND,
-             "perception_mirror_average": DEFAULT_PERCEPTION_MIRROR_AVERAGE, "perception_filter": None}
+class _Default:
+    """A keyword's default, told apart from the same value given (`make_perceived_sb3_vec`
+    takes perception keywords from its arguments or from env_kwargs)."""
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def __repr__(self) -> str:
+        return repr(self.value)
+
+
+def _same_setting(key: str, a: Any, b: Any) -> bool:
+    """Whether two values of a perception keyword say the same (a path as str or Path, a
+    shipped name or its file)."""
+    a, b = (os.fspath(v) if isinstance(v, os.PathLike) else v for v in (a, b))
+    if a == b:
+        return True
+    if key in ("perception_model", "perception_filter") and isinstance(a, str) and isinstance(b, str):
+        if key == "perception_model":
+            from perception.inference import resolve_weights as resolve
+        else:
+            from perception.temporal import resolve_filter as resolve
+        try:
+            return Path(resolve(a)).resolve() == Path(resolve(b)).resolve()
+        except (OSError, ValueError):
+            return False
+    return False
 
 
 def make_perceived_sb3_vec(
@@ -96,11 +120,11 @@ def make_perceived_sb3_vec(
     n_envs: int,
     seed: int | None = None,
     vec_env_cls: type[VecEnv] = SubprocVecEnv,
-    perception_model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL,
-    perception_threads: int = 0,
-    perception_backend: str = DEFAULT_PERCEPTION_BACKEND,
-    perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
-    perception_filter: str | os.PathLike[str] | None = None,
+    perception_model: str | os.PathLike[str] = _Default(DEFAULT_PERCEPTION_MODEL),  # type: ignore[assignment]
+    perception_threads: int = _Default(0),  # type: ignore[assignment]
+    perception_backend: str = _Default(DEFAULT_PERCEPTION_BACKEND),  # type: ignore[assignment]
+    perception_mirror_average: bool | None = _Default(DEFAULT_PERCEPTION_MIRROR_AVERAGE),  # type: ignore[assignment]
+    perception_filter: str | os.PathLike[str] | None = _Default(None),  # type: ignore[assignment]
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,
@@ -118,11 +142,12 @@ def make_perceived_sb3_vec(
              "perception_filter": perception_filter}
     for key in PERCEPTION_KWARGS:
         if key in (env_kwargs or {}):
-            value, default = (env_kwargs or {})[key], _DEFAULTS[key]
-            if given[key] != default and given[key] != value:
+            value = (env_kwargs or {})[key]
+            if not isinstance(given[key], _Default) and not _same_setting(key, given[key], value):
                 raise ValueError(f"make_perceived_sb3_vec got {key}={given[key]!r} and env_kwargs[{key!r}]={value!r}: "
                                  "give it once")
             given[key] = value
+    given = {k: v.value if isinstance(v, _Default) else v for k, v in given.items()}
     (perception_model, perception_threads, perception_backend, perception_mirror_average,
      perception_filter) = (given[k] for k in given)
     env_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in PERCEPTION_KWARGS}

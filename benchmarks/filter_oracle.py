@@ -2,11 +2,13 @@
 visible part of the finger: an upper bound for better CNNs under the same filter.
 Prints JSON.
 
-    python benchmarks/filter_oracle.py --run RUN [--hold-out-randomised 100] [--hold-out-nominal 34] [--epochs 60] [--out FILE]
+    python benchmarks/filter_oracle.py --run RUN [--hold-out-randomised 300] [--hold-out-nominal 68] [--epochs 60] [--out FILE]
 
 `RUN` is a `softfinger train-filter` folder (its `episodes/`: rollout episodes read by
 the CNN, with the true markers). Episodes numbered from `--hold-out-*` on (per policy)
-are held out; two filters are fitted on the rest with `fit_filter` (the shipped
+are held out (the defaults: the last 60 randomised and 12 nominal of a folder made with
+train-filter's defaults, 360 and 80; for the 0.26.0 filter's folder, 120 and 40, give
+100 and 34); two filters are fitted on the rest with `fit_filter` (the shipped
 filter's features and network), the same epochs and seed:
 - `cnn`: on the CNN's markers, as `train-filter` does;
 - `visible_exact`: the same, but the 40 and 70 mm markers given their true values (what
@@ -70,9 +72,9 @@ def tip_stats(pred: list[np.ndarray], true: list[np.ndarray]) -> dict[str, objec
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a softfinger train-filter folder (its episodes/)")
-    ap.add_argument("--hold-out-randomised", type=int, default=100, metavar="K",
+    ap.add_argument("--hold-out-randomised", type=int, default=300, metavar="K",
                     help="randomised episodes K and on (per policy) are held out (default: %(default)s)")
-    ap.add_argument("--hold-out-nominal", type=int, default=34, metavar="K",
+    ap.add_argument("--hold-out-nominal", type=int, default=68, metavar="K",
                     help="nominal episodes K and on (per policy) are held out (default: %(default)s)")
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)

@@ -23,7 +23,7 @@ and no other: its metadata names that model's weights (sha256) and read mode, an
 A frame whose CNN output is not finite passes unchanged (still non-finite, so the
 plausibility check flags it) and leaves the history as it was.
 
-The shipped `filter-AP120k-bent` (`softfinger train-filter`'s defaults) takes the
+The shipped `filter-AP120k-bent` (0.26.0; 120 randomised and 40 nominal episodes a policy) takes the
 default CNN's rollout mean from 0.538 / 0.585 to 0.432 / 0.539 mm and its tip p95 from
 2.28 / 3.40 to 1.98 / 2.94 mm (nominal / randomised, eval-perception's 2,440 frames a
 condition; README "A marker filter over time"), for 0.15 ms of numpy a step.

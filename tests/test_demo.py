@@ -256,7 +256,6 @@ def test_the_demo_runs_the_marker_filter_it_is_given(tmp_path, table_path):
     assert np.abs(got["filter-AP120k-bent"] - got[None]).max() > 0.01  # the filter changes the reading
     assert result.summary["perception"] == "loop-AP120k-bent + filter filter-AP120k-bent"
     # A demo finished before demos took a filter (no such key in its config) is still finished.
-    summary = json.loads((result.out / "summary.json").read_text())
     no_filter = tmp_path / "old"
     old = run_demo(no_filter, dataclasses.replace(cfg, perception_filter=None), progress=False)
     summary = json.loads((no_filter / "summary.json").read_text())
@@ -269,3 +268,44 @@ def test_the_demo_runs_the_marker_filter_it_is_given(tmp_path, table_path):
     with pytest.raises(ValueError, match="no marker filter at no-such-filter"):
         run_demo(tmp_path / "bad", dataclasses.replace(cfg, perception_filter="no-such-filter"), progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_policy_trained_with_a_filter_runs_it_and_its_demos_before_0_27_count_as_finished(tmp_path, monkeypatch):
+    # A policy whose metadata says it was trained with a filter (a shipped policy's zip
+    # under such metadata): the demo runs that filter whatever else it is told, refuses
+    # another, and a folder finished by 0.26.0 (no filter key; it ran the policy's own
+    # through the env keywords) is finished, not "another config".
+    import shutil
+
+    import agents.demo as demo_mod
+    from agents.training import POLICIES_DIR
+
+    pol = tmp_path / "pol"
+    pol.mkdir()
+    shutil.copy(POLICIES_DIR / "sac_reach_perception.zip", pol / "model.zip")
+    meta = json.loads((POLICIES_DIR / "sac_reach_perception.json").read_text())
+    meta["env_kwargs"] = {"obs_mode": "perception", "perception_model": "loop-AP120k-bent",
+                          "perception_mirror_average": True, "perception_filter": "filter-AP120k-bent"}
+    (pol / "model.json").write_text(json.dumps(meta))
+
+    class Made(Exception):
+        pass
+
+    def made(env_id, **kw):
+        raise Made(kw.get("perception_filter"))
+
+    monkeypatch.setattr(demo_mod.gym, "make", made)
+    base = DemoConfig(controller=str(pol), seconds=0.1, segments=("circle",), gif_seconds=0)
+    for cfg in (base, dataclasses.replace(base, weights="loop-AP120k-bent", mirror_average=True),
+                dataclasses.replace(base, perception_filter="filter-AP120k-bent")):
+        with pytest.raises(Made) as got:
+            run_demo(tmp_path / "run", cfg, progress=False)
+        assert str(got.value) == "filter-AP120k-bent", cfg
+    with pytest.raises(ValueError, match="trained with perception_filter 'filter-AP120k-bent', not 'filter-AP120k-bent-1320'"):
+        run_demo(tmp_path / "other", dataclasses.replace(base, perception_filter="filter-AP120k-bent-1320"), progress=False)
+    old = tmp_path / "old"
+    old.mkdir()
+    config = {**base.to_dict(), "weights": "loop-AP120k-bent", "mirror_average": True}
+    del config["perception_filter"]
+    (old / "summary.json").write_text(json.dumps({"config": config, "files": {}, "wall_s": 1.0}))
+    assert run_demo(old, base, progress=False).summary["config"] == config

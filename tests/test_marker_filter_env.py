@@ -188,7 +188,8 @@ def test_train_filter_resumes_an_interrupted_collection_and_says_when_done(tmp_p
     capsys.readouterr()
     assert main(args) == 0
     assert "already trained; nothing to do" in capsys.readouterr().out
-    assert main([*args[:-4], "--epochs", "3", "--out", str(tmp_path)]) == 2  # another configuration: refused
+    assert main([*args[:-4], "--epochs", "3", "--out", str(tmp_path)]) == 2  # another configuration: refused,
+    assert "or --epochs 2 for the one it holds" in capsys.readouterr().err  # naming the flags of the one there
 
 
 @pytest.mark.slow
@@ -238,6 +239,8 @@ def test_train_agents_envs_keep_the_filter_of_their_env_kwargs(filter_path, n_en
         infos = env.step(np.zeros((n_envs, 4), np.float32))[3]
         assert all("markers_cnn_mm" in i for i in infos)  # present only with a filter
         assert obs["markers"].shape == (n_envs, 9)
+        if n_envs > 1:  # the batched CNN in this process keeps to one thread unless the config says otherwise
+            assert env.perceiver.num_threads == 1
     finally:
         env.close()
 
@@ -289,6 +292,20 @@ def test_sb3_vec_takes_perception_keywords_given_in_env_kwargs(filter_path):
     with pytest.raises(ValueError, match=r"perception_model='loop-AP120k-slim' and env_kwargs\['perception_model'\]='loop-AP'"):
         make_perceived_sb3_vec("SoftFingerReach-v0", 1, vec_env_cls=DummyVecEnv, perception_model="loop-AP120k-slim",
                                env_kwargs={"perception_model": "loop-AP"})
+    # The default named explicitly is given too; a path as str or Path, or a shipped name
+    # and its file, say the same.
+    with pytest.raises(ValueError, match=r"perception_model='loop-AP120k-bent' and env_kwargs"):
+        make_perceived_sb3_vec("SoftFingerReach-v0", 1, vec_env_cls=DummyVecEnv, perception_model=BASE,
+                               env_kwargs={"perception_model": "loop-AP120k-slim"})
+    from pathlib import Path
+
+    from perception.temporal import resolve_filter
+
+    for a, b in ((filter_path, str(filter_path)), ("filter-AP120k-bent", str(resolve_filter("filter-AP120k-bent")))):
+        venv = make_perceived_sb3_vec("SoftFingerReach-v0", 1, vec_env_cls=DummyVecEnv, perception_filter=a,
+                                      env_kwargs={"perception_filter": b})
+        assert Path(resolve_filter(b)).samefile(resolve_filter(a)) and venv.perceiver.marker_filter is not None
+        venv.close()
 
 
 def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
@@ -312,10 +329,10 @@ def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
                "pressure_kpa": np.array([i["pressure_kpa"] for _, i in rows], dtype=np.float64),
                "markers_mm": np.array([i["markers_true_mm"] for _, i in rows])}
     ep = read_episode(BendingPerception.load(BASE), episode, mirror_average=True)
-    np.testing.assert_allclose(ep.cnn_markers_mm, [j["markers_cnn_mm"] for j in env_rows], atol=1e-3)  # measured 1.5e-5
+    np.testing.assert_allclose(ep.cnn_markers_mm, [j["markers_cnn_mm"] for j in env_rows], atol=1e-4)  # measured 1.5e-5
     offline = filtered_markers(MarkerFilter.load("filter-AP120k-bent"), [ep])[0]
     online = np.array([j["markers_pred_mm"] for j in env_rows])
-    np.testing.assert_allclose(online, offline, atol=1e-3)
+    np.testing.assert_allclose(online, offline, atol=1e-4)
     assert np.abs(online - ep.cnn_markers_mm).max() > 0.1  # the filter did correct them
 
 

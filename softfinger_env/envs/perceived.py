@@ -149,8 +149,8 @@ class Perceiver:
     None: as the model's metadata says (`BendingPerception.mirror_average_default`:
     loop-AP120k-bent, loop-AP120k-slim, loop-AP72k and loop-AP48k yes, the others no);
     `marker_filter` (the envs' `perception_filter`) corrects the markers from each env's
-    history (`perception.temporal`: "filter-AP120k-bent" for the default model read
-    mirror-averaged, a filter.pt or a train-filter folder; refused for another model or
+    history (`perception.temporal`: "filter-AP120k-bent-1320" or "filter-AP120k-bent" for
+    the default model read mirror-averaged, a filter.pt or a train-filter folder; refused for another model or
     read mode), one step per env per call of `filter_step`, restarted by `reset_filter`."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,

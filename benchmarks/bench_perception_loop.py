@@ -1,12 +1,14 @@
 """Speed of the sensor in the loop, printed as JSON.
 
-    python benchmarks/bench_perception_loop.py [--model loop-AP120k-bent] [--steps 300] [--repeats 5] [--[no-]mirror-average]
+    python benchmarks/bench_perception_loop.py [--model loop-AP120k-bent] [--steps 300] [--repeats 5] [--[no-]mirror-average] [--filter F]
 
 By default the environments' own perception: their default model, read as its metadata
 says (`loop-AP120k-bent`, mirror-averaged). `--mirror-average` reads every frame with its
 three mirror images (the envs' `perception_mirror_average=True`: four CNN readings a
 frame), `--no-mirror-average` once. Until 0.25.0 this script read `loop-AP72k` once
-unless told otherwise; the records before it name what they ran.
+unless told otherwise; the records before it name what they ran. `--filter` runs the
+env paths (single and batched) with that marker filter (`perception_filter`); the CNN
+latency is the CNN's alone either way.
 
 - `cnn_ms_per_frame`: preprocessing + CNN forward + plausibility check of one 224x115
   CNN view (the frame `obs_mode="perception"` renders) on one thread, on the default
@@ -85,16 +87,18 @@ def cnn_latency(model: str, frames: np.ndarray, pressures: np.ndarray, backend: 
 
 
 def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int = 1,
-                    backend: str = DEFAULT_PERCEPTION_BACKEND, mirror_average: bool = False) -> float:
+                    backend: str = DEFAULT_PERCEPTION_BACKEND, mirror_average: bool = False,
+                    marker_filter: str | None = None) -> float:
     """`threads`: the CNN's threads in perception mode (0: the runtime's default)."""
     kw = ({"perception_model": model, "perception_threads": threads, "perception_backend": backend,
-           "perception_mirror_average": mirror_average} if mode == "perception" else {})
+           "perception_mirror_average": mirror_average, "perception_filter": marker_filter} if mode == "perception" else {})
     return env_steps_per_s(mode, steps, seed, **kw)
 
 
-def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_average: bool = False) -> float:
+def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_average: bool = False,
+                 marker_filter: str | None = None) -> float:
     venv = make_perceived_vec("softfinger_env:SoftFingerReach-v0", num_envs=num_envs, perception_model=model,
-                              perception_mirror_average=mirror_average)
+                              perception_mirror_average=mirror_average, perception_filter=marker_filter)
     venv.reset(seed=seed)
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
     venv.step(actions[0])  # warm-up
@@ -115,6 +119,7 @@ def main() -> None:
     ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                     help="each frame read with its three mirror images, or once (default: as the model's metadata says, "
                          "as the environments read it; a training run folder has no such key and is read once)")
+    ap.add_argument("--filter", default=None, help="a marker filter on the env paths (a shipped name, filter.pt or run folder)")
     args = ap.parse_args()
     mirror = resolve_mirror_average(args.model, args.mirror_average)
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
@@ -128,24 +133,26 @@ def main() -> None:
     single: dict[str, list[float]] = {"image": [], "perception": [], "perception_torch": []}
     for r in range(args.repeats):
         single["image"].append(single_env_rate("image", args.model, args.steps, seed=r))
-        single["perception"].append(single_env_rate("perception", args.model, args.steps, seed=r, mirror_average=mirror))
+        single["perception"].append(single_env_rate("perception", args.model, args.steps, seed=r, mirror_average=mirror,
+                                                    marker_filter=args.filter))
         single["perception_torch"].append(single_env_rate("perception", args.model, args.steps, seed=r,
-                                                          backend="torch", mirror_average=mirror))
+                                                          backend="torch", mirror_average=mirror, marker_filter=args.filter))
     if cores:
         os.sched_setaffinity(0, set(cores))
     # The batched path uses the whole machine: workers render in parallel.
-    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror)
-               for r in range(args.repeats)]
+    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror,
+                            marker_filter=args.filter) for r in range(args.repeats)]
     # The single perceived env again, unpinned and with the runtime's default threads as the
     # batched path has, as its baseline.
-    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0, mirror_average=mirror)
-                       for r in range(args.repeats)]
+    single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0, mirror_average=mirror,
+                                       marker_filter=args.filter) for r in range(args.repeats)]
 
     med = {k: statistics.median(v) for k, v in single.items()}
     b, s = statistics.median(batched), statistics.median(single_unpinned)
     print(json.dumps({
         "model": args.model,
         "mirror_average": mirror,
+        "filter": args.filter,
         "cores": len(cores) if cores else os.cpu_count(),
         "backend": DEFAULT_PERCEPTION_BACKEND,
         **latency,

@@ -189,7 +189,14 @@ class Composer:
         b = self.boundary(embedded)
         right[24:24 + 164, 320:640] = _fit(b, 320, 164, nearest=True)
         _text(right, "method B boundary (224x115)", (328, 17), 0.45)
-        _text(right, f"perception: {self.perception_label}", (328, 212), 0.42, GREY)
+        # One line, or two (model, then " + filter") where one would run past the frame's edge.
+        label = f"perception: {self.perception_label}"
+        if cv2.getTextSize(label, FONT, 0.42, 1)[0][0] > right.shape[1] - 336 and " + " in label:
+            first, rest = label.split(" + ", 1)
+            _text(right, first, (328, 204), 0.42, GREY)
+            _text(right, f"+ {rest}", (328, 222), 0.42, GREY)
+        else:
+            _text(right, label, (328, 212), 0.42, GREY)
         # Bars and numbers.
         draw_bars(frame[240:480, OUTSIDE_W:OUTSIDE_W + 320], probs, true_dir)
         self._stats(frame[240:480, OUTSIDE_W + 320:], stats)

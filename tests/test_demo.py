@@ -236,12 +236,12 @@ def test_a_policy_with_a_two_dimensional_action_runs_the_demo(tmp_path):
 def test_the_demo_runs_the_marker_filter_it_is_given(tmp_path, table_path):
     # The sensor column is the filtered reading: a replay in an env with that filter gives it.
     cfg = DemoConfig(seconds=0.3, segments=("circle",), gif_seconds=0, table=table_path,
-                     perception_filter="filter-AP120k-bent")
+                     perception_filter="filter-AP120k-bent-1320")
     result = run_demo(tmp_path / "f", cfg, progress=False)
     rows = list(csv.DictReader(result.files["steps"].open()))
     ctrl, _ = make_controller("closed-loop", table_path)
     got = {}
-    for filt in ("filter-AP120k-bent", None):
+    for filt in ("filter-AP120k-bent-1320", None):
         env = gym.make("SoftFingerTrack-v0", trajectory="circle", perception_filter=filt)
         obs, _ = env.reset(seed=cfg.seed)
         state, start, errs = None, np.ones(1, bool), []
@@ -252,9 +252,19 @@ def test_the_demo_runs_the_marker_filter_it_is_given(tmp_path, table_path):
             errs.append(np.linalg.norm(info["markers_pred_mm"][2] - info["markers_true_mm"][2]))
         env.close()
         got[filt] = np.array(errs)
-    np.testing.assert_allclose([float(r["sensor_tip_error_mm"]) for r in rows], got["filter-AP120k-bent"], rtol=1e-6)
-    assert np.abs(got["filter-AP120k-bent"] - got[None]).max() > 0.01  # the filter changes the reading
-    assert result.summary["perception"] == "loop-AP120k-bent + filter filter-AP120k-bent"
+    np.testing.assert_allclose([float(r["sensor_tip_error_mm"]) for r in rows], got["filter-AP120k-bent-1320"], rtol=1e-6)
+    assert np.abs(got["filter-AP120k-bent-1320"] - got[None]).max() > 0.01  # the filter changes the reading
+    assert result.summary["perception"] == "loop-AP120k-bent + filter filter-AP120k-bent-1320"
+    # The video's perception label, too long for one line, takes two and stays inside the frame.
+    import imageio.v3 as iio
+
+    from agents.demo import PAPER
+
+    band = iio.imread(result.files["frame"])[190:232, 640 + 320:, :3].astype(int)
+    ink = np.abs(band - np.array(PAPER)).max(axis=2) > 40
+    rows = ink.any(axis=1)
+    assert rows[6:16].any() and rows[24:34].any() and not rows[16:20].all()  # two lines (at y 204 and 222)
+    assert not ink[:, -4:].any()  # nothing runs into the frame's right edge
     # A demo finished before demos took a filter (no such key in its config) is still finished.
     no_filter = tmp_path / "old"
     old = run_demo(no_filter, dataclasses.replace(cfg, perception_filter=None), progress=False)

@@ -152,12 +152,23 @@ def _eval(args: argparse.Namespace) -> int:
         # over time reads the same episodes whole, every step from the reset frame on, as it
         # runs in the environments, in the same pass; its figures are on the same frames.
         from agents.marker_filter import EpisodeReader, filter_report
-        from perception.temporal import MarkerFilter
+        from perception.temporal import MarkerFilter, filter_label
 
         filters = [(f, MarkerFilter.load(f)) for f in args.filter or []]
-        readers = [EpisodeReader(filt) for _, filt in filters]  # refuses a filter and CNN that do not belong together
+        # One reader per CNN and read mode: filters of the same CNN share its readings.
+        by_base = {}
+        for _, filt in filters:
+            base = (filt.base_sha256, filt.mirror_average)
+            if base not in by_base:
+                by_base[base] = EpisodeReader(filt)  # refuses a filter and CNN that do not belong together
+        readers = [by_base[(filt.base_sha256, filt.mirror_average)] for _, filt in filters]
+
+        def read(e: dict) -> None:
+            for r in by_base.values():
+                r(e)
+
         frames = rollout_frames(args.episodes, args.seed, randomize=args.randomize, lighting=args.lighting, progress=True,
-                                on_episode=(lambda e: [r(e) for r in readers]) if readers else None)
+                                on_episode=read if by_base else None)
         # With --mirror-average each model is measured twice on the same frames: as it is
         # and reading each frame with its mirror images ("<model>, mirror-averaged").
         for w, mirror in [(w, m) for w in args.weights for m in ((False, True) if args.mirror_average else (False,))]:
@@ -178,7 +189,7 @@ def _eval(args: argparse.Namespace) -> int:
             res = filter_report(filt, reader.episodes)
             read = "mirror-averaged" if filt.mirror_average else "read once"
             # A filter.pt is named by its folder; a name met twice gets its position added.
-            label = Path(str(f)).parent.name if Path(str(f)).name == "filter.pt" else Path(str(f)).name
+            label = filter_label(f)
             key = f"{filt.metadata['base_model']}, {read}, filtered by {label}"
             if key in out:
                 label = f"{label}-{args.filter.index(f) + 1}"

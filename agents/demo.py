@@ -390,12 +390,6 @@ def _same_filter(a: str | None, b: str | None) -> bool:
     return a == b or resolve_filter(a).resolve() == resolve_filter(b).resolve()
 
 
-def _filter_label(name: str) -> str:
-    """A filter as the video names it: a shipped name, a .pt by its file or, a run's filter.pt, by its folder."""
-    p = Path(name)
-    return p.parent.name if p.name == "filter.pt" else p.stem if p.suffix == ".pt" else p.name
-
-
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
@@ -485,8 +479,10 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
     for seg, n in zip(cfg.segments, steps):
         starts.append((t0, seg))
         t0 += n * dt
+    from perception.temporal import filter_label
+
     composer = Composer(f"softfinger | {label}", cfg.weights if cfg.perception_filter is None
-                        else f"{cfg.weights} + {_filter_label(cfg.perception_filter)}", t0, starts)
+                        else f"{cfg.weights} + {filter_label(cfg.perception_filter)}", t0, starts)
     hist: dict[str, Any] = {"t": [], "tip_err": [], "sensor_err": [], "tip_target": [], "tip_true": [], "tip_pred": [],
                             "dt": dt}
     rows: list[dict[str, Any]] = []

@@ -127,6 +127,8 @@ def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: b
                 # Episode ep of the p_i-th policy has seed + 1000 * p_i + ep, as in iter_episodes
                 # over all policies: collect from the first missing one on, in order.
                 start = todo[0]
+                if bar is not None:
+                    bar.update(start)  # those before it are there
                 for ep, e in enumerate(iter_episodes(n - start, seed + 1000 * p_i + start, randomize, policies=(policy,)),
                                        start=start):
                     path = folder / f"{tag}-{policy}-{ep:04d}.npz"

@@ -247,6 +247,13 @@ class MarkerFilter:
         return cls(net, meta)
 
 
+def filter_label(name_or_path: str | os.PathLike[str]) -> str:
+    """A filter as results and videos name it: a run's filter.pt by its folder, anything
+    else by its file name (a shipped name as it is)."""
+    p = Path(str(name_or_path))
+    return p.parent.name if p.name == "filter.pt" else p.name
+
+
 def resolve_filter(name_or_path: str | os.PathLike[str]) -> Path:
     """The .pt of a shipped filter name or of a path (a .pt, or a run folder holding filter.pt)."""
     return resolve_shipped(name_or_path, SHIPPED_FILTERS, WEIGHTS_DIR, "filter.pt", FilterError, "marker filter")

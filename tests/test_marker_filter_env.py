@@ -105,8 +105,6 @@ def test_gymnasium_vector_env_keeps_each_envs_history_across_autoreset(filter_pa
         obs, _, te, tr, info = venv.step(np.stack([a, -a]))
         for i in range(2):
             rows[i].append((info["markers_pred_mm"][i], obs["markers"][i]))
-    with pytest.raises(ValueError, match="reset_mask"):
-        venv.reset(options={"reset_mask": np.array([True, False])})
     venv.close()
     for i, (n, seed, sign) in enumerate(zip(LENGTHS, (4, 9), (1, -1))):
         # NEXT_STEP autoreset: steps 1..n, then step n + 1 is the next episode's reset
@@ -115,6 +113,41 @@ def test_gymnasium_vector_env_keeps_each_envs_history_across_autoreset(filter_pa
         flat = want[0] + want[1]
         assert len(flat) == len(rows[i]) == 12
         for (vm, vo), (sm, so) in zip(rows[i], flat):
+            np.testing.assert_allclose(vm, sm, atol=1e-5)
+            np.testing.assert_allclose(vo, so, atol=1e-6)
+
+
+def test_a_partial_reset_restarts_the_masked_envs_history_and_leaves_the_others(filter_path):
+    from gymnasium.vector import SyncVectorEnv
+
+    from softfinger_env.envs.perceived import PerceivedVectorEnv
+
+    subs = SyncVectorEnv([lambda: gym.make("SoftFingerReach-v0", obs_mode="image", max_episode_steps=50)] * 2)
+    venv = PerceivedVectorEnv(subs, perception_filter=filter_path)
+    with pytest.raises(ValueError, match="after a reset of every sub-env"):
+        venv.reset(options={"reset_mask": np.array([True, False])})
+    obs, info = venv.reset(seed=[4, 9])
+    rows = [[(info["markers_pred_mm"][i], obs["markers"][i])] for i in range(2)]
+    for a in ACTIONS[:3]:
+        obs, _, _, _, info = venv.step(np.stack([a, -a]))
+        for i in range(2):
+            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i]))
+    before = obs["markers"][1].copy()
+    obs, info = venv.reset(seed=[11, None], options={"reset_mask": np.array([True, False])})
+    # env 1 is left as it was: its last observation, not stepped, its entries masked out
+    np.testing.assert_array_equal(obs["markers"][1], before)
+    assert info["_markers_pred_mm"].tolist() == [True, False]
+    restarted = [(info["markers_pred_mm"][0], obs["markers"][0])]
+    for a in ACTIONS[3:7]:
+        obs, _, _, _, info = venv.step(np.stack([a, -a]))
+        restarted.append((info["markers_pred_mm"][0], obs["markers"][0]))
+        rows[1].append((info["markers_pred_mm"][1], obs["markers"][1]))
+    venv.close()
+    (one,) = _single(filter_path, 9, 50, [-ACTIONS[:7]])  # env 1: one episode, the partial reset unseen
+    (zero,) = _single(filter_path, 11, 50, [ACTIONS[3:7]])  # env 0: a new episode, a fresh history
+    for got, want in ((rows[1], one), (restarted, zero)):
+        assert len(got) == len(want)
+        for (vm, vo), (sm, so) in zip(got, want):
             np.testing.assert_allclose(vm, sm, atol=1e-5)
             np.testing.assert_allclose(vo, so, atol=1e-6)
 

@@ -384,17 +384,39 @@ class PerceivedVectorEnv(VectorWrapper):
         # Sub-envs whose episode ended on the last step: in NEXT_STEP autoreset their next
         # frame is a new episode's first, where the marker filter's history starts afresh.
         self._ended = np.zeros(self.num_envs, dtype=bool)
+        # The last perception of each sub-env (CNN markers, probabilities, predicted errors,
+        # CNN plausible, markers, plausible): what a partial reset gives the sub-envs it leaves.
+        self._last: tuple[np.ndarray, ...] | None = None
         self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.perceiver.check_sub_env_rates(env.get_attr("control_dt_s"), "PerceivedVectorEnv")
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
-    def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any], reset: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        markers, probs, unc, ok, pressure = self.perceiver.read_batch(obs)
+    def _perceive(self, obs: dict[str, np.ndarray], info: dict[str, Any], reset: np.ndarray,
+                  fresh: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Perceive a batch of rendered observations. `reset`: (N,) True where an episode
+        starts with this frame; `fresh`: (N,) True where the frame is new (None: all). A
+        partial reset (`options["reset_mask"]`) hands back the other sub-envs' last frames:
+        their perception is the one they last gave, and their filter history does not step."""
+        n = self.num_envs
+        fresh = np.ones(n, dtype=bool) if fresh is None else fresh
+        if fresh.all():
+            markers, probs, unc, ok, pressure = self.perceiver.read_batch(obs)
+        else:
+            part = self.perceiver.read_batch({k: np.asarray(v)[fresh] for k, v in obs.items()})
+            markers, probs, unc, ok = (last.copy() for last in self._last[:4])
+            for whole, new in zip((markers, probs, unc, ok), part[:4]):
+                whole[fresh] = new
+            pressure = None if part[4] is None else np.asarray(obs["pressure"], dtype=np.float64) * self.perceiver.max_kpa
         info = dict(info)
+        cnn, cnn_ok = markers, ok
         if self.perceiver.marker_filter is not None:
-            info["markers_cnn_mm"] = markers
+            info["markers_cnn_mm"] = cnn
             self.perceiver.reset_filter(reset)
-            markers, ok = self.perceiver.filter_step(markers, pressure, probs, ok)
+            markers, ok = self.perceiver.filter_step(cnn, pressure, probs, cnn_ok, active=fresh)
+            if not fresh.all():  # the rows the filter did not step pass unchanged: theirs is their last filtered reading
+                markers[~fresh] = self._last[4][~fresh]
+                ok[~fresh] = self._last[5][~fresh]
+        self._last = (cnn, probs, unc, cnn_ok, markers, ok)
         out = self.perceiver.perceived(obs, markers, probs, unc)
         if self.perceiver.has_uncertainty:
             info["perception_uncertainty_mm"] = unc
@@ -406,7 +428,7 @@ class PerceivedVectorEnv(VectorWrapper):
         info["perception_plausible"] = ok
         for key in PERCEPTION_INFO_KEYS:
             if key in info:
-                info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+                info[f"_{key}"] = fresh.copy()  # as Gymnasium's own entries: the sub-envs this call stepped or reset
         return out, info
 
     def _dead_workers(self) -> str:
@@ -422,12 +444,21 @@ class PerceivedVectorEnv(VectorWrapper):
             raise RuntimeError(f"{self._dead_workers()} of the vector env died; close it and make a new one") from exc
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        if self.perceiver.marker_filter is not None and options and "reset_mask" in options:
-            raise ValueError("PerceivedVectorEnv with a perception_filter resets its sub-envs together: a partial reset "
-                             "(options['reset_mask']) would need each env's last filtered reading kept; reset them all")
+        """Reset every sub-env, or those of `options["reset_mask"]` (Gymnasium's partial
+        reset: the others keep their episode, their last observation and their filter history)."""
+        # Read before the vector env, which pops it from `options` (and checks it).
+        mask = None if not options or "reset_mask" not in options else options["reset_mask"]
+        partial = mask is not None and not bool(np.all(mask))
+        if partial and self._last is None:
+            raise ValueError("PerceivedVectorEnv: a partial reset (options['reset_mask']) comes after a reset of every "
+                             "sub-env: the others keep the perception that gave them")
         obs, info = self._call(self.env.reset, seed=seed, options=options)
-        self._ended[:] = False
-        return self._perceive(obs, info, np.ones(self.num_envs, dtype=bool))
+        if not partial:
+            self._ended[:] = False
+            return self._perceive(obs, info, np.ones(self.num_envs, dtype=bool))
+        mask = np.asarray(mask, dtype=bool)
+        self._ended[mask] = False
+        return self._perceive(obs, info, mask, fresh=mask)
 
     def step(self, actions: np.ndarray):
         obs, reward, terminated, truncated, info = self._call(self.env.step, actions)

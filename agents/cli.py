@@ -109,11 +109,14 @@ def _train_filter(args: argparse.Namespace) -> int:
     from agents.marker_filter import FilterConfig, train_filter
 
     cfg = FilterConfig(weights=args.weights, mirror_average=args.mirror_average, episodes_randomised=args.episodes_randomised,
-                       episodes_nominal=args.episodes_nominal, hidden=args.hidden, epochs=args.epochs, seed=args.seed)
-    already = (Path(args.out) / "filter.pt").is_file()
+                       episodes_nominal=args.episodes_nominal, hidden=args.hidden, epochs=args.epochs, seed=args.seed,
+                       uncertainty_epochs=args.uncertainty_epochs)
+    before = Path(args.out) / "filter.pt"
+    before = before.read_bytes() if before.is_file() else None
     path = train_filter(args.out, cfg, progress=not getattr(args, "no_progress", False))
-    if already:
-        print(f"{args.out}: this filter is already trained; nothing to do")
+    if before is not None:
+        print(f"{args.out}: this filter is already trained; nothing to do" if path.read_bytes() == before
+              else f"{args.out}: the filter there now has its uncertainty head (its markers are as they were)")
     print(f"filter: {path}")
     return 0
 
@@ -600,6 +603,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=int, default=128, help="units in each of the filter's two hidden layers (default: %(default)s)")
     p.add_argument("--epochs", type=int, default=100, help="(default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="the fit's seed (the episodes' seeds are fixed; default: %(default)s)")
+    p.add_argument("--uncertainty-epochs", type=int, default=30, metavar="N",
+                   help="epochs of the uncertainty head, fitted after the markers' network (0: none, the observation keeps "
+                        "the CNN's own; a folder with a filter and no head gets one; default: %(default)s)")
     _out(p, "run folder: episodes/ (the CNN's readings, one .npz an episode), filter.pt + filter.json (the same --out resumes)")
     p.set_defaults(func=_train_filter, resolve=_filter_defaults)
 

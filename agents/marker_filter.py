@@ -28,7 +28,7 @@ import numpy as np
 
 from perception.files import atomic_write_bytes, atomic_write_json, remove_stale_temporaries
 from perception.inference import SHIPPED, BendingPerception, mirror_average_default, resolve_weights
-from perception.temporal import Episode, MarkerFilter, file_sha256, fit_filter
+from perception.temporal import Episode, MarkerFilter, file_sha256, fit_filter, fit_uncertainty
 
 from .perception_eval import EVAL_SEED, ROLLOUT_POLICIES, forward_batches, iter_episodes
 
@@ -49,12 +49,16 @@ class FilterConfig:
     hidden: int = 128
     epochs: int = 100
     seed: int = 0
+    # The uncertainty head (perception.temporal.fit_uncertainty), fitted after the markers'
+    # network on the same episodes; 0: none (the observation then keeps the CNN's own).
+    uncertainty_epochs: int = 30
 
     def __post_init__(self) -> None:
-        for name in ("episodes_randomised", "episodes_nominal", "hidden", "epochs"):
+        for name in ("episodes_randomised", "episodes_nominal", "hidden", "epochs", "uncertainty_epochs"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name.startswith("episodes") else 1)):
-                raise ValueError(f"{name} must be an integer >= {0 if name.startswith('episodes') else 1}, got {v!r}")
+            least = 1 if name in ("hidden", "epochs") else 0
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
         if max(self.episodes_randomised, self.episodes_nominal) > 1000:
             raise ValueError(f"at most 1000 episodes per policy (episode seeds are seed + 1000 * policy + episode), got "
                              f"{self.episodes_randomised} randomised and {self.episodes_nominal} nominal")
@@ -64,9 +68,15 @@ class FilterConfig:
 
 def read_episode(model: BendingPerception, episode: dict[str, Any], mirror_average: bool) -> Episode:
     """One rollout episode (`iter_episodes`) read by the CNN, as the filter learns from it."""
-    _, markers, _, _ = forward_batches(model, episode["images"], episode["pressure_kpa"] if model.reads_pressure else None,
-                                       mirror_average=mirror_average)
-    return Episode(markers.astype(np.float64), episode["pressure_kpa"], episode["markers_mm"])
+    return read_episode_with_uncertainty(model, episode, mirror_average)[0]
+
+
+def read_episode_with_uncertainty(model: BendingPerception, episode: dict[str, Any],
+                                  mirror_average: bool) -> tuple[Episode, np.ndarray, np.ndarray]:
+    """`read_episode`, and the CNN's uncertainty (T, 3) mm and novelty (T,) of each frame."""
+    _, markers, unc, nov = forward_batches(model, episode["images"], episode["pressure_kpa"] if model.reads_pressure else None,
+                                           mirror_average=mirror_average)
+    return Episode(markers.astype(np.float64), episode["pressure_kpa"], episode["markers_mm"]), unc, nov
 
 
 def _save_episode(path: Path, ep: Episode, policy: str, seed: int) -> None:
@@ -104,7 +114,12 @@ def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: b
     if base_path.exists():
         import json
 
-        if json.loads(base_path.read_text()) != base:
+        held = json.loads(base_path.read_text())
+        if "control_dt_s" not in held and {**held, "control_dt_s": control_dt_s} == base:
+            # A 0.26.0 folder: its episodes were stepped at the same rate, which it did not record yet.
+            atomic_write_json(base_path, base)
+            held = base
+        if held != base:
             raise ValueError(f"{folder} holds episodes read by another CNN or read mode ({base_path.read_text().strip()}), "
                              f"not {base}: give a new --out")
     else:
@@ -147,21 +162,36 @@ def collect_episodes(out: str | os.PathLike[str], cfg: FilterConfig, progress: b
 def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, progress: bool = False) -> Path:
     """Collect (or resume collecting) `cfg`'s episodes and fit the filter: `<out>/filter.pt`
     and `filter.json`. A folder that already holds a filter trained with `cfg` is left as
-    it is (its path is returned); one trained with another configuration is refused."""
+    it is (its path is returned); one that holds the same filter without an uncertainty
+    head (0.27.0's, or `uncertainty_epochs=0`) while `cfg` asks for one gets the head
+    fitted on its episodes, its markers unchanged; one trained with another configuration
+    is refused."""
     cfg = cfg or FilterConfig()
     out = Path(out)
     path = out / "filter.pt"
+    want = asdict(cfg)
     if path.exists():
         done = MarkerFilter.load(path)
-        if done.metadata.get("config") != asdict(cfg):
-            theirs = done.metadata.get("config") or {}
-            flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in theirs.items()
-                             if k in ("episodes_randomised", "episodes_nominal", "hidden", "epochs", "seed")
-                             and v != asdict(cfg).get(k))
-            raise ValueError(f"{out} holds a filter trained with {theirs}, not {asdict(cfg)}: give a new --out"
-                             + (f", or {flags} for the one it holds (train-filter's defaults changed in 0.27.0)"
-                                if flags else ""))
-        return path
+        # A filter of 0.27.0 or before has no uncertainty head and no key for it.
+        theirs = {"uncertainty_epochs": 0, **(done.metadata.get("config") or {})}
+        if theirs == want:
+            return path
+        if {**theirs, "uncertainty_epochs": want["uncertainty_epochs"]} == want and theirs["uncertainty_epochs"] == 0:
+            # The same filter asked for with an uncertainty head: fit the head on its episodes (the markers
+            # stay), its metadata brought up to date with what the episodes' base.json records.
+            episodes = collect_episodes(out, cfg, progress)
+            import json
+
+            done.metadata.update(json.loads((out / "episodes" / "base.json").read_text()))
+            return _fit_head(done, episodes, cfg, progress).save(path)
+        # The flags that name the filter there (a missing head is not among them: asked
+        # for with the rest, it is added).
+        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in theirs.items()
+                         if k in ("episodes_randomised", "episodes_nominal", "hidden", "epochs", "seed", "uncertainty_epochs")
+                         and v != want.get(k) and not (k == "uncertainty_epochs" and v == 0))
+        raise ValueError(f"{out} holds a filter trained with {theirs}, not {want}: give a new --out"
+                         + (f", or {flags} for the one it holds (train-filter's defaults changed in 0.27.0 and 0.28.0)"
+                            if flags else ""))
     episodes = collect_episodes(out, cfg, progress)
     import json
 
@@ -171,19 +201,43 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.epochs, unit="epoch", desc="fit")
-    filt = fit_filter(episodes, {**base, "config": asdict(cfg)}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
+    filt = fit_filter(episodes, {**base, "config": want}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
                       progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2e}"))))
     if bar is not None:
         bar.close()
+    if cfg.uncertainty_epochs:
+        filt = _fit_head(filt, episodes, cfg, progress)
     return filt.save(path)
+
+
+def _fit_head(filt: MarkerFilter, episodes: list[Episode], cfg: FilterConfig, progress: bool) -> MarkerFilter:
+    """`filt` with the uncertainty head of `cfg` fitted on `episodes`, its config now `cfg`'s."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.uncertainty_epochs, unit="epoch", desc="fit uncertainty")
+    with_head = fit_uncertainty(filt, episodes, cfg.uncertainty_epochs, seed=cfg.seed,
+                                progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2f}"))))
+    if bar is not None:
+        bar.close()
+    with_head.metadata["config"] = asdict(cfg)
+    return with_head
 
 
 def filtered_markers(filt: MarkerFilter, episodes: list[Episode]) -> list[np.ndarray]:
     """Each episode's markers (T, 3, 3) mm after the filter, run from its reset frame on."""
+    return [m for m, _ in filtered_with_uncertainty(filt, episodes)]
+
+
+def filtered_with_uncertainty(filt: MarkerFilter, episodes: list[Episode]) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """Each episode's filtered markers (T, 3, 3) mm and, for a filter with the uncertainty
+    head, their predicted RMS error (T, 3) mm (before any novelty is added; None without it)."""
     out = []
     for ep in episodes:
         stream = filt.stream(1)
-        out.append(np.stack([stream(m[None], p[None])[0] for m, p in zip(ep.cnn_markers_mm, ep.pressure_kpa)]))
+        rows = [stream.step(m[None], p[None]) for m, p in zip(ep.cnn_markers_mm, ep.pressure_kpa)]
+        out.append((np.stack([m[0] for m, _ in rows]), None if rows[0][1] is None else np.stack([u[0] for _, u in rows])))
     return out
 
 
@@ -199,8 +253,9 @@ class EpisodeReader:
         self.episodes: list[tuple[Episode, dict[str, Any]]] = []
 
     def __call__(self, e: dict[str, Any]) -> None:
-        self.episodes.append((read_episode(self.model, e, self.mirror_average),
-                              {"policy": e["policy"], "net_command": e["net_command"], "lighting": e["lighting"]}))
+        ep, unc, nov = read_episode_with_uncertainty(self.model, e, self.mirror_average)
+        self.episodes.append((ep, {"policy": e["policy"], "net_command": e["net_command"], "lighting": e["lighting"],
+                               "cnn_uncertainty_mm": unc, "novelty_excess_mm": self.model.novelty_excess_mm(nov)}))
 
 
 def filter_report(filt: MarkerFilter, episodes: list[tuple[Episode, dict[str, Any]]], frame_stride: int = 2) -> dict[str, Any]:
@@ -208,22 +263,37 @@ def filter_report(filt: MarkerFilter, episodes: list[tuple[Episode, dict[str, An
     the heat map) of the CNN alone and with the filter on episodes read by an `EpisodeReader`,
     on every `frame_stride`-th step (the frames `rollout_frames` takes). The filter runs on
     every step from the reset frame, as in the environments."""
-    from .perception_eval import RolloutFrames, rollout_report
+    from .perception_eval import RolloutFrames, rollout_report, uncertainty_vs_error
 
     sel = slice(1, None, frame_stride)  # step t is row t + 1, as rollout_frames takes them
-    raw, filtered, frames = [], [], []
+    raw, filtered, frames, cnn_unc, filt_unc = [], [], [], [], []
     for ep, meta in episodes:
         raw.append(ep.cnn_markers_mm[sel])
-        filtered.append(filtered_markers(filt, [ep])[0][sel])
+        markers, rms = filtered_with_uncertainty(filt, [ep])[0]
+        filtered.append(markers[sel])
+        if "cnn_uncertainty_mm" in meta:
+            cnn_unc.append(meta["cnn_uncertainty_mm"][sel])
+            if rms is not None:  # as the environments report it: the head's error plus what novelty adds
+                filt_unc.append((rms + meta["novelty_excess_mm"])[sel])
         frames.append(RolloutFrames(np.empty((len(raw[-1]), 0)), ep.true_markers_mm[sel], meta["net_command"][sel],
                                     np.array([meta["policy"]] * len(raw[-1])), meta["lighting"][sel]))
     cat = RolloutFrames(*(np.concatenate([getattr(f, k) for f in frames])
                           for k in ("images", "markers_mm", "net_command", "policy", "lighting")))
-    return {
-        "cnn": rollout_report(np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1), cat),
-        "filtered": rollout_report(np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1), cat),
-        "frames": len(cat.markers_mm),
-    }
+    cnn_err = np.linalg.norm(np.concatenate(raw) - cat.markers_mm, axis=-1)
+    filt_err = np.linalg.norm(np.concatenate(filtered) - cat.markers_mm, axis=-1)
+    out = {"cnn": rollout_report(cnn_err, cat), "filtered": rollout_report(filt_err, cat), "frames": len(cat.markers_mm)}
+    def judged(pred: np.ndarray, err: np.ndarray) -> dict[str, Any]:
+        rows = np.isfinite(pred).all(axis=1) & np.isfinite(err).all(axis=1)  # a non-finite reading is flagged, not judged
+        return {**uncertainty_vs_error(pred[rows], err[rows]), "frames": int(rows.sum())}
+
+    if len(cnn_unc) == len(episodes) and np.isfinite(np.concatenate(cnn_unc)).any():  # a CNN with the uncertainty head
+        cu = np.concatenate(cnn_unc)
+        out["cnn"]["uncertainty"] = judged(cu, cnn_err)
+        # what the observation's uncertainty would say of the filtered markers without the filter's head
+        out["filtered"]["cnn_uncertainty"] = judged(cu, filt_err)
+    if filt_unc and len(filt_unc) == len(episodes):
+        out["filtered"]["uncertainty"] = judged(np.concatenate(filt_unc), filt_err)
+    return out
 
 
 def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_SEED, randomize: bool = False,
@@ -250,5 +320,5 @@ def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_S
 
 
 __all__ = ["FilterConfig", "SEED_NOMINAL", "SEED_RANDOMISED", "EpisodeReader", "collect_episodes", "evaluate_filter",
-           "filter_report", "filtered_markers",
+           "filter_report", "filtered_markers", "filtered_with_uncertainty", "read_episode_with_uncertainty",
            "read_episode", "train_filter"]

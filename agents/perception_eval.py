@@ -368,6 +368,9 @@ def uncertainty_vs_error(predicted_mm: np.ndarray, err_mm: np.ndarray) -> dict[s
         "recall": float((warn & bad).sum() / bad.sum()) if bad.any() else None,
         "precision": float((warn & bad).sum() / warn.sum()) if warn.any() else None,
         "tip_mean_mm_when_not_warned": float(e[~warn].mean()) if (~warn).any() else None,
+        # Calibration: the actual RMS error over the predicted RMS, each marker (1: the size is right).
+        "actual_over_predicted_rms": [float(np.sqrt((err_mm[:, k] ** 2).mean() / (predicted_mm[:, k] ** 2).mean()))
+                                      if (predicted_mm[:, k] ** 2).mean() > 0 else None for k in range(err_mm.shape[1])],
     }
 
 

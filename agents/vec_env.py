@@ -48,41 +48,46 @@ class VecPerceived(VecEnvWrapper):
     def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
         obs, rewards, dones, infos = self.venv.step_wait()
         p = self.perceiver
-        markers, probs, unc, ok, pressure = p.read_batch(obs)
+        markers, probs, unc, ok, pressure, nov = p.read_batch(obs)
         # After an episode ends, obs is the next episode's first; the info belongs to the
         # last step, whose frame is terminal_observation["image"]: perceive those together.
         ended = [i for i in range(len(infos)) if dones[i] and "terminal_observation" in infos[i]]
         if ended:
             frames = {k: np.stack([infos[i]["terminal_observation"][k] for i in ended]) for k in self.venv.observation_space.spaces}
-            l_markers, l_probs, l_unc, l_ok, l_pressure = p.read_batch(frames)
-        cnn = l_cnn = None
+            l_markers, l_probs, l_unc, l_ok, l_pressure, l_nov = p.read_batch(frames)
+        cnn = l_cnn = cnn_unc = l_cnn_unc = None
         if p.marker_filter is not None:
             cnn, l_cnn = markers, (l_markers if ended else None)
+            cnn_unc, l_cnn_unc = unc, (l_unc if ended else None)
             # This step of every env's history: the last frame of an ended episode, the
             # next frame of the others; then the ended ones start afresh on their new first frame.
-            step_m, step_p, step_probs, step_ok = markers.copy(), pressure.copy(), probs.copy(), ok.copy()
+            step = [a.copy() for a in (markers, pressure, probs, ok, unc, nov)]
             if ended:
-                step_m[ended], step_p[ended], step_probs[ended], step_ok[ended] = l_markers, l_pressure, l_probs, l_ok
-            step_m, step_ok = p.filter_step(step_m, step_p, step_probs, step_ok)
+                for whole, last in zip(step, (l_markers, l_pressure, l_probs, l_ok, l_unc, l_nov)):
+                    whole[ended] = last
+            step_m, step_ok, step_unc = p.filter_step(*step)
             if ended:
-                l_markers, l_ok = step_m[ended], step_ok[ended]
+                l_markers, l_ok, l_unc = step_m[ended], step_ok[ended], step_unc[ended]
             new = np.asarray(dones, dtype=bool)
             p.reset_filter(new)
-            first_m, first_ok = p.filter_step(markers, pressure, probs, ok, active=new)
+            first_m, first_ok, first_unc = p.filter_step(markers, pressure, probs, ok, unc, nov, active=new)
             markers = np.where(new[:, None, None], first_m, step_m)
             ok = np.where(new, first_ok, step_ok)
+            unc = np.where(new[:, None], first_unc, step_unc)
         obs = p.perceived(obs, markers, probs, unc)
         for i, info in enumerate(infos):
             if "markers_true_mm" in info and not dones[i]:
                 info.update(Perceiver.info(markers[i], probs[i], info["markers_true_mm"], self._unc(unc, i), bool(ok[i]),
-                                           None if cnn is None else cnn[i]))
+                                           None if cnn is None else cnn[i],
+                                           None if cnn_unc is None else self._unc(cnn_unc, i)))
         if ended:
             last_obs = p.perceived(frames, l_markers, l_probs, l_unc)
             for j, i in enumerate(ended):
                 infos[i]["terminal_observation"] = {k: v[j] for k, v in last_obs.items()}
                 if "markers_true_mm" in infos[i]:
                     infos[i].update(Perceiver.info(l_markers[j], l_probs[j], infos[i]["markers_true_mm"],
-                                                   self._unc(l_unc, j), bool(l_ok[j]), None if l_cnn is None else l_cnn[j]))
+                                                   self._unc(l_unc, j), bool(l_ok[j]), None if l_cnn is None else l_cnn[j],
+                                                   None if l_cnn_unc is None else self._unc(l_cnn_unc, j)))
         return obs, rewards, dones, infos
 
 

@@ -317,6 +317,18 @@ class BendingPerception:
             unc, nov = u.numpy().astype(np.float64) * self.marker_scale_mm, v.numpy().astype(np.float64)
         return torch.softmax(logits, dim=1).numpy(), markers.numpy() * self.marker_scale_mm, unc, nov
 
+    def novelty_excess_mm(self, novelty: np.ndarray) -> np.ndarray:
+        """What the novelty adds to each marker's uncertainty (N, 3) mm: (novelty - 1)
+        times the marker's training spread where the novelty (N,) exceeds 1, else 0 (and
+        0 for NaN, a model without the head). `forward_full`'s uncertainty is the head's
+        RMS error plus this; a marker filter with its own error head adds this to its own."""
+        nov = np.asarray(novelty, dtype=np.float64).reshape(-1)
+        excess = np.clip(np.nan_to_num(nov - 1.0, nan=0.0), 0.0, None)
+        spread = getattr(self.net, "marker_spread", None)
+        if spread is None:
+            return np.zeros((len(nov), 3))
+        return excess[:, None] * spread.double().numpy()[None, :] * self.marker_scale_mm
+
     def predict(self, images: np.ndarray, curve_points: int = 50, resize: bool = False,
                 pressure_kpa: Any = None, mirror_average: bool = False) -> PerceptionOutput:
         """Perceive one RGB uint8 frame (H, W, 3) or a batch (N, H, W, 3): 640x480 endoscope

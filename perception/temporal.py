@@ -6,6 +6,7 @@ corrects what one frame cannot.
     stream = filt.stream(num_envs)            # one history per env
     stream.reset()                            # at each env's reset (a mask: some of them)
     markers_mm = stream(cnn_markers_mm, pressure_kpa)   # (N, 3, 3) mm, every step
+    markers_mm, rms_mm = stream.step(cnn_markers_mm, pressure_kpa)  # and each marker's predicted error (N, 3) mm
 
 Why: at large bends the blue section hides the tip from the base camera, so one frame
 and the chamber pressures place the tip only as well as the finger's pressure-to-bend
@@ -19,6 +20,13 @@ the CNN's error, which the filter adds back. It is trained on the CNN's own read
 environment rollouts (`agents.marker_filter`), so it corrects the CNN it was trained on
 and no other: its metadata names that model's weights (sha256) and read mode, and
 `check_base` refuses another.
+
+A second small network on the same features (the uncertainty head, 0.28.0:
+`fit_uncertainty`, fitted after the first on its residuals, so it changes no marker)
+predicts each filtered marker's RMS error: `stream.step(...)` gives it beside the
+markers, and the environments report it, plus what the frame's novelty adds, as the
+observation's `uncertainty` in place of the CNN's own (which estimates the unfiltered
+reading's error: 1.4-2.8 times the filtered one's on eval-perception's rollouts).
 
 A frame whose CNN output is not finite passes unchanged (still non-finite, so the
 plausibility check flags it) and leaves the history as it was.
@@ -61,6 +69,7 @@ LAGS = (1, 2)  # steps back whose change the features hold
 STIFFNESS_PRIOR = 0.05
 RESPONSE_MARKERS = (0, 1)  # the 40 and 70 mm markers: the ones the base camera sees well
 N_FEATURES = 9 + N_CHAMBERS + len(LAGS) * (9 + N_CHAMBERS) + len(RESPONSE_MARKERS) + 1
+ERROR_FLOOR_MM = 0.01  # the least error the uncertainty head learns to predict (fit_uncertainty)
 SHIPPED_FILTERS = ("filter-AP120k-bent", "filter-AP120k-bent-1320")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -79,7 +88,7 @@ class FilterNet(nn.Module):
     The features are standardised inside (`feature_mean`, `feature_std`, fitted on the
     training features)."""
 
-    def __init__(self, hidden: int = 128) -> None:
+    def __init__(self, hidden: int = 128, uncertainty: bool = False) -> None:
         super().__init__()
         if not (isinstance(hidden, int) and hidden > 0):
             raise ValueError(f"hidden must be a positive integer, got {hidden!r}")
@@ -88,20 +97,33 @@ class FilterNet(nn.Module):
         self.register_buffer("feature_std", torch.ones(N_FEATURES))
         self.mlp = nn.Sequential(nn.Linear(N_FEATURES, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 9))
+        # The filtered markers' own error: each marker's log mean squared error (units of
+        # l^2) from the same features, fitted after `mlp` on its residuals (`fit_uncertainty`).
+        self.unc_mlp = (nn.Sequential(nn.Linear(N_FEATURES, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                      nn.Linear(hidden, 3)) if uncertainty else None)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.mlp((features - self.feature_mean) / self.feature_std)
+
+    def log_squared_error(self, features: torch.Tensor) -> torch.Tensor:
+        """(N, 3) each filtered marker's predicted log squared error (units of l^2)."""
+        if self.unc_mlp is None:
+            raise ValueError("this filter has no uncertainty head (fit_uncertainty adds one)")
+        return self.unc_mlp((features - self.feature_mean) / self.feature_std)
 
 
 class FilterStream:
     """The filter's history for `n` envs stepped together (n = 1 for one env). Call it
     once per step with every env's CNN markers and pressures; `reset` at an env's reset."""
 
-    def __init__(self, weights: Sequence[tuple[np.ndarray, np.ndarray]], mean: np.ndarray, std: np.ndarray, n: int) -> None:
+    def __init__(self, weights: Sequence[tuple[np.ndarray, np.ndarray]], mean: np.ndarray, std: np.ndarray, n: int,
+                 unc_weights: Sequence[tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0):
             raise ValueError(f"a filter stream needs a positive number of envs, got {n!r}")
         self.n = int(n)
         self._layers = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in weights]
+        self._unc_layers = (None if unc_weights is None
+                            else [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in unc_weights])
         self._mean, self._std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
         depth = max(LAGS)
         # The last `depth` steps' markers (units of l) and pressures (units of the scale),
@@ -151,23 +173,43 @@ class FilterStream:
         self._fresh &= ~ok
         return feats, ok
 
+    @property
+    def has_uncertainty(self) -> bool:
+        """Whether `step` predicts the filtered markers' error (the filter has the head)."""
+        return self._unc_layers is not None
+
     def __call__(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, active: Any = None) -> np.ndarray:
         """The filtered markers (n, 3, 3) mm of this step's CNN markers (n, 3, 3) mm and
         measured pressures (n, 4) kPa. Rows with a non-finite input, and rows not `active`
         ((n,) bool; None: all), pass unchanged and leave their history as it was."""
+        return self.step(markers_mm, pressure_kpa, active)[0]
+
+    def step(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, active: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """`__call__`'s filtered markers and, for a filter with the uncertainty head, each
+        filtered marker's predicted RMS error (n, 3) mm (NaN on the rows passed unchanged);
+        None without the head."""
         markers_mm = np.asarray(markers_mm, dtype=np.float64)
         if markers_mm.shape != (self.n, 3, 3) or np.shape(pressure_kpa) != (self.n, N_CHAMBERS):
             raise ValueError(f"expected markers ({self.n}, 3, 3) mm and pressures ({self.n}, {N_CHAMBERS}) kPa, "
                              f"got {markers_mm.shape} and {np.shape(pressure_kpa)}")
         feats, ok = self.features(markers_mm, pressure_kpa, active)
-        h = (feats[ok] - self._mean) / self._std
-        for i, (w, b) in enumerate(self._layers):
-            h = h @ w.T + b
-            if i < len(self._layers) - 1:
-                h = np.maximum(h, 0.0)
+        x = (feats[ok] - self._mean) / self._std
         out = markers_mm.copy()
-        out[ok] += h.reshape(-1, 3, 3) * MARKER_SCALE_MM
-        return out
+        out[ok] += _mlp(self._layers, x).reshape(-1, 3, 3) * MARKER_SCALE_MM
+        if self._unc_layers is None:
+            return out, None
+        rms = np.full((self.n, 3), np.nan)
+        rms[ok] = np.exp(0.5 * _mlp(self._unc_layers, x)) * MARKER_SCALE_MM
+        return out, rms
+
+
+def _mlp(layers: Sequence[tuple[np.ndarray, np.ndarray]], h: np.ndarray) -> np.ndarray:
+    """Linear layers with ReLU between them, in numpy (float64)."""
+    for i, (w, b) in enumerate(layers):
+        h = h @ w.T + b
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    return h
 
 
 class MarkerFilter:
@@ -206,11 +248,20 @@ class MarkerFilter:
                               f"(control_hz {1.0 / float(want):.4g}); this env steps every {float(control_dt_s) * 1e3:g} ms: "
                               "its step-to-step changes would mean something else; train a filter at this rate")
 
+    @property
+    def has_uncertainty(self) -> bool:
+        """Whether the filter predicts its markers' error (`FilterStream.step`)."""
+        return self.net.unc_mlp is not None
+
     def stream(self, n: int = 1) -> FilterStream:
         """A fresh history for `n` envs."""
-        linears = [m for m in self.net.mlp if isinstance(m, nn.Linear)]
-        weights = [(lin.weight.detach().double().numpy(), lin.bias.detach().double().numpy()) for lin in linears]
-        return FilterStream(weights, self.net.feature_mean.double().numpy(), self.net.feature_std.double().numpy(), n)
+        def weights(seq: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy())
+                    for m in seq if isinstance(m, nn.Linear)]
+
+        return FilterStream(weights(self.net.mlp), self.net.feature_mean.double().numpy(),
+                            self.net.feature_std.double().numpy(), n,
+                            None if self.net.unc_mlp is None else weights(self.net.unc_mlp))
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write `path` (.pt state_dict) and its .json metadata, each atomically."""
@@ -238,9 +289,10 @@ class MarkerFilter:
         missing = [k for k in ("base_model_sha256", "mirror_average", "hidden") if k not in meta]
         if missing:
             raise FilterError(f"{meta_path} lacks {missing}")
-        net = FilterNet(int(meta["hidden"]))
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
+            # The file says whether it has the uncertainty head (0.28.0); 0.27.0's have none.
+            net = FilterNet(int(meta["hidden"]), uncertainty=any(str(k).startswith("unc_mlp.") for k in state))
             net.load_state_dict(state)
         except Exception as exc:
             raise FilterError(f"{path} is not a marker filter's state_dict for hidden={meta['hidden']}: {exc}") from exc
@@ -278,23 +330,31 @@ def sequence_features(seq: Episode) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([f[0] for f, _ in rows]), np.array([bool(ok[0]) for _, ok in rows])
 
 
+def _training_rows(sequences: Sequence[Episode]) -> tuple[np.ndarray, np.ndarray]:
+    """Features (M, N_FEATURES) and the CNN's errors (M, 9) (units of l) of the steps a
+    filter learns from: those whose CNN output and truth are finite."""
+    feats = [sequence_features(s) for s in sequences]
+    x, taking = np.concatenate([f for f, _ in feats]), np.concatenate([ok for _, ok in feats])
+    y = np.concatenate([((s.true_markers_mm - s.cnn_markers_mm) / MARKER_SCALE_MM).reshape(-1, 9) for s in sequences])
+    keep = taking & np.isfinite(y).all(axis=1)
+    return x[keep], y[keep]
+
+
 def fit_filter(sequences: Sequence[Episode], metadata: dict[str, Any], hidden: int = 128, epochs: int = 300,
                batch_size: int = 256, lr: float = 1e-3, weight_decay: float = 1e-5, seed: int = 0,
-               progress: Any = None) -> MarkerFilter:
+               progress: Any = None, uncertainty_epochs: int = 0) -> MarkerFilter:
     """Train a filter on episodes of one CNN (`metadata` must name it: `base_model`,
     `base_model_sha256`, `mirror_average`): squared error of the corrected markers (units
     of l), Adam. Rows whose CNN output is not finite are left out (the filter passes them
-    unchanged). The same seed and sequences give the same filter."""
+    unchanged). `uncertainty_epochs` > 0 then fits the uncertainty head on the same
+    episodes (`fit_uncertainty`; the markers are those without it). The same seed and
+    sequences give the same filter."""
     if not sequences:
         raise ValueError("fit_filter needs at least one episode")
     missing = [k for k in ("base_model", "base_model_sha256", "mirror_average") if k not in metadata]
     if missing:
         raise ValueError(f"fit_filter's metadata must name the CNN it corrects: missing {missing}")
-    feats = [sequence_features(s) for s in sequences]
-    x, taking = np.concatenate([f for f, _ in feats]), np.concatenate([ok for _, ok in feats])
-    y = np.concatenate([((s.true_markers_mm - s.cnn_markers_mm) / MARKER_SCALE_MM).reshape(-1, 9) for s in sequences])
-    keep = taking & np.isfinite(y).all(axis=1)
-    x, y = x[keep], y[keep]
+    x, y = _training_rows(sequences)
     gen = torch.Generator().manual_seed(int(seed))
     torch.manual_seed(int(seed))
     net = FilterNet(hidden)
@@ -317,8 +377,57 @@ def fit_filter(sequences: Sequence[Episode], metadata: dict[str, Any], hidden: i
             "stiffness_prior": STIFFNESS_PRIOR, "response_markers": list(RESPONSE_MARKERS), "n_features": N_FEATURES,
             "fit": {"frames": int(len(x)), "episodes": len(sequences), "epochs": int(epochs), "batch_size": batch_size,
                     "lr": lr, "weight_decay": weight_decay, "seed": int(seed)}, **metadata}
+    filt = MarkerFilter(net.eval(), meta)
+    if uncertainty_epochs:
+        filt = fit_uncertainty(filt, sequences, uncertainty_epochs, batch_size, lr, weight_decay, seed)
+    return filt
+
+
+def fit_uncertainty(filt: MarkerFilter, sequences: Sequence[Episode], epochs: int = 30, batch_size: int = 256,
+                    lr: float = 1e-3, weight_decay: float = 1e-5, seed: int = 0, progress: Any = None) -> MarkerFilter:
+    """`filt` with an uncertainty head fitted on `sequences` (episodes of its CNN): each
+    filtered marker's squared error under a predicted variance, Gaussian negative
+    log-likelihood (log s2 + e2 / s2, minimised by s2 = E[e2 | features]), Adam; the
+    markers' network is copied unchanged, so the markers are exactly `filt`'s. The same
+    seed and sequences give the same head."""
+    if not sequences:
+        raise ValueError("fit_uncertainty needs at least one episode")
+    if not (isinstance(epochs, int) and not isinstance(epochs, bool) and epochs > 0):
+        raise ValueError(f"uncertainty epochs must be a positive integer, got {epochs!r}")
+    x, y = _training_rows(sequences)
+    xt = torch.from_numpy(x).float()
+    net = FilterNet(filt.net.hidden, uncertainty=True)
+    # The markers' network and feature scaling, as they are (the head is the only part missing).
+    missing, unexpected = net.load_state_dict(filt.net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("unc_mlp.") for k in missing):
+        raise ValueError(f"fit_uncertainty: the filter's state does not fit FilterNet (missing {missing}, unexpected {unexpected})")
+    with torch.no_grad():  # the filtered markers' errors (units of l); float32, as the net trains
+        corr = np.asarray(net(xt).double().numpy())
+    # A floor of (ERROR_FLOOR_MM)^2 under each squared error: an exact marker would drive
+    # its predicted variance to 0 and its log to -inf.
+    e2 = torch.from_numpy(((y - corr).reshape(-1, 3, 3) ** 2).sum(axis=2) + (ERROR_FLOOR_MM / MARKER_SCALE_MM) ** 2).float()
+    gen = torch.Generator().manual_seed(int(seed) + 1)
+    torch.manual_seed(int(seed) + 1)
+    head = FilterNet(filt.net.hidden, uncertainty=True).unc_mlp
+    assert head is not None
+    net.unc_mlp = head
+    opt = torch.optim.Adam(head.parameters(), lr=lr, weight_decay=weight_decay)
+    for _ in range(int(epochs)):
+        perm = torch.randperm(len(xt), generator=gen)
+        for b in range(0, len(xt), batch_size):
+            i = perm[b : b + batch_size]
+            log_var = net.log_squared_error(xt[i])
+            loss = (log_var + e2[i] / torch.exp(log_var).clamp_min(1e-12)).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if progress is not None:
+            progress(float(loss.detach()))
+    meta = {**filt.metadata, "uncertainty": {"frames": int(len(x)), "episodes": len(sequences), "epochs": int(epochs),
+                                             "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
+                                             "seed": int(seed)}}
     return MarkerFilter(net.eval(), meta)
 
 
 __all__ = ["FILTER_FORMAT", "FILTER_VERSION", "FilterError", "FilterNet", "FilterStream", "MarkerFilter", "N_FEATURES",
-           "SHIPPED_FILTERS", "Episode", "file_sha256", "fit_filter", "resolve_filter", "sequence_features"]
+           "SHIPPED_FILTERS", "Episode", "file_sha256", "fit_filter", "fit_uncertainty", "resolve_filter", "sequence_features"]

@@ -19,22 +19,24 @@ ACTIONS = np.random.default_rng(1).uniform(-1, 1, (12, 4)).astype(np.float32)
 
 @pytest.fixture(scope="module")
 def filter_path(tmp_path_factory):
-    """A filter for the default CNN with random weights: corrections of a few mm that
-    depend on the history, so a missed reset or a wrong row shows."""
-    net = FilterNet(8)
+    """A filter for the default CNN with random weights: corrections of a few mm and
+    predicted errors of 1-5 mm that depend on the history, so a missed reset or a wrong
+    row shows."""
+    net = FilterNet(8, uncertainty=True)
     g = torch.Generator().manual_seed(7)
     with torch.no_grad():
         for p in net.parameters():
             p.copy_(torch.randn(p.shape, generator=g) * 0.3)
+        net.unc_mlp[-1].bias.fill_(np.log(0.02 ** 2))  # about 2 mm
     meta = {"format": "softfinger-marker-filter", "version": 1, "hidden": 8, "base_model": BASE,
-            "base_model_sha256": file_sha256(resolve_weights(BASE)), "mirror_average": True}
+            "base_model_sha256": file_sha256(resolve_weights(BASE)), "mirror_average": True}  # the file says it has the head
     return MarkerFilter(net, meta).save(tmp_path_factory.mktemp("filter") / "filter.pt")
 
 
 def _replay(path, infos):
-    """The filter run afresh over one episode's CNN markers and pressures."""
+    """The filter run afresh over one episode's CNN markers and pressures: (markers, predicted error) a step."""
     stream = MarkerFilter.load(path).stream(1)
-    return [stream(i["markers_cnn_mm"][None], i["pressure_kpa"][None])[0] for i in infos]
+    return [tuple(a[0] for a in stream.step(i["markers_cnn_mm"][None], i["pressure_kpa"][None])) for i in infos]
 
 
 def _episodes(path, seed, n_steps, max_steps):
@@ -59,9 +61,13 @@ def test_one_env_filters_the_cnns_markers_over_its_episode_and_restarts_at_reset
     eps = _episodes(filter_path, seed=4, n_steps=9, max_steps=5)
     assert [len(e[0]) for e in eps] == [6, 5]  # reset + 5 steps, then reset + 4 steps
     for infos, obs in eps:
-        for want, info, o in zip(_replay(filter_path, infos), infos, obs):
+        for (want, rms), info, o in zip(_replay(filter_path, infos), infos, obs):
             np.testing.assert_allclose(info["markers_pred_mm"], want, atol=1e-9)
             np.testing.assert_allclose(o["markers"], np.clip(want.ravel() / 100.0, -1.2, 1.2), atol=1e-6)
+            # the filter's predicted error replaces the CNN's (these nominal frames add no novelty)
+            np.testing.assert_allclose(info["perception_uncertainty_mm"], rms, atol=1e-9)
+            np.testing.assert_allclose(o["uncertainty"], rms / 100.0, atol=1e-6)
+            assert np.abs(info["perception_uncertainty_cnn_mm"] - rms).max() > 0.05
             err = np.linalg.norm(want - info["markers_true_mm"], axis=1).mean()
             assert info["perception_error_mm"] == pytest.approx(err, abs=1e-9)
     # the filter moves the markers, by amounts that depend on the history
@@ -76,10 +82,10 @@ def _single(path, seed, max_steps, actions_by_episode):
     out = []
     for k, acts in enumerate(actions_by_episode):
         obs, info = env.reset(seed=seed if k == 0 else None)
-        ep = [(info["markers_pred_mm"], obs["markers"])]
+        ep = [(info["markers_pred_mm"], obs["markers"], obs["uncertainty"])]
         for a in acts:
             obs, _, te, tr, info = env.step(a)
-            ep.append((info["markers_pred_mm"], obs["markers"]))
+            ep.append((info["markers_pred_mm"], obs["markers"], obs["uncertainty"]))
         out.append(ep)
     env.close()
     return out
@@ -100,11 +106,11 @@ def test_gymnasium_vector_env_keeps_each_envs_history_across_autoreset(filter_pa
     venv = PerceivedVectorEnv(subs, perception_filter=filter_path)
     acts = np.concatenate([ACTIONS, ACTIONS[::-1]])[:11]
     obs, info = venv.reset(seed=[4, 9])
-    rows = [[(info["markers_pred_mm"][i], obs["markers"][i])] for i in range(2)]
+    rows = [[(info["markers_pred_mm"][i], obs["markers"][i], obs["uncertainty"][i])] for i in range(2)]
     for a in acts:
         obs, _, te, tr, info = venv.step(np.stack([a, -a]))
         for i in range(2):
-            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i]))
+            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i], obs["uncertainty"][i]))
     venv.close()
     for i, (n, seed, sign) in enumerate(zip(LENGTHS, (4, 9), (1, -1))):
         # NEXT_STEP autoreset: steps 1..n, then step n + 1 is the next episode's reset
@@ -112,9 +118,10 @@ def test_gymnasium_vector_env_keeps_each_envs_history_across_autoreset(filter_pa
         want = _single(filter_path, seed, n, [sign * acts[:n], sign * acts[n + 1:]])
         flat = want[0] + want[1]
         assert len(flat) == len(rows[i]) == 12
-        for (vm, vo), (sm, so) in zip(rows[i], flat):
+        for (vm, vo, vu), (sm, so, su) in zip(rows[i], flat):
             np.testing.assert_allclose(vm, sm, atol=1e-5)
             np.testing.assert_allclose(vo, so, atol=1e-6)
+            np.testing.assert_allclose(vu, su, atol=1e-6)
 
 
 def test_a_partial_reset_restarts_the_masked_envs_history_and_leaves_the_others(filter_path):
@@ -127,29 +134,31 @@ def test_a_partial_reset_restarts_the_masked_envs_history_and_leaves_the_others(
     with pytest.raises(ValueError, match="after a reset of every sub-env"):
         venv.reset(options={"reset_mask": np.array([True, False])})
     obs, info = venv.reset(seed=[4, 9])
-    rows = [[(info["markers_pred_mm"][i], obs["markers"][i])] for i in range(2)]
+    rows = [[(info["markers_pred_mm"][i], obs["markers"][i], obs["uncertainty"][i])] for i in range(2)]
     for a in ACTIONS[:3]:
         obs, _, _, _, info = venv.step(np.stack([a, -a]))
         for i in range(2):
-            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i]))
-    before = obs["markers"][1].copy()
+            rows[i].append((info["markers_pred_mm"][i], obs["markers"][i], obs["uncertainty"][i]))
+    before, before_unc = obs["markers"][1].copy(), obs["uncertainty"][1].copy()
     obs, info = venv.reset(seed=[11, None], options={"reset_mask": np.array([True, False])})
     # env 1 is left as it was: its last observation, not stepped, its entries masked out
     np.testing.assert_array_equal(obs["markers"][1], before)
     assert info["_markers_pred_mm"].tolist() == [True, False]
-    restarted = [(info["markers_pred_mm"][0], obs["markers"][0])]
+    np.testing.assert_array_equal(obs["uncertainty"][1], before_unc)
+    restarted = [(info["markers_pred_mm"][0], obs["markers"][0], obs["uncertainty"][0])]
     for a in ACTIONS[3:7]:
         obs, _, _, _, info = venv.step(np.stack([a, -a]))
-        restarted.append((info["markers_pred_mm"][0], obs["markers"][0]))
-        rows[1].append((info["markers_pred_mm"][1], obs["markers"][1]))
+        restarted.append((info["markers_pred_mm"][0], obs["markers"][0], obs["uncertainty"][0]))
+        rows[1].append((info["markers_pred_mm"][1], obs["markers"][1], obs["uncertainty"][1]))
     venv.close()
     (one,) = _single(filter_path, 9, 50, [-ACTIONS[:7]])  # env 1: one episode, the partial reset unseen
     (zero,) = _single(filter_path, 11, 50, [ACTIONS[3:7]])  # env 0: a new episode, a fresh history
     for got, want in ((rows[1], one), (restarted, zero)):
         assert len(got) == len(want)
-        for (vm, vo), (sm, so) in zip(got, want):
+        for (vm, vo, vu), (sm, so, su) in zip(got, want):
             np.testing.assert_allclose(vm, sm, atol=1e-5)
             np.testing.assert_allclose(vo, so, atol=1e-6)
+            np.testing.assert_allclose(vu, su, atol=1e-6)
 
 
 def test_sb3_vec_env_filters_terminal_observations_with_the_old_history_and_restarts(filter_path):
@@ -176,13 +185,18 @@ def test_sb3_vec_env_filters_terminal_observations_with_the_old_history_and_rest
                 assert not dones[i]
                 np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep1[t + 1][0], atol=1e-5)
                 np.testing.assert_allclose(obs["markers"][i], ep1[t + 1][1], atol=1e-6)
+                np.testing.assert_allclose(obs["uncertainty"][i], ep1[t + 1][2], atol=1e-6)
             elif t + 1 == n:
                 assert dones[i]
                 np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep1[n][0], atol=1e-5)
                 np.testing.assert_allclose(infos[i]["terminal_observation"]["markers"], ep1[n][1], atol=1e-6)
+                np.testing.assert_allclose(infos[i]["terminal_observation"]["uncertainty"], ep1[n][2], atol=1e-6)
                 np.testing.assert_allclose(obs["markers"][i], ep2[0][1], atol=1e-6)  # fresh history
+                np.testing.assert_allclose(obs["uncertainty"][i], ep2[0][2], atol=1e-6)
             else:
                 np.testing.assert_allclose(infos[i]["markers_pred_mm"], ep2[t + 1 - n][0], atol=1e-5)
+                if not dones[i]:  # (on the step that ends it, obs is the next episode's first)
+                    np.testing.assert_allclose(obs["uncertainty"][i], ep2[t + 1 - n][2], atol=1e-6)
 
 
 def test_a_filter_for_another_cnn_or_read_mode_is_refused(filter_path):
@@ -223,6 +237,32 @@ def test_train_filter_resumes_an_interrupted_collection_and_says_when_done(tmp_p
     assert "already trained; nothing to do" in capsys.readouterr().out
     assert main([*args[:-4], "--epochs", "3", "--out", str(tmp_path)]) == 2  # another configuration: refused,
     assert "or --epochs 2 for the one it holds" in capsys.readouterr().err  # naming the flags of the one there
+    assert MarkerFilter.load(tmp_path).has_uncertainty  # train-filter's default fits the head too
+    # A folder of a filter without the head (0.27.0's, or --uncertainty-epochs 0) gets one; its markers stay.
+    plain = tmp_path / "plain"
+    assert main([*args[:-2], "--uncertainty-epochs", "0", "--out", str(plain)]) == 0
+    before = MarkerFilter.load(plain)
+    assert not before.has_uncertainty
+    capsys.readouterr()
+    assert main([*args[:-4], "--epochs", "3", "--out", str(plain)]) == 2  # another fit: refused, naming the flags
+    err = capsys.readouterr().err  # that give it its head (the missing head is not one of them)
+    assert "or --epochs 2 for the one it holds" in err and "--uncertainty-epochs" not in err
+    # as a 0.26.0 folder, whose base.json did not record the episodes' rate yet
+    import json
+
+    base = plain / "episodes" / "base.json"
+    held = json.loads(base.read_text())
+    base.write_text(json.dumps({k: v for k, v in held.items() if k != "control_dt_s"}))
+    assert main([*args[:-2], "--out", str(plain)]) == 0
+    assert "now has its uncertainty head" in capsys.readouterr().out
+    after = MarkerFilter.load(plain)
+    assert after.has_uncertainty and after.metadata["config"]["uncertainty_epochs"] == 30
+    assert json.loads(base.read_text()) == held and after.metadata["control_dt_s"] == held["control_dt_s"]
+    for k, v in before.net.state_dict().items():
+        assert torch.equal(v, after.net.state_dict()[k]), k
+    fresh = MarkerFilter.load(tmp_path)  # the same episodes and seeds, the head fitted in one run: the same filter
+    for k, v in fresh.net.state_dict().items():
+        assert torch.equal(v, after.net.state_dict()[k]), k
 
 
 @pytest.mark.slow
@@ -244,6 +284,13 @@ def test_the_shipped_filters_are_for_the_default_cnn_and_lower_its_error_on_held
     assert filt.metadata["config"]["episodes_randomised"] >= 120 and filt.metadata["fit"]["episodes"] >= 480
 
 
+@pytest.mark.parametrize("name", ["filter-AP120k-bent", "filter-AP120k-bent-1320"])
+def test_the_shipped_filters_say_their_rate_and_carry_the_uncertainty_head(name):
+    filt = MarkerFilter.load(name)
+    assert filt.metadata["control_dt_s"] == pytest.approx(1 / 30, abs=1e-3)  # what check_rate refuses others by
+    assert filt.has_uncertainty and filt.metadata["config"]["uncertainty_epochs"] == filt.metadata["uncertainty"]["epochs"]
+
+
 def test_train_filters_defaults_are_the_newest_shipped_filters_recipe():
     # `softfinger train-filter --out DIR` remakes filter-AP120k-bent-1320 (its config recorded in its metadata).
     from dataclasses import asdict
@@ -254,9 +301,10 @@ def test_train_filters_defaults_are_the_newest_shipped_filters_recipe():
     meta = MarkerFilter.load("filter-AP120k-bent-1320").metadata
     assert meta["config"] == asdict(FilterConfig())
     args = build_parser().parse_args(["train-filter", "--out", "x"])
-    assert (args.episodes_randomised, args.episodes_nominal, args.hidden, args.epochs, args.seed) == (
-        FilterConfig.episodes_randomised, FilterConfig.episodes_nominal, FilterConfig.hidden, FilterConfig.epochs,
-        FilterConfig.seed)
+    assert (args.episodes_randomised, args.episodes_nominal, args.hidden, args.epochs, args.seed,
+            args.uncertainty_epochs) == (FilterConfig.episodes_randomised, FilterConfig.episodes_nominal,
+                                         FilterConfig.hidden, FilterConfig.epochs, FilterConfig.seed,
+                                         FilterConfig.uncertainty_epochs)
 
 
 @pytest.mark.parametrize("n_envs", [1, 2])
@@ -345,7 +393,7 @@ def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
     # train-filter reads episodes with torch (read_episode) from info's pressures; the env
     # reads with ONNX Runtime from the observation's. Along one randomised episode both
     # paths, then the filter over them, must give the same markers.
-    from agents.marker_filter import filtered_markers, read_episode
+    from agents.marker_filter import filtered_with_uncertainty, read_episode_with_uncertainty
     from perception.inference import BendingPerception
 
     actions = np.random.default_rng(4).uniform(-1, 1, (40, 4)).astype(np.float32)
@@ -361,12 +409,18 @@ def test_the_env_filters_what_the_filter_was_trained_on_step_for_step():
     episode = {"images": np.stack([o["image"] for o, _ in rows]),
                "pressure_kpa": np.array([i["pressure_kpa"] for _, i in rows], dtype=np.float64),
                "markers_mm": np.array([i["markers_true_mm"] for _, i in rows])}
-    ep = read_episode(BendingPerception.load(BASE), episode, mirror_average=True)
+    model = BendingPerception.load(BASE)
+    ep, cnn_unc, nov = read_episode_with_uncertainty(model, episode, mirror_average=True)
     np.testing.assert_allclose(ep.cnn_markers_mm, [j["markers_cnn_mm"] for j in env_rows], atol=1e-4)  # measured 1.5e-5
-    offline = filtered_markers(MarkerFilter.load("filter-AP120k-bent"), [ep])[0]
+    np.testing.assert_allclose(cnn_unc, [j["perception_uncertainty_cnn_mm"] for j in env_rows], atol=1e-4)
+    ((offline, rms),) = filtered_with_uncertainty(MarkerFilter.load("filter-AP120k-bent"), [ep])
     online = np.array([j["markers_pred_mm"] for j in env_rows])
     np.testing.assert_allclose(online, offline, atol=1e-4)
     assert np.abs(online - ep.cnn_markers_mm).max() > 0.1  # the filter did correct them
+    # the shipped filter's own error estimate, with what the frames' novelty adds, is the env's
+    np.testing.assert_allclose([j["perception_uncertainty_mm"] for j in env_rows], rms + model.novelty_excess_mm(nov),
+                               atol=1e-3)
+    assert np.abs(rms - cnn_unc).mean() > 0.1
 
 
 @pytest.mark.slow
@@ -384,8 +438,11 @@ def test_eval_perception_measures_a_filter_in_the_same_pass_as_the_models(tmp_pa
     got = json.loads((tmp_path / "e" / "eval_perception.json").read_text())
     entry = got[f"{BASE}, mirror-averaged, filtered by {filter_path.parent.name}"]  # a filter.pt goes by its folder
     want = evaluate_filter(MarkerFilter.load(filter_path), n_episodes=1, seed=10_000)
-    for part in ("overall", "per_policy", "per_lighting", "heatmap"):
+    for part in ("overall", "per_policy", "per_lighting", "heatmap", "uncertainty", "cnn_uncertainty"):
         assert entry[part] == json.loads(json.dumps(want["filtered"][part]))  # the same episodes, the same numbers
+    # the filter's head (random here) says nothing like the CNN's own of the filtered markers
+    assert entry["uncertainty"]["actual_over_predicted_rms"] != pytest.approx(
+        entry["cnn_uncertainty"]["actual_over_predicted_rms"], rel=0.05)
 
     def flat(d, pre=""):
         return {k: v for key, val in d.items() for k, v in (flat(val, f"{pre}{key}/").items() if isinstance(val, dict)
@@ -395,3 +452,24 @@ def test_eval_perception_measures_a_filter_in_the_same_pass_as_the_models(tmp_pa
     assert flat(entry["cnn_alone"]) == pytest.approx(flat(got[f"{BASE}, mirror-averaged"]["overall"]), rel=1e-5)
     assert entry["rollouts"]["frames"] == want["rollouts"]["frames"] == got[BASE]["rollouts"]["frames"]
     assert entry["overall"]["mean_mm"] != pytest.approx(entry["cnn_alone"]["mean_mm"], rel=1e-3)  # the filter acts
+
+
+def test_the_filters_uncertainty_is_its_predicted_error_plus_what_the_frames_novelty_adds(filter_path, tmp_path):
+    from softfinger_env.envs.perceived import Perceiver
+
+    p = Perceiver(BASE, marker_filter=filter_path)
+    markers, pressure = np.full((3, 3, 3), 10.0), np.full((3, 4), 20.0)
+    cnn_unc = np.full((3, 3), 0.7)
+    out, ok, unc = p.filter_step(markers, pressure, np.full((3, 4), 0.25), np.ones(3, bool), cnn_unc,
+                                 np.array([0.5, 1.0, 2.5]))
+    want_m, rms = MarkerFilter.load(filter_path).stream(3).step(markers, pressure)
+    spread_mm = p.model.net.marker_spread.double().numpy() * p.model.marker_scale_mm
+    assert spread_mm.min() > 1.0  # the default CNN's markers spread over its training frames
+    np.testing.assert_allclose(out, want_m, atol=1e-12)
+    np.testing.assert_allclose(unc, rms + np.array([0.0, 0.0, 1.5])[:, None] * spread_mm, atol=1e-9)
+    # a filter without the head gives the CNN's uncertainty as it came
+    plain = MarkerFilter.load(filter_path)
+    plain = MarkerFilter(FilterNet(8), {k: v for k, v in plain.metadata.items() if k != "uncertainty"}).save(tmp_path / "f.pt")
+    p_plain = Perceiver(BASE, marker_filter=plain)
+    assert p_plain.filter_step(markers, pressure, np.full((3, 4), 0.25), np.ones(3, bool), cnn_unc,
+                               np.array([0.5, 1.0, 2.5]))[2] is cnn_unc

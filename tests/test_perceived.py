@@ -69,13 +69,13 @@ def test_gymnasium_vector_env_runs_one_forward_per_step_and_matches_the_single_e
     seeds = [11, 12, 13]
     venv = make_perceived_vec("SoftFingerTrack-v0", num_envs=3, vectorization_mode="sync", trajectory="circle")
     sizes = []
-    forward = Perceiver.__call__
+    forward = Perceiver.read  # every path reads through it (`__call__` too)
 
     def counting(self, images, pressure_kpa=None):
         sizes.append(len(images))
         return forward(self, images, pressure_kpa)
 
-    monkeypatch.setattr(Perceiver, "__call__", counting)
+    monkeypatch.setattr(Perceiver, "read", counting)
     assert venv.single_observation_space == gym.make("SoftFingerTrack-v0", obs_mode="perception").observation_space
     obs, info = venv.reset(seed=seeds)
     batched = [(obs, info)]

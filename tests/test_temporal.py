@@ -10,7 +10,7 @@ import torch
 
 from perception.inference import resolve_weights
 from perception.temporal import (LAGS, N_FEATURES, STIFFNESS_PRIOR, Episode, FilterError, FilterNet, MarkerFilter,
-                                 file_sha256, fit_filter, resolve_filter, sequence_features)
+                                 file_sha256, fit_filter, fit_uncertainty, resolve_filter, sequence_features)
 
 BASE = "loop-AP120k-bent"
 
@@ -176,3 +176,52 @@ def test_fit_learns_a_lag_error_and_is_deterministic():
     assert f1.metadata["fit"]["episodes"] == 30 and f1.metadata["base_model"] == BASE
     with pytest.raises(ValueError, match="must name the CNN"):
         fit_filter(eps, {"base_model": BASE})
+
+
+def test_the_uncertainty_head_learns_where_the_filtered_markers_are_wrong_and_leaves_them_as_they_were(tmp_path):
+    # A CNN whose tip is noisy in proportion to the up chamber's pressure (0-6 mm RMS) and
+    # exact otherwise, under a filter that passes it unchanged (all weights 0): the
+    # filtered error is that noise, which the head must predict from the pressures.
+    rng = np.random.default_rng(1)
+    eps = []
+    for _ in range(44):
+        true, p = _walk(60, seed=int(rng.integers(1 << 30)))
+        true, p = true[:, 0], p[:, 0]
+        cnn = true.copy()
+        cnn[:, 2] += rng.normal(0.0, 1.0, (60, 3)) * (6.0 * p[:, :1] / 100.0) / np.sqrt(3.0)
+        eps.append(Episode(cnn, p, true))
+    zero = _filter(None)
+    f1 = fit_uncertainty(zero, eps[:40], epochs=200, batch_size=64, seed=2)
+    assert not zero.has_uncertainty and f1.has_uncertainty and f1.metadata["uncertainty"]["epochs"] == 200
+    a, b = (fit_uncertainty(zero, eps[:5], epochs=3, seed=2) for _ in range(2))  # the same seed, the same head
+    for (k, x), y in zip(a.net.state_dict().items(), b.net.state_dict().values()):
+        assert torch.equal(x, y), k
+    back = MarkerFilter.load(f1.save(tmp_path / "f.pt"))
+    pred, err, noise = [], [], []
+    for ep in eps[40:]:
+        s, s1 = back.stream(1), f1.stream(1)
+        for m, q, t in zip(ep.cnn_markers_mm, ep.pressure_kpa, ep.true_markers_mm):
+            out, rms = s.step(m[None], q[None])
+            np.testing.assert_array_equal(out, m[None])  # the head moves no marker
+            np.testing.assert_allclose(rms, s1.step(m[None], q[None])[1], atol=1e-9)  # saved and loaded the same
+            pred.append(rms[0, 2])
+            err.append(np.linalg.norm(out[0, 2] - t[2]))
+            noise.append(6.0 * q[0] / 100.0)
+    pred, err, noise = map(np.asarray, (pred, err, noise))
+    # it follows the noise it was fitted to, and is about right in size
+    assert np.corrcoef(pred, noise)[0, 1] > 0.9
+    assert 0.7 < np.sqrt((err ** 2).mean()) / np.sqrt((pred ** 2).mean()) < 1.4
+    assert zero.stream(1).step(eps[0].cnn_markers_mm[:1], eps[0].pressure_kpa[:1])[1] is None
+
+
+def test_fit_filter_with_uncertainty_epochs_gives_the_same_markers_as_without():
+    m, p = _walk(40, seed=3)
+    eps = [Episode(m[:, 0] + 1.0, p[:, 0], m[:, 0])]
+    meta = {"base_model": BASE, "base_model_sha256": "0" * 64, "mirror_average": True}
+    plain = fit_filter(eps, meta, hidden=8, epochs=3, seed=4)
+    both = fit_filter(eps, meta, hidden=8, epochs=3, seed=4, uncertainty_epochs=2)
+    assert both.has_uncertainty and both.metadata["uncertainty"]["epochs"] == 2 and "uncertainty" not in plain.metadata
+    for k, v in plain.net.state_dict().items():
+        assert torch.equal(v, both.net.state_dict()[k]), k
+    with pytest.raises(ValueError, match="uncertainty epochs must be a positive integer, got 0"):
+        fit_uncertainty(plain, eps, epochs=0)

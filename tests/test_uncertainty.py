@@ -135,6 +135,9 @@ def test_uncertainty_vs_error_ranks_and_counts_what_it_says():
     assert perfect["frames_over_threshold"] == 2 and perfect["frames_warned"] == 2
     assert perfect["recall"] == 1.0 and perfect["precision"] == 1.0
     assert perfect["tip_mean_mm_when_not_warned"] == pytest.approx((0.5 + 1.0 + 0.2) / 3)
+    assert perfect["actual_over_predicted_rms"] == pytest.approx([1.0, 1.0, 1.0])
+    # twice the error predicted everywhere: half the size (the actual RMS over the predicted)
+    assert uncertainty_vs_error(2 * err, err)["actual_over_predicted_rms"] == pytest.approx([0.5, 0.5, 0.5])
     backwards = err.copy()
     backwards[:, 2] = 5.0 - err[:, 2]  # 4.5, 4.0, 2.0, 1.0, 4.8: warns on the good frames
     wrong = uncertainty_vs_error(backwards, err)

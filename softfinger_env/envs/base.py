@@ -93,19 +93,19 @@ def _perception_obs(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, np.ndarray
     p = env._perceiver
     assert p is not None
     pressure = gt.pressure_kpa[None]
-    markers, probs, unc, ok = p(env.sim.render_embedded_cnn()[None], pressure if p.reads_pressure else None)
-    cnn = None
+    markers, probs, unc, ok, nov = p.read(env.sim.render_embedded_cnn()[None], pressure if p.reads_pressure else None)
+    cnn = cnn_unc = None
     if p.marker_filter is not None:  # one step of the episode's history (reset() started it afresh)
-        cnn = markers[0]
-        markers, ok = p.filter_step(markers, pressure, probs, ok)
-    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None, bool(ok[0]), cnn)
+        cnn, cnn_unc = markers[0], (unc[0] if p.has_uncertainty else None)
+        markers, ok, unc = p.filter_step(markers, pressure, probs, ok, unc, nov)
+    env._perceived = (markers[0], probs[0], unc[0] if p.has_uncertainty else None, bool(ok[0]), cnn, cnn_unc)
     return p.observation(markers[0], probs[0], unc[0])
 
 
 def _perception_info(env: SoftFingerEnv, gt: GroundTruth) -> dict[str, Any]:
     assert env._perceived is not None
-    markers, probs, unc, ok, cnn = env._perceived
-    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc, ok, cnn)
+    markers, probs, unc, ok, cnn, cnn_unc = env._perceived
+    return Perceiver.info(markers, probs, gt.markers_mm[1:] - gt.markers_mm[0], unc, ok, cnn, cnn_unc)
 
 
 # Observation modes: the entries each adds to `target` and `pressure`. A new mode is one row.
@@ -251,7 +251,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
     | `direction_pred` | the CNN's most probable direction (`"perception"` only) |
     | `perception_error_mm` | mean distance of the CNN's markers to the true ones (`"perception"` only) |
     | `perception_plausible` | False when the CNN's output cannot be the finger's (non-finite, or a marker beyond its arc length from the previous one) or the frame is unreadable (blank, or for a model with the uncertainty head a novelty above 1.5) (`"perception"` only) |
-    | `perception_uncertainty_mm` | (3,) the CNN's predicted RMS error of each marker (`"perception"` with a model that has an uncertainty head) |
+    | `perception_uncertainty_mm` | (3,) the predicted RMS error of each marker (`"perception"` with a model that has an uncertainty head): the CNN's, or with a `perception_filter` that has its own head, the filter's (plus what novelty adds) |
+    | `perception_uncertainty_cnn_mm` | (3,) with a `perception_filter` (and a model with the head): the CNN's own, before the filter |
     | `markers_cnn_mm` | (3, 3) the CNN's markers before the marker filter (`"perception"` with `perception_filter`; `markers_pred_mm` and the observation hold the filtered ones) |
     | `randomization` | this episode's drawn payload, stiffness, push and light (`randomize` only) |
 
@@ -373,7 +374,8 @@ class SoftFingerEnv(gym.Env[dict, np.ndarray]):
         self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.control_dt_s)))}
         self.max_kpa = self.sim.max_pressure_kpa
         self._boundary = MethodB()
-        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool, np.ndarray | None] | None = None
+        # markers, probabilities, uncertainty, plausible, the CNN's markers and uncertainty (with a filter)
+        self._perceived: tuple[np.ndarray, np.ndarray, np.ndarray | None, bool, np.ndarray | None, np.ndarray | None] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = spaces.Dict({

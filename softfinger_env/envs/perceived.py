@@ -66,7 +66,7 @@ def resolve_mirror_average(model: str | os.PathLike[str], mirror_average: bool |
 PERCEPTION_BACKENDS = BACKENDS
 DEFAULT_PERCEPTION_BACKEND = "onnxruntime"
 PERCEPTION_INFO_KEYS = ("markers_pred_mm", "direction_pred", "perception_error_mm", "perception_plausible",
-                        "perception_uncertainty_mm", "markers_cnn_mm")
+                        "perception_uncertainty_mm", "markers_cnn_mm", "perception_uncertainty_cnn_mm")
 # A predicted error of l (100 mm) or more says only "do not trust this frame": the
 # observation's uncertainty entry is clipped there, so its space is bounded.
 MAX_UNCERTAINTY = 1.0
@@ -151,7 +151,9 @@ class Perceiver:
     `marker_filter` (the envs' `perception_filter`) corrects the markers from each env's
     history (`perception.temporal`: "filter-AP120k-bent-1320" or "filter-AP120k-bent" for
     the default model read mirror-averaged, a filter.pt or a train-filter folder; refused for another model or
-    read mode), one step per env per call of `filter_step`, restarted by `reset_filter`."""
+    read mode), one step per env per call of `filter_step`, restarted by `reset_filter`;
+    a filter with the uncertainty head (both shipped, 0.28.0) gives the observation's
+    `uncertainty` too, the CNN's own then in info's `perception_uncertainty_cnn_mm`."""
 
     def __init__(self, model: str | os.PathLike[str] = DEFAULT_PERCEPTION_MODEL, num_threads: int = 0,
                  backend: str = DEFAULT_PERCEPTION_BACKEND,
@@ -217,13 +219,21 @@ class Perceiver:
             self._stream.reset(mask)
 
     def filter_step(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, probs: np.ndarray, plausible_: np.ndarray,
-                    active: Any = None) -> tuple[np.ndarray, np.ndarray]:
+                    uncertainty_mm: np.ndarray | None = None, novelty: np.ndarray | None = None,
+                    active: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """One step of the marker filter over a batch (the same envs, in the same order,
         every step; `active` (N,) bool: the rows that step now, None: all): the filtered
-        markers (N, 3, 3) mm and the plausibility flags, now also judged on them. Without
-        a filter, the markers and flags as given."""
+        markers (N, 3, 3) mm, the plausibility flags, now also judged on them, and each
+        marker's uncertainty (N, 3) mm. With the filter's uncertainty head that is its
+        predicted RMS error of the filtered markers plus what the frame's `novelty` adds
+        (`BendingPerception.novelty_excess_mm`, as the CNN's own adds it, of the mean
+        novelty where the frame was read with its mirror images; None: nothing; NaN on
+        rows the filter passed unchanged, which the observation reads as the largest);
+        without the head, the CNN's `uncertainty_mm` as given. Without a filter, all three
+        as given. (A CNN without its own uncertainty head gives the observation no
+        `uncertainty` entry, so a filter's head is then not seen there.)"""
         if self.marker_filter is None:
-            return markers_mm, plausible_
+            return markers_mm, plausible_, uncertainty_mm
         from perception.inference import plausible
 
         if self._stream is None:
@@ -231,8 +241,9 @@ class Perceiver:
         elif self._stream.n != len(markers_mm):
             raise ValueError(f"the marker filter keeps one history per env: it has {self._stream.n}, this batch has "
                              f"{len(markers_mm)} (the same envs, in the same order, every step)")
-        out = self._stream(markers_mm, pressure_kpa, active)
-        return out, plausible_ & plausible(out, probs)
+        out, rms = self._stream.step(markers_mm, pressure_kpa, active)
+        unc = uncertainty_mm if rms is None else rms + (0.0 if novelty is None else self.model.novelty_excess_mm(novelty))
+        return out, plausible_ & plausible(out, probs), unc
 
     def spaces(self) -> dict[str, spaces.Space]:
         """The observation entries this model gives (`perception_spaces` for its heads)."""
@@ -244,14 +255,18 @@ class Perceiver:
         return _load(self.path)
 
     def __call__(self, images: np.ndarray, pressure_kpa: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`read`'s markers, probabilities, uncertainty and plausible flags (no novelty)."""
+        return self.read(images, pressure_kpa)[:4]
+
+    def read(self, images: np.ndarray, pressure_kpa: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Markers (N, 3, 3) mm, direction probabilities (N, 4), each marker's predicted
         RMS error (N, 3) mm (NaN for a model without an uncertainty head) and whether the
         output is plausible (N,) bool (`perception.inference.plausible`: the markers fit
         the finger, the frame is not blank and, for a model with the head, not unlike its
         training frames) of a batch of CNN views (N, 115, 224, 3) uint8 (or full 640x480
-        frames). `pressure_kpa`: the measured chamber pressures (N, 4) when the frames
-        were rendered, kPa; a model that reads them (`reads_pressure`, `loop-AP`) needs
-        them, the others do not look at them."""
+        frames), and each frame's novelty (N,) (NaN without the head). `pressure_kpa`:
+        the measured chamber pressures (N, 4) when the frames were rendered, kPa; a model
+        that reads them (`reads_pressure`, `loop-AP`) needs them, the others do not look at them."""
         from perception.inference import mirror_averaged, plausible
 
         m = self.model
@@ -264,7 +279,7 @@ class Perceiver:
         else:
             with _torch_threads(self.num_threads):
                 probs, markers, unc, nov = m.forward_full(x, p, self.mirror_average)
-        return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images)
+        return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images), nov
 
     def perceived_space(self, rendered: spaces.Space, who: str) -> spaces.Dict:
         """The observation space of `rendered` (an `obs_mode="image"` space) once perceived:
@@ -284,24 +299,25 @@ class Perceiver:
         probabilities (N, 4), predicted errors (N, 3) mm, plausible (N,)). With a marker
         filter these are one step of every env's history (`reset`: (N,) True where an
         episode starts with this frame, None: none does) and the markers are filtered."""
-        markers, probs, unc, ok, pressure = self.read_batch(obs)
+        markers, probs, unc, ok, pressure, nov = self.read_batch(obs)
         if self.marker_filter is not None:
             if reset is not None:
                 self.reset_filter(reset)
-            markers, ok = self.filter_step(markers, pressure, probs, ok)
+            markers, ok, unc = self.filter_step(markers, pressure, probs, ok, unc, nov)
         return self.perceived(obs, markers, probs, unc), markers, probs, unc, ok
 
-    def read_batch(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    def read_batch(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """The CNN's reading of a batch of rendered observations, before any filter:
-        markers (N, 3, 3) mm, probabilities, predicted errors, plausible, and the measured
-        pressures (N, 4) kPa (None where neither the model nor a filter reads them)."""
+        markers (N, 3, 3) mm, probabilities, predicted errors, plausible, the measured
+        pressures (N, 4) kPa (None where neither the model nor a filter reads them) and
+        the novelty (N,)."""
         pressure = None
         if self.needs_pressure:
             if self.max_kpa is None:
                 raise RuntimeError("Perceiver.max_kpa is unset: the wrapper must say what the observation's pressure is a fraction of")
             pressure = np.asarray(obs["pressure"], dtype=np.float64) * self.max_kpa
-        markers, probs, unc, ok = self(obs["image"], pressure if self.reads_pressure else None)
-        return markers, probs, unc, ok, pressure
+        markers, probs, unc, ok, nov = self.read(obs["image"], pressure if self.reads_pressure else None)
+        return markers, probs, unc, ok, pressure, nov
 
     def perceived(self, obs: dict[str, np.ndarray], markers: np.ndarray, probs: np.ndarray, unc: np.ndarray) -> dict[str, np.ndarray]:
         """Rendered observations with `image` replaced by these perception entries."""
@@ -329,10 +345,11 @@ class Perceiver:
     @staticmethod
     def info(markers_mm: np.ndarray, probs: np.ndarray, markers_true_mm: np.ndarray,
              uncertainty_mm: np.ndarray | None = None, plausible_: bool | None = None,
-             cnn_markers_mm: np.ndarray | None = None) -> dict[str, Any]:
+             cnn_markers_mm: np.ndarray | None = None, cnn_uncertainty_mm: np.ndarray | None = None) -> dict[str, Any]:
         """Info entries of one prediction, measured against the true markers (3, 3) mm.
         `plausible_`: the flag `__call__` gave (None: judged from the markers alone);
-        `cnn_markers_mm`: with a marker filter, the CNN's markers before it."""
+        `cnn_markers_mm`, `cnn_uncertainty_mm`: with a marker filter, the CNN's markers
+        and uncertainty before it."""
         from perception.inference import plausible
 
         if plausible_ is None:
@@ -347,6 +364,8 @@ class Perceiver:
             out["perception_uncertainty_mm"] = np.array(uncertainty_mm, dtype=np.float64)
         if cnn_markers_mm is not None:
             out["markers_cnn_mm"] = np.array(cnn_markers_mm, dtype=np.float64)
+        if cnn_uncertainty_mm is not None:
+            out["perception_uncertainty_cnn_mm"] = np.array(cnn_uncertainty_mm, dtype=np.float64)
         return out
 
 
@@ -384,8 +403,9 @@ class PerceivedVectorEnv(VectorWrapper):
         # Sub-envs whose episode ended on the last step: in NEXT_STEP autoreset their next
         # frame is a new episode's first, where the marker filter's history starts afresh.
         self._ended = np.zeros(self.num_envs, dtype=bool)
-        # The last perception of each sub-env (CNN markers, probabilities, predicted errors,
-        # CNN plausible, markers, plausible): what a partial reset gives the sub-envs it leaves.
+        # The last perception of each sub-env (the CNN's markers, probabilities, uncertainty,
+        # plausible and novelty; then the markers, plausible and uncertainty the observation
+        # got): what a partial reset gives the sub-envs it leaves.
         self._last: tuple[np.ndarray, ...] | None = None
         self.perceiver.set_sub_env_max_kpa(env.get_attr("max_kpa"), "PerceivedVectorEnv")
         self.perceiver.check_sub_env_rates(env.get_attr("control_dt_s"), "PerceivedVectorEnv")
@@ -400,23 +420,27 @@ class PerceivedVectorEnv(VectorWrapper):
         n = self.num_envs
         fresh = np.ones(n, dtype=bool) if fresh is None else fresh
         if fresh.all():
-            markers, probs, unc, ok, pressure = self.perceiver.read_batch(obs)
+            markers, probs, unc, ok, pressure, nov = self.perceiver.read_batch(obs)
         else:
             part = self.perceiver.read_batch({k: np.asarray(v)[fresh] for k, v in obs.items()})
-            markers, probs, unc, ok = (last.copy() for last in self._last[:4])
-            for whole, new in zip((markers, probs, unc, ok), part[:4]):
+            markers, probs, unc, ok, nov = (last.copy() for last in self._last[:5])
+            for whole, new in zip((markers, probs, unc, ok, nov), part[:4] + part[5:]):
                 whole[fresh] = new
             pressure = None if part[4] is None else np.asarray(obs["pressure"], dtype=np.float64) * self.perceiver.max_kpa
         info = dict(info)
-        cnn, cnn_ok = markers, ok
+        cnn, cnn_ok, cnn_unc = markers, ok, unc
         if self.perceiver.marker_filter is not None:
             info["markers_cnn_mm"] = cnn
+            if self.perceiver.has_uncertainty:
+                info["perception_uncertainty_cnn_mm"] = cnn_unc
             self.perceiver.reset_filter(reset)
-            markers, ok = self.perceiver.filter_step(cnn, pressure, probs, cnn_ok, active=fresh)
+            markers, ok, unc = self.perceiver.filter_step(cnn, pressure, probs, cnn_ok, cnn_unc, nov, active=fresh)
             if not fresh.all():  # the rows the filter did not step pass unchanged: theirs is their last filtered reading
-                markers[~fresh] = self._last[4][~fresh]
-                ok[~fresh] = self._last[5][~fresh]
-        self._last = (cnn, probs, unc, cnn_ok, markers, ok)
+                markers[~fresh], ok[~fresh] = self._last[5][~fresh], self._last[6][~fresh]
+                unc = unc.copy()
+                unc[~fresh] = self._last[7][~fresh]
+        # Copies: the arrays handed out in info may be changed by the caller.
+        self._last = tuple(np.array(a, copy=True) for a in (cnn, probs, cnn_unc, cnn_ok, nov, markers, ok, unc))
         out = self.perceiver.perceived(obs, markers, probs, unc)
         if self.perceiver.has_uncertainty:
             info["perception_uncertainty_mm"] = unc

@@ -18,11 +18,12 @@ nothing.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -34,6 +35,12 @@ from .perception_eval import EVAL_SEED, ROLLOUT_POLICIES, forward_batches, iter_
 
 SEED_RANDOMISED = 70_000
 SEED_NOMINAL = 80_000
+# The fit's torch threads, whatever the machine: its float sums, so the filter it gives,
+# depend on the thread count as well as on the seed (measured: the shipped
+# filter-AP120k-bent-1320, fitted on 2, is remade bit for bit on 2 threads; fitted on 1,
+# the same episodes and seed give a filter whose nominal rollout mean is 0.454 mm, not
+# 0.429: benchmarks/filter_seeds.py). The shipped filters were fitted on 2.
+FIT_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -201,13 +208,27 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.epochs, unit="epoch", desc="fit")
-    filt = fit_filter(episodes, {**base, "config": want}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
-                      progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2e}"))))
+    with _fit_threads():
+        filt = fit_filter(episodes, {**base, "config": want}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
+                          progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2e}"))))
     if bar is not None:
         bar.close()
     if cfg.uncertainty_epochs:
         filt = _fit_head(filt, episodes, cfg, progress)
     return filt.save(path)
+
+
+@contextlib.contextmanager
+def _fit_threads() -> Iterator[None]:
+    """Run with FIT_THREADS torch threads, restoring the setting afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(FIT_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _fit_head(filt: MarkerFilter, episodes: list[Episode], cfg: FilterConfig, progress: bool) -> MarkerFilter:
@@ -217,8 +238,9 @@ def _fit_head(filt: MarkerFilter, episodes: list[Episode], cfg: FilterConfig, pr
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.uncertainty_epochs, unit="epoch", desc="fit uncertainty")
-    with_head = fit_uncertainty(filt, episodes, cfg.uncertainty_epochs, seed=cfg.seed,
-                                progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2f}"))))
+    with _fit_threads():
+        with_head = fit_uncertainty(filt, episodes, cfg.uncertainty_epochs, seed=cfg.seed,
+                                    progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2f}"))))
     if bar is not None:
         bar.close()
     with_head.metadata["config"] = asdict(cfg)

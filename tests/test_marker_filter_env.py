@@ -473,3 +473,34 @@ def test_the_filters_uncertainty_is_its_predicted_error_plus_what_the_frames_nov
     p_plain = Perceiver(BASE, marker_filter=plain)
     assert p_plain.filter_step(markers, pressure, np.full((3, 4), 0.25), np.ones(3, bool), cnn_unc,
                                np.array([0.5, 1.0, 2.5]))[2] is cnn_unc
+
+
+def test_train_filter_fits_on_its_fixed_thread_count_and_restores_the_setting(tmp_path, monkeypatch):
+    # The fit's result depends on torch's thread count: train-filter fixes it, so the
+    # same command remakes the same filter on any machine of this kind.
+    import json
+
+    import agents.marker_filter as mf
+
+    seen = []
+
+    def collect(out, cfg, progress):
+        (tmp_path / "episodes").mkdir(exist_ok=True)
+        (tmp_path / "episodes" / "base.json").write_text(json.dumps({"base_model": BASE}))
+        return []
+
+    def fit(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(mf, "collect_episodes", collect)
+    monkeypatch.setattr(mf, "fit_filter", fit)
+    before = torch.get_num_threads()
+    other = 1 if mf.FIT_THREADS != 1 else 2
+    torch.set_num_threads(other)
+    try:
+        with pytest.raises(RuntimeError, match="stop here"):
+            mf.train_filter(tmp_path)
+        assert seen == [mf.FIT_THREADS] and torch.get_num_threads() == other
+    finally:
+        torch.set_num_threads(before)

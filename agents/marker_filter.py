@@ -39,7 +39,8 @@ SEED_NOMINAL = 80_000
 # depend on the thread count as well as on the seed (measured: the shipped
 # filter-AP120k-bent-1320, fitted on 2, is remade bit for bit on 2 threads; fitted on 1,
 # the same episodes and seed give a filter whose nominal rollout mean is 0.454 mm, not
-# 0.429: benchmarks/filter_seeds.py). The shipped filters were fitted on 2.
+# 0.429: benchmarks/filter_seeds.py). The shipped filters were fitted on 2. (Bit for bit
+# on the same CPU and torch build; another may still differ.)
 FIT_THREADS = 2
 
 
@@ -208,7 +209,7 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.epochs, unit="epoch", desc="fit")
-    with _fit_threads():
+    with fit_threads():
         filt = fit_filter(episodes, {**base, "config": want}, hidden=cfg.hidden, epochs=cfg.epochs, seed=cfg.seed,
                           progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2e}"))))
     if bar is not None:
@@ -219,7 +220,7 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
 
 
 @contextlib.contextmanager
-def _fit_threads() -> Iterator[None]:
+def fit_threads() -> Iterator[None]:
     """Run with FIT_THREADS torch threads, restoring the setting afterwards."""
     import torch
 
@@ -238,7 +239,7 @@ def _fit_head(filt: MarkerFilter, episodes: list[Episode], cfg: FilterConfig, pr
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.uncertainty_epochs, unit="epoch", desc="fit uncertainty")
-    with _fit_threads():
+    with fit_threads():
         with_head = fit_uncertainty(filt, episodes, cfg.uncertainty_epochs, seed=cfg.seed,
                                     progress=None if bar is None else (lambda loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.2f}"))))
     if bar is not None:
@@ -342,5 +343,5 @@ def evaluate_filter(filt: MarkerFilter, n_episodes: int = 10, seed: int = EVAL_S
 
 
 __all__ = ["FilterConfig", "SEED_NOMINAL", "SEED_RANDOMISED", "EpisodeReader", "collect_episodes", "evaluate_filter",
-           "filter_report", "filtered_markers", "filtered_with_uncertainty", "read_episode_with_uncertainty",
+           "FIT_THREADS", "filter_report", "filtered_markers", "fit_threads", "filtered_with_uncertainty", "read_episode_with_uncertainty",
            "read_episode", "train_filter"]

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.marker_filter import filtered_markers
+from agents.marker_filter import filtered_markers, fit_threads
 from agents.perception_eval import ROLLOUT_POLICIES
 from perception.temporal import Episode, fit_filter
 
@@ -96,7 +96,8 @@ def main() -> None:
     for tag, (_, test) in splits.items():
         out[f"cnn_alone/{tag}"] = tip_stats([e.cnn_markers_mm for e in test], [e.true_markers_mm for e in test])
     for name, view in (("cnn", lambda e: e), ("visible_exact", visible_exact)):
-        filt = fit_filter([view(e) for e in train], meta, epochs=args.epochs, seed=args.seed)
+        with fit_threads():  # as train-filter fits (its result depends on the thread count)
+            filt = fit_filter([view(e) for e in train], meta, epochs=args.epochs, seed=args.seed)
         for tag, (_, test) in splits.items():
             out[f"{name}_filter/{tag}"] = tip_stats(filtered_markers(filt, [view(e) for e in test]),
                                                     [e.true_markers_mm for e in test])

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import softfinger_env  # noqa: F401  (first: headless GL before mujoco loads)
-from agents.marker_filter import EpisodeReader, FilterConfig, filter_report  # noqa: E402
+from agents.marker_filter import FIT_THREADS, EpisodeReader, FilterConfig, filter_report  # noqa: E402
 from agents.perception_eval import EVAL_SEED, ROLLOUT_POLICIES, iter_episodes  # noqa: E402
 from perception.temporal import Episode, MarkerFilter, fit_filter  # noqa: E402
 
@@ -61,10 +61,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, type=Path, help="a train-filter folder (its episodes/)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
-    ap.add_argument("--threads", type=int, default=1, help="torch threads for the fits (default: %(default)s)")
+    ap.add_argument("--threads", type=int, default=FIT_THREADS,
+                    help="torch threads for the fits (default: train-filter's, %(default)s)")
     ap.add_argument("--episodes", type=int, default=10, help="eval-perception episodes a policy (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
+    if args.threads < 1 or len(set(args.seeds)) != len(args.seeds):
+        ap.error(f"--threads must be >= 1 and --seeds distinct, got {args.threads} and {args.seeds}")
     meta_path = args.run / "filter.json"
     cfg = FilterConfig(**json.loads(meta_path.read_text())["config"]) if meta_path.exists() else FilterConfig()
     base = json.loads((args.run / "episodes" / "base.json").read_text())

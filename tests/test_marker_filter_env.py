@@ -493,8 +493,14 @@ def test_train_filter_fits_on_its_fixed_thread_count_and_restores_the_setting(tm
         seen.append(torch.get_num_threads())
         raise RuntimeError("stop here")
 
+    def head(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        raise RuntimeError("stop at the head")
+
     monkeypatch.setattr(mf, "collect_episodes", collect)
     monkeypatch.setattr(mf, "fit_filter", fit)
+    monkeypatch.setattr(mf, "fit_uncertainty", head)
+    assert mf.FIT_THREADS == 2  # what the shipped filters were fitted on
     before = torch.get_num_threads()
     other = 1 if mf.FIT_THREADS != 1 else 2
     torch.set_num_threads(other)
@@ -502,5 +508,14 @@ def test_train_filter_fits_on_its_fixed_thread_count_and_restores_the_setting(tm
         with pytest.raises(RuntimeError, match="stop here"):
             mf.train_filter(tmp_path)
         assert seen == [mf.FIT_THREADS] and torch.get_num_threads() == other
+        # the head, fitted after the markers' network: on the same threads too
+        monkeypatch.setattr(mf, "fit_filter", lambda *a, **k: (seen.append(torch.get_num_threads()), _filter_for_head())[1])
+        with pytest.raises(RuntimeError, match="stop at the head"):
+            mf.train_filter(tmp_path)
+        assert seen == [mf.FIT_THREADS] * 3 and torch.get_num_threads() == other
     finally:
         torch.set_num_threads(before)
+
+
+def _filter_for_head():
+    return MarkerFilter(FilterNet(4), {"base_model": BASE, "base_model_sha256": "0" * 64, "mirror_average": True})

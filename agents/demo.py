@@ -381,20 +381,13 @@ def _under_earlier_default(prev: dict[str, Any], cfg: DemoConfig, asked: DemoCon
     return True
 
 
-def _same_filter(a: str | None, b: str | None) -> bool:
-    """Whether two filter names or paths are the same filter file (None: none)."""
-    if a is None or b is None:
-        return a is b
-    from perception.temporal import resolve_filter
-
-    return a == b or resolve_filter(a).resolve() == resolve_filter(b).resolve()
-
-
 def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, progress: bool = True) -> DemoResult:
     """Run the demo into `out` (created); a folder holding a finished demo of the same
     config is reported as complete, not run again; one of another config is refused."""
     cfg = config or DemoConfig()
     asked = cfg  # what the caller named, before today's defaults fill it in
+    from perception.temporal import same_filter
+
     from .training import resolve_agent, trained_env_kwargs
 
     # A trained policy's env keywords (its metadata, without loading the policy).
@@ -404,7 +397,7 @@ def run_demo(out: str | os.PathLike[str], config: DemoConfig | None = None, prog
         # The filter a policy was trained with is part of its sensor, as its model is.
         if cfg.perception_filter is None:
             cfg = dataclasses.replace(cfg, perception_filter=trained_filter)
-        elif not _same_filter(cfg.perception_filter, trained_filter):
+        elif not same_filter(cfg.perception_filter, trained_filter):
             raise ValueError(f"{cfg.controller} was trained with perception_filter {trained_filter!r}, not "
                              f"{cfg.perception_filter!r}; leave --filter out to run its own")
     if cfg.weights is None or cfg.mirror_average is None:

@@ -109,12 +109,13 @@ def _same_setting(key: str, a: Any, b: Any) -> bool:
     if a == b:
         return True
     if key in ("perception_model", "perception_filter") and isinstance(a, str) and isinstance(b, str):
-        if key == "perception_model":
-            from perception.inference import resolve_weights as resolve
-        else:
-            from perception.temporal import resolve_filter as resolve
+        from perception.inference import resolve_weights
+        from perception.temporal import same_filter
+
         try:
-            return Path(resolve(a)).resolve() == Path(resolve(b)).resolve()
+            if key == "perception_filter":
+                return same_filter(a, b)
+            return Path(resolve_weights(a)).resolve() == Path(resolve_weights(b)).resolve()
         except (OSError, ValueError):
             return False
     return False

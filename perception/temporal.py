@@ -173,11 +173,6 @@ class FilterStream:
         self._fresh &= ~ok
         return feats, ok
 
-    @property
-    def has_uncertainty(self) -> bool:
-        """Whether `step` predicts the filtered markers' error (the filter has the head)."""
-        return self._unc_layers is not None
-
     def __call__(self, markers_mm: np.ndarray, pressure_kpa: np.ndarray, active: Any = None) -> np.ndarray:
         """The filtered markers (n, 3, 3) mm of this step's CNN markers (n, 3, 3) mm and
         measured pressures (n, 4) kPa. Rows with a non-finite input, and rows not `active`
@@ -306,6 +301,15 @@ def filter_label(name_or_path: str | os.PathLike[str]) -> str:
     return p.parent.name if p.name == "filter.pt" else p.name
 
 
+def same_filter(a: str | os.PathLike[str] | None, b: str | os.PathLike[str] | None) -> bool:
+    """Whether two filter names or paths are the same filter file (None: no filter; a
+    shipped name and its file, a path as str or Path, say the same). An unknown name is
+    refused (`resolve_filter`'s FilterError, naming it)."""
+    if a is None or b is None:
+        return a is b
+    return os.fspath(a) == os.fspath(b) or resolve_filter(a).resolve() == resolve_filter(b).resolve()
+
+
 def resolve_filter(name_or_path: str | os.PathLike[str]) -> Path:
     """The .pt of a shipped filter name or of a path (a .pt, or a run folder holding filter.pt)."""
     return resolve_shipped(name_or_path, SHIPPED_FILTERS, WEIGHTS_DIR, "filter.pt", FilterError, "marker filter")
@@ -430,4 +434,4 @@ def fit_uncertainty(filt: MarkerFilter, sequences: Sequence[Episode], epochs: in
 
 
 __all__ = ["FILTER_FORMAT", "FILTER_VERSION", "FilterError", "FilterNet", "FilterStream", "MarkerFilter", "N_FEATURES",
-           "SHIPPED_FILTERS", "Episode", "file_sha256", "fit_filter", "fit_uncertainty", "resolve_filter", "sequence_features"]
+           "SHIPPED_FILTERS", "Episode", "file_sha256", "fit_filter", "fit_uncertainty", "resolve_filter", "same_filter", "sequence_features"]

@@ -467,6 +467,8 @@ def test_the_filters_uncertainty_is_its_predicted_error_plus_what_the_frames_nov
     assert spread_mm.min() > 1.0  # the default CNN's markers spread over its training frames
     np.testing.assert_allclose(out, want_m, atol=1e-12)
     np.testing.assert_allclose(unc, rms + np.array([0.0, 0.0, 1.5])[:, None] * spread_mm, atol=1e-9)
+    with pytest.raises(ValueError, match="pass novelty"):  # leaving it out would drop what novelty adds
+        p.filter_step(markers, pressure, np.full((3, 4), 0.25), np.ones(3, bool), cnn_unc)
     # a filter without the head gives the CNN's uncertainty as it came
     plain = MarkerFilter.load(filter_path)
     plain = MarkerFilter(FilterNet(8), {k: v for k, v in plain.metadata.items() if k != "uncertainty"}).save(tmp_path / "f.pt")

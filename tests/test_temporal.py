@@ -225,3 +225,13 @@ def test_fit_filter_with_uncertainty_epochs_gives_the_same_markers_as_without():
         assert torch.equal(v, both.net.state_dict()[k]), k
     with pytest.raises(ValueError, match="uncertainty epochs must be a positive integer, got 0"):
         fit_uncertainty(plain, eps, epochs=0)
+
+
+def test_same_filter_tells_a_shipped_name_and_its_file_from_another_filter(tmp_path):
+    from perception.temporal import WEIGHTS_DIR, same_filter
+
+    assert same_filter("filter-AP120k-bent", WEIGHTS_DIR / "filter-AP120k-bent.pt")
+    assert same_filter(None, None) and not same_filter("filter-AP120k-bent", None)
+    assert not same_filter("filter-AP120k-bent", "filter-AP120k-bent-1320")
+    with pytest.raises(FilterError, match="no marker filter at"):
+        same_filter("filter-AP120k-bent", tmp_path / "nothing")

@@ -227,8 +227,8 @@ class Perceiver:
         marker's uncertainty (N, 3) mm. With the filter's uncertainty head that is its
         predicted RMS error of the filtered markers plus what the frame's `novelty` adds
         (`BendingPerception.novelty_excess_mm`, as the CNN's own adds it, of the mean
-        novelty where the frame was read with its mirror images; None: nothing; NaN on
-        rows the filter passed unchanged, which the observation reads as the largest);
+        novelty where the frame was read with its mirror images; required with the head;
+        NaN on rows the filter passed unchanged, which the observation reads as the largest);
         without the head, the CNN's `uncertainty_mm` as given. Without a filter, all three
         as given. (A CNN without its own uncertainty head gives the observation no
         `uncertainty` entry, so a filter's head is then not seen there.)"""
@@ -241,8 +241,11 @@ class Perceiver:
         elif self._stream.n != len(markers_mm):
             raise ValueError(f"the marker filter keeps one history per env: it has {self._stream.n}, this batch has "
                              f"{len(markers_mm)} (the same envs, in the same order, every step)")
+        if self.marker_filter.has_uncertainty and novelty is None:  # before the history steps
+            raise ValueError("filter_step: this marker filter predicts its own error, to which the frames' novelty adds "
+                             "(Perceiver.read gives it); pass novelty (N,)")
         out, rms = self._stream.step(markers_mm, pressure_kpa, active)
-        unc = uncertainty_mm if rms is None else rms + (0.0 if novelty is None else self.model.novelty_excess_mm(novelty))
+        unc = uncertainty_mm if rms is None else rms + self.model.novelty_excess_mm(novelty)
         return out, plausible_ & plausible(out, probs), unc
 
     def spaces(self) -> dict[str, spaces.Space]:

@@ -22,7 +22,8 @@ A run folder holds:
 
 Perceived observations with `n_envs` > 1 use `agents.vec_env.make_perceived_sb3_vec`
 (subprocess workers render, one batched CNN forward per step here); other modes use
-SB3's `make_vec_env` (`DummyVecEnv` for one env, `SubprocVecEnv` for more).
+SB3's `make_vec_env` (`DummyVecEnv` for one env; for more, one worker process per core,
+each stepping its share of the envs: `agents.workers.subprocess_vec_env`).
 """
 
 from __future__ import annotations
@@ -215,7 +216,9 @@ def resolve_config(
 def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
     """The training VecEnv of a resolved config (env i seeded cfg["seed"] + seed_offset + i)."""
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from .workers import subprocess_vec_env
 
     kwargs = dict(cfg["env_kwargs"])
     wrap = wrapper_from_spec(cfg.get("env_wrapper"))
@@ -232,8 +235,9 @@ def make_train_env(cfg: Mapping[str, Any], seed_offset: int = 0) -> Any:
     if cfg["n_envs"] == 1:
         return make_vec_env(full_id, n_envs=1, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs=kwargs,
                             wrapper_class=wrap)
-    return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=seed, vec_env_cls=SubprocVecEnv,
-                        env_kwargs=kwargs, vec_env_kwargs={"start_method": "forkserver"}, wrapper_class=wrap)
+    cls, vec_kwargs = subprocess_vec_env(cfg["n_envs"])  # one worker process per core
+    return make_vec_env(full_id, n_envs=cfg["n_envs"], seed=seed, vec_env_cls=cls,
+                        env_kwargs=kwargs, vec_env_kwargs=vec_kwargs, wrapper_class=wrap)
 
 
 def _read_eval_csv(path: Path) -> list[dict[str, float]]:

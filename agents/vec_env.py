@@ -1,7 +1,7 @@
 """Stable-Baselines3 vector environments observed through the CNN, batched.
 
     from agents.vec_env import make_perceived_sb3_vec
-    venv = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=8, seed=0)   # SubprocVecEnv workers
+    venv = make_perceived_sb3_vec("SoftFingerReach-v0", n_envs=8, seed=0)   # worker processes, one per core
     model = SAC("MultiInputPolicy", venv)
 
 Workers render (`obs_mode="image"`) and step the physics; `VecPerceived` runs the CNN
@@ -21,6 +21,7 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 
+from agents.workers import GroupedSubprocVecEnv, subprocess_vec_env
 from softfinger_env.envs.perceived import (DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MIRROR_AVERAGE, DEFAULT_PERCEPTION_MODEL, PERCEPTION_KWARGS, Perceiver,
                                           check_perception_settings)
 
@@ -125,7 +126,7 @@ def make_perceived_sb3_vec(
     env_id: str,
     n_envs: int,
     seed: int | None = None,
-    vec_env_cls: type[VecEnv] = SubprocVecEnv,
+    vec_env_cls: type[VecEnv] | None = None,
     perception_model: str | os.PathLike[str] = _Default(DEFAULT_PERCEPTION_MODEL),  # type: ignore[assignment]
     perception_threads: int = _Default(0),  # type: ignore[assignment]
     perception_backend: str = _Default(DEFAULT_PERCEPTION_BACKEND),  # type: ignore[assignment]
@@ -134,10 +135,15 @@ def make_perceived_sb3_vec(
     env_kwargs: dict[str, Any] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
     wrapper_class: Any = None,
+    num_workers: int | None = None,
 ) -> VecPerceived:
     """SB3's `make_vec_env` of `n_envs` rendering softfinger envs, wrapped in `VecPerceived`.
-    Subprocess workers start by "forkserver" (a fork of a process that has rendered would
-    inherit its GL context) and import softfinger_env through the "module:id" form.
+    `vec_env_cls` None: worker processes, `num_workers` of them (default one per CPU
+    this process may run on, at most one an env), each stepping its share of the envs
+    (`agents.workers.GroupedSubprocVecEnv`), or SB3's `SubprocVecEnv` where that is one
+    an env (`agents.workers.subprocess_vec_env`). Subprocess workers start by
+    "forkserver" (a fork of a process that has rendered would inherit its GL context)
+    and import softfinger_env through the "module:id" form.
     `wrapper_class` wraps each worker's env (SB3's make_vec_env keyword; it must keep the
     `image` entry, which is perceived here).
 
@@ -162,7 +168,16 @@ def make_perceived_sb3_vec(
     check_perception_settings(perception_threads, perception_backend, perception_mirror_average)  # before any worker starts
     env_kwargs["obs_mode"] = "image"
     vec_env_kwargs = dict(vec_env_kwargs or {})
-    if vec_env_cls is SubprocVecEnv:
+    if vec_env_cls is None:
+        if "num_workers" in vec_env_kwargs:
+            raise ValueError(f"make_perceived_sb3_vec takes num_workers as its own argument, not in vec_env_kwargs "
+                             f"(got vec_env_kwargs['num_workers']={vec_env_kwargs['num_workers']!r})")
+        vec_env_cls, defaults = subprocess_vec_env(n_envs, num_workers)
+        vec_env_kwargs = {**defaults, **vec_env_kwargs}
+    elif num_workers is not None:
+        raise ValueError(f"num_workers is for make_perceived_sb3_vec's own worker processes (vec_env_cls=None); got "
+                         f"num_workers={num_workers!r} with vec_env_cls={vec_env_cls.__name__}")
+    if vec_env_cls in (SubprocVecEnv, GroupedSubprocVecEnv):
         vec_env_kwargs.setdefault("start_method", "forkserver")
     full_id = env_id if ":" in env_id else f"softfinger_env:{env_id}"
     venv = make_vec_env(full_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls,

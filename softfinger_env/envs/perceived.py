@@ -511,26 +511,66 @@ def make_perceived_vec(
     perception_mirror_average: bool | None = DEFAULT_PERCEPTION_MIRROR_AVERAGE,
     perception_filter: str | os.PathLike[str] | None = None,
     vector_kwargs: dict[str, Any] | None = None,
+    num_workers: int | None = None,
     **env_kwargs: Any,
 ) -> PerceivedVectorEnv:
-    """`gym.make_vec` of `num_envs` sub-envs that render, wrapped so that the CNN runs
-    once per step over all of them. Async workers start by "forkserver": a fork of a
-    process that has rendered would inherit its GL context."""
+    """`num_envs` sub-envs that render, wrapped so that the CNN runs once per step over
+    all of them. "async": worker processes, `num_workers` of them (default: one per CPU
+    this process may run on, at most one a sub-env), each stepping its share of the
+    sub-envs (`softfinger_env.envs.workers.GroupedAsyncVectorEnv`; README "Worker
+    processes" measures it); with one worker a sub-env, Gymnasium's own
+    `AsyncVectorEnv` (`gym.make_vec`). Workers start by "forkserver": a fork of a
+    process that has rendered would inherit its GL context. "sync": the sub-envs in
+    this process (`gym.make_vec`). `vector_kwargs` go to the vector env; `wrappers`
+    (in `env_kwargs`, as `gym.make_vec` takes it) wrap each sub-env."""
     if "obs_mode" in env_kwargs and env_kwargs["obs_mode"] not in ("perception", "image"):
         raise ValueError(f"make_perceived_vec makes perceived observations; obs_mode {env_kwargs['obs_mode']!r} is not one")
     check_perception_settings(perception_threads, perception_backend, perception_mirror_average)  # before any worker starts
     env_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("obs_mode", *PERCEPTION_KWARGS)}
     vector_kwargs = dict(vector_kwargs or {})
+    venv: VectorEnv
+    vectorization_mode = getattr(vectorization_mode, "value", vectorization_mode)  # gym.VectorizeMode too
     if vectorization_mode == "async":
+        from .workers import GroupedAsyncVectorEnv, check_num_workers
+
+        workers = check_num_workers(num_workers, num_envs)
         vector_kwargs.setdefault("context", "forkserver")
-    venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
-                        vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
+        if workers < num_envs:
+            unknown = sorted(set(vector_kwargs) - GROUPED_VECTOR_KWARGS)
+            if unknown:
+                raise ValueError(f"make_perceived_vec with {workers} workers for {num_envs} sub-envs takes vector_kwargs "
+                                 f"{sorted(GROUPED_VECTOR_KWARGS)}, not {unknown} (AsyncVectorEnv's: pass "
+                                 f"num_workers={num_envs} for one worker a sub-env)")
+            wrappers = env_kwargs.pop("wrappers", None)  # gym.make_vec's keyword, not the env's
+            make = functools.partial(_make_sub_env, env_id, tuple(wrappers or ()), {"obs_mode": "image", **env_kwargs})
+            venv = GroupedAsyncVectorEnv([make] * num_envs, num_workers=workers, **vector_kwargs)
+        else:
+            venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async", vector_kwargs=vector_kwargs,
+                                obs_mode="image", **env_kwargs)
+    else:
+        if num_workers is not None:
+            raise ValueError(f"num_workers is for vectorization_mode='async' (worker processes); got {num_workers!r} "
+                             f"with vectorization_mode={vectorization_mode!r}")
+        venv = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization_mode,
+                            vector_kwargs=vector_kwargs, obs_mode="image", **env_kwargs)
     try:
         return PerceivedVectorEnv(venv, perception_model, perception_threads, perception_backend, perception_mirror_average,
                                   perception_filter)
     except Exception:
         venv.close()  # its workers, made here, must not outlive a refusal
         raise
+
+
+def _make_sub_env(env_id: str, wrappers: tuple[Any, ...], kwargs: dict[str, Any]) -> gym.Env:
+    """One sub-env, wrapped as `gym.make_vec(..., wrappers=...)` wraps it."""
+    env = gym.make(env_id, **kwargs)
+    for wrapper in wrappers:
+        env = wrapper(env)
+    return env
+
+
+# GroupedAsyncVectorEnv's keywords that make_perceived_vec passes through vector_kwargs.
+GROUPED_VECTOR_KWARGS = frozenset({"context", "daemon", "copy"})
 
 
 __all__ = ["DEFAULT_PERCEPTION_BACKEND", "DEFAULT_PERCEPTION_MIRROR_AVERAGE", "DEFAULT_PERCEPTION_MODEL", "PERCEPTION_BACKENDS", "PERCEPTION_KWARGS", "check_perception_settings", "resolve_mirror_average", "PerceivedVectorEnv", "Perceiver", "make_perceived_vec", "perception_spaces", "sub_env_max_kpa"]

@@ -20,8 +20,12 @@ latency is the CNN's alone either way.
   one pinned core. Target: perception >= 0.5 x image.
 - `batched_steps_per_s`: env steps/s summed over `make_perceived_vec(num_envs=8)`
   (async workers render and step, the main process runs one batched forward per
-  step), against one perceived env on the same machine, both with the backend's
+  step; since 0.29.0 one worker process per core, each stepping its share of the
+  sub-envs), against one perceived env on the same machine, both with the backend's
   default CNN threads (one per core). Target >= 1.6 x.
+  `batched_one_worker_per_env_steps_per_s`: the same with Gymnasium's AsyncVectorEnv,
+  one process a sub-env (make_perceived_vec's layout until 0.28.0), in the same
+  repeats.
 Medians over repeats.
 """
 
@@ -41,6 +45,8 @@ import torch  # noqa: E402
 
 from softfinger_env.envs.perceived import (  # noqa: E402
     DEFAULT_PERCEPTION_BACKEND, DEFAULT_PERCEPTION_MODEL, Perceiver, make_perceived_vec, resolve_mirror_average)
+
+from softfinger_env.envs.workers import check_num_workers  # noqa: E402
 
 from bench_env import env_steps_per_s  # noqa: E402  (benchmarks/ is the script's folder)
 
@@ -96,9 +102,11 @@ def single_env_rate(mode: str, model: str, steps: int, seed: int, threads: int =
 
 
 def batched_rate(model: str, num_envs: int, steps: int, seed: int, mirror_average: bool = False,
-                 marker_filter: str | None = None) -> float:
+                 marker_filter: str | None = None, num_workers: int | None = None) -> float:
+    """`num_workers`: make_perceived_vec's (None: its default, one per core)."""
     venv = make_perceived_vec("softfinger_env:SoftFingerReach-v0", num_envs=num_envs, perception_model=model,
-                              perception_mirror_average=mirror_average, perception_filter=marker_filter)
+                              perception_mirror_average=mirror_average, perception_filter=marker_filter,
+                              num_workers=num_workers)
     venv.reset(seed=seed)
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
     venv.step(actions[0])  # warm-up
@@ -140,8 +148,12 @@ def main() -> None:
     if cores:
         os.sched_setaffinity(0, set(cores))
     # The batched path uses the whole machine: workers render in parallel.
-    batched = [batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror,
-                            marker_filter=args.filter) for r in range(args.repeats)]
+    batched, batched_per_env = [], []
+    for r in range(args.repeats):  # the two layouts interleaved, so that a slow spell hits both
+        batched.append(batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror,
+                                    marker_filter=args.filter))
+        batched_per_env.append(batched_rate(args.model, args.num_envs, args.steps // 2, seed=r, mirror_average=mirror,
+                                            marker_filter=args.filter, num_workers=args.num_envs))
     # The single perceived env again, unpinned and with the runtime's default threads as the
     # batched path has, as its baseline.
     single_unpinned = [single_env_rate("perception", args.model, args.steps, seed=r, threads=0, mirror_average=mirror,
@@ -166,6 +178,9 @@ def main() -> None:
         "batched_steps_per_s": round(b, 1),
         "single_perceived_env_unpinned_steps_per_s": round(s, 1),
         "batched_over_single": round(b / s, 3),
+        "batched_one_worker_per_env_steps_per_s": round(statistics.median(batched_per_env), 1),
+        "batched_one_worker_per_env_over_single": round(statistics.median(batched_per_env) / s, 3),
+        "num_workers": check_num_workers(None, args.num_envs),
         "target_batched_over_single": 1.6,
         "num_envs": args.num_envs,
         "steps_per_repeat": args.steps,

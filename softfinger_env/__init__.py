@@ -26,7 +26,7 @@ from .sim.config import (  # noqa: E402
 from .sim.finger import FingerSim, GroundTruth  # noqa: E402
 from .sim.frames import DIRECTIONS  # noqa: E402
 
-__version__ = "0.28.0"
+__version__ = "0.29.0"
 
 from .envs import (  # noqa: E402
     OBS_MODES,

@@ -3,14 +3,15 @@
     from softfinger_env.envs.workers import GroupedAsyncVectorEnv
     venv = GroupedAsyncVectorEnv([lambda: gym.make("SoftFingerReach-v0", obs_mode="image")] * 8, num_workers=2)
 
-Gymnasium's `AsyncVectorEnv` runs one process a sub-env. With more sub-envs than cores
-(8 on this project's 2-core development machine) the processes take turns on the cores,
-and every turn costs: on that machine a rendering sub-env's step took 1.4-1.9 ms in its
-own process and, as one of 8 `AsyncVectorEnv` workers, about 2.7 ms of its worker's CPU
-time (image mode, 8 envs: 573-701 steps/s against 589 for one env in one process, runs
-of one session; `max_concurrency=2`, Gymnasium's own throttle, gave 443-729). Here each
-worker steps its share of the sub-envs one after another, so 8 sub-envs on 2 cores
-are 2 processes, not 8 (`python benchmarks/bench_vector_workers.py` measures both).
+Gymnasium's `AsyncVectorEnv` runs one process a sub-env. On this project's 2-core
+development machine a rendering sub-env's step took 1.4-1.9 ms in its own process, but 8
+of them in 8 `AsyncVectorEnv` workers ran 573-701 steps/s: 2.9-3.5 ms of core time a
+step (one env alone: 589 steps/s; Gymnasium's own throttle, `max_concurrency=2`, gave
+443-729; one worker at a time, 324: 3.1 ms a step with no other worker running). Each
+step of a worker also costs its messages, its shared-memory write and a turn on a core
+among 8 processes. Here each worker steps its share of the sub-envs one after another,
+so 8 sub-envs on 2 cores are 2 processes, not 8 (`python
+benchmarks/bench_vector_workers.py` measures both layouts).
 
 What it shares with `AsyncVectorEnv`: the NEXT_STEP autoreset, `reset(seed=...)` (an int
 gives sub-env i `seed + i`), `options["reset_mask"]` (the others keep their episode and

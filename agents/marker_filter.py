@@ -23,12 +23,13 @@ import io
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from perception.files import atomic_write_bytes, atomic_write_json, remove_stale_temporaries
 from perception.inference import SHIPPED, BendingPerception, mirror_average_default, resolve_weights
+from perception.runtime import torch_threads
 from perception.temporal import Episode, MarkerFilter, file_sha256, fit_filter, fit_uncertainty
 
 from .perception_eval import EVAL_SEED, ROLLOUT_POLICIES, forward_batches, iter_episodes
@@ -219,17 +220,9 @@ def train_filter(out: str | os.PathLike[str], cfg: FilterConfig | None = None, p
     return filt.save(path)
 
 
-@contextlib.contextmanager
-def fit_threads() -> Iterator[None]:
+def fit_threads() -> contextlib.AbstractContextManager[None]:
     """Run with FIT_THREADS torch threads, restoring the setting afterwards."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(FIT_THREADS)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    return torch_threads(FIT_THREADS)
 
 
 def _fit_head(filt: MarkerFilter, episodes: list[Episode], cfg: FilterConfig, progress: bool) -> MarkerFilter:

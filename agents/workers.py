@@ -22,6 +22,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector.utils import concatenate, create_empty_array
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnvIndices
 
@@ -65,8 +66,8 @@ def _worker(group: range, env_fns: CloudpickleWrapper, pipe: Any, parent_pipe: A
 def _step(venv: DummyVecEnv, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, list[dict[str, Any]], list[dict[str, Any]]]:
     """`DummyVecEnv.step` of the worker's envs without its copies: the auto-reset, the
     `terminal_observation` and `TimeLimit.truncated` as SB3 makes them, and the infos
-    the envs made this step (the pipe copies them; DummyVecEnv's deepcopy of every info
-    cost about a quarter of a rendering env's step here)."""
+    the envs made this step (the pipe copies them, so DummyVecEnv's deepcopy of every
+    info would be a second copy)."""
     obs_list, rewards, dones, infos = [], [], [], []
     for i, env in enumerate(venv.envs):
         obs, reward, terminated, truncated, info = env.step(actions[i])
@@ -79,18 +80,9 @@ def _step(venv: DummyVecEnv, actions: Any) -> tuple[Any, np.ndarray, np.ndarray,
         rewards.append(reward)
         dones.append(done)
         infos.append(info)
-    return (_stack(venv.observation_space, obs_list), np.array(rewards, dtype=np.float32), np.array(dones, dtype=bool),
-            infos, list(venv.reset_infos))
-
-
-def _stack(space: spaces.Space, obs: list[Any]) -> Any:
-    """Observations of single envs stacked along a new env axis, in the space's dtype
-    (as DummyVecEnv's buffers hold them)."""
-    if isinstance(space, spaces.Dict):
-        return {k: _stack(space[k], [o[k] for o in obs]) for k in space.spaces}
-    if isinstance(space, spaces.Tuple):
-        return tuple(_stack(s, [o[i] for o in obs]) for i, s in enumerate(space.spaces))
-    return np.asarray(np.stack(obs), dtype=space.dtype)
+    # Stacked in the space's dtypes, as DummyVecEnv's buffers hold them.
+    obs = concatenate(venv.observation_space, obs_list, create_empty_array(venv.observation_space, len(obs_list)))
+    return obs, np.array(rewards, dtype=np.float32), np.array(dones, dtype=bool), infos, list(venv.reset_infos)
 
 
 def _concat(space: spaces.Space, parts: list[Any]) -> Any:

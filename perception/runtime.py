@@ -17,9 +17,10 @@ once per model and thread count in a process.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
@@ -43,6 +44,22 @@ def check_num_threads(value: Any, name: str = "num_threads", zero: str = "one pe
     if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0):
         raise ValueError(f"{name} must be an integer >= 0 (0: {zero}), got {value!r}")
     return int(value)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run with `n` torch threads (0: leave torch's setting as it is), restoring the
+    setting afterwards (torch's thread count is process-wide)."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n and n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n and n != before:
+            torch.set_num_threads(before)
 
 
 def available_cpus() -> int:
@@ -110,4 +127,4 @@ class OnnxCNN:
                 novelty.astype(np.float64).reshape(n))
 
 
-__all__ = ["BACKENDS", "OnnxCNN", "available_cpus", "check_num_threads", "softmax"]
+__all__ = ["BACKENDS", "OnnxCNN", "available_cpus", "check_num_threads", "softmax", "torch_threads"]

@@ -332,3 +332,30 @@ def test_an_exception_that_does_not_survive_pickling_travels_as_its_type_and_mes
     except ValueError as exc:
         sent, _ = transportable_error(exc)
     assert isinstance(sent, ValueError) and str(sent) == "bad action"
+
+
+class _Locked(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        import threading
+
+        self.lock = threading.Lock()  # cannot be pickled
+
+
+def _make_locked():
+    return _Locked(make_image())
+
+
+@pytest.mark.slow
+def test_an_answer_that_cannot_be_pickled_is_an_error_and_the_worker_serves_on():
+    venv = GroupedAsyncVectorEnv([_make_locked] * 3, num_workers=2)
+    try:
+        venv.reset(seed=0)
+        with pytest.raises(TypeError, match="pickle") as err:
+            venv.get_attr("lock")
+        assert "raised in worker 0 (sub-envs 0-1)" in "\n".join(err.value.__notes__)
+        assert venv.get_attr("max_kpa") == (100.0, 100.0, 100.0)  # both workers alive, their pipes in step
+        obs, reward, *_ = venv.step(np.zeros((3, 4), np.float32))
+        assert np.isfinite(reward).all()
+    finally:
+        venv.close()

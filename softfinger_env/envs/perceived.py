@@ -15,10 +15,9 @@ real frames.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
-from typing import Any, Iterator
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +27,7 @@ from gymnasium.vector.utils import batch_space
 
 from perception.directions import DIRECTIONS
 from perception.labels import MARKER_SCALE_MM
-from perception.runtime import BACKENDS, check_num_threads
+from perception.runtime import BACKENDS, check_num_threads, torch_threads
 
 # torch and the CNN are imported where a Perceiver is made, not with softfinger_env:
 # state and image environments (and their worker processes) never load them.
@@ -86,21 +85,6 @@ def _onnx(path: str, num_threads: int) -> Any:
     from perception.runtime import OnnxCNN
 
     return OnnxCNN(_load(path), num_threads)
-
-
-@contextlib.contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    """Run with `n` torch threads (0: leave torch's setting), restoring it afterwards."""
-    import torch
-
-    before = torch.get_num_threads()
-    if n and n != before:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if n and n != before:
-            torch.set_num_threads(before)
 
 
 def perception_spaces(uncertainty: bool = False) -> dict[str, spaces.Space]:
@@ -280,7 +264,7 @@ class Perceiver:
             forward = _onnx(self.path, self.num_threads)
             probs, markers, unc, nov = mirror_averaged(forward, x, p) if self.mirror_average else forward(x, p)
         else:
-            with _torch_threads(self.num_threads):
+            with torch_threads(self.num_threads):
                 probs, markers, unc, nov = m.forward_full(x, p, self.mirror_average)
         return markers.astype(np.float64), probs.astype(np.float32), unc, plausible(markers, probs, nov, images), nov
 

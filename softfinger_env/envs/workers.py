@@ -118,8 +118,13 @@ def serve(pipe: Any, handle: Callable[[str, Any], Any], close: Callable[[], Any]
             result = handle(command, data)
         except Exception as exc:  # noqa: BLE001  (raised again in the main process)
             pipe.send((False, transportable_error(exc)))
-        else:
+            continue
+        try:
             pipe.send((True, result))
+        except PIPE_ERRORS:  # the main process is gone
+            break
+        except Exception as exc:  # noqa: BLE001  a result that cannot be pickled: nothing was sent, its error goes instead
+            pipe.send((False, transportable_error(exc)))
 
 
 def worker_name(w: int, group: range, process: Any = None, env: str = "sub-env") -> str:
@@ -182,7 +187,6 @@ class WorkerPool:
         self.broken: str | None = None
         self.stopped = False
         ctx = mp.get_context(context)
-        self.context = ctx
         try:
             for w, group in enumerate(groups):
                 parent, child = ctx.Pipe()
